@@ -1,0 +1,385 @@
+"""Trial configuration: defaults < TOML file < environment < command line, validated once.
+
+Every section is a frozen dataclass. :func:`load_config` merges the layers as plain
+dicts, then builds and validates the dataclasses; any mistake raises :class:`ConfigError`
+with a one-line message naming the key (the CLI prints it and exits with status 2).
+
+Environment variables are ``RIG_<SECTION>_<KEY>`` (e.g. ``RIG_CONTROLLER_KIND=sp``,
+``RIG_BENCH_FRAME_DELAY_S=0.03``); values are parsed as TOML scalars when they can be.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+CONTROLLERS = ("dual", "sp", "sp_tp", "sp_vff", "dccc")
+CONTROLLER_ALIASES = {"dual-loop": "dual", "dual_loop": "dual", "sp+tp": "sp_tp", "sp-tp": "sp_tp",
+                      "sp+vff": "sp_vff", "sp-vff": "sp_vff"}
+
+
+class ConfigError(ValueError):
+    """A user mistake in the configuration (one line, names the key)."""
+
+
+@dataclass(frozen=True)
+class KalmanConfig:
+    """Constant-acceleration target model of eqs. (6)-(12).
+
+    ``jerk_std`` is the standard deviation of the jerk input w (rad/s^3) entering through
+    G = [T^3/6, T^2/2, T]^T of (7); ``meas_std`` that of the observation noise v (rad).
+    Only the ratio I/J = jerk_std^2/meas_std^2 sets the filter's bandwidth. The paper prints
+    I = 1, J = 0.01 (I/J = 100), which with T in seconds gives a predictor that only works
+    below ~0.3 Hz; Fig. 8 (good below 1 Hz, partial at 2 Hz) needs I/J ~ 3e8, the default
+    here (meas_std 1 urad, jerk_std 17.3 mrad/s^3).
+    """
+
+    meas_std: float = 1e-6
+    jerk_std: float = 1e-6 * math.sqrt(3e8)
+
+    @property
+    def ratio(self) -> float:
+        return (self.jerk_std / self.meas_std) ** 2
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The DCCC family. Gains left at None are auto-tuned by the Section V design rule."""
+
+    kind: str = "dccc"
+    rate_hz: float = 1000.0              # artificial loop rate; >= 1 kHz for C_p = 100 (see README)
+    tau_m_s: float = 0.020               # model delay tau_m
+    delay_uncertainty: float = 0.5       # fraction of tau_m: dtau = delay_uncertainty * tau_m
+    cp: float | None = None              # C_p (= k), 1/s
+    ff_T_s: float | None = None          # T of F = 1/(1 + T s), s
+    velocity_limit: float = 0.5          # rad/s, clamp on the velocity command
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+
+    @property
+    def dtau(self) -> float:
+        return self.delay_uncertainty * self.tau_m_s
+
+    @property
+    def uses_prediction(self) -> bool:
+        return self.kind in ("sp_tp", "dccc")
+
+    @property
+    def uses_feedforward(self) -> bool:
+        return self.kind in ("sp_vff", "dccc")
+
+    @property
+    def uses_model(self) -> bool:
+        return self.kind != "dual"
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Virtual camera: 'synthetic' renders 640x480 mono8 frames and centroids them;
+    'ideal' hands the exact line-of-sight error to the controller (no pixels, no noise)."""
+
+    backend: str = "synthetic"
+    width: int = 640
+    height: int = 480
+    urad_per_px: float = 20.0
+    spot_sigma_px: float = 3.0
+    spot_peak: float = 200.0
+    background: float = 10.0
+    read_noise_sigma: float = 2.0
+    shot_noise: bool = False
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """The simulated bench: plant (26), gyro, target mirror, CCD timing and optics."""
+
+    physics_rate_hz: float = 5000.0
+    frame_rate_hz: float = 50.0
+    frame_delay_s: float = 0.020         # tau: exposure (mid) to frame available
+    frame_jitter_s: float = 0.0          # std of a Gaussian jitter on the delay (clipped at 0)
+    exposure_s: float = 0.0              # 0: snapshot; otherwise the spot is averaged over it
+    gyro_noise: float = 0.0              # rad/s rms white noise per sample
+    gyro_bias: float = 0.0               # rad/s
+    gyro_lsb: float = 0.0                # rad/s quantisation step (0: none)
+    target_bandwidth_hz: float = 250.0
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Velocity loop C_v (closed at the physics rate in-process) and its safety limits."""
+
+    rate_hz: float = 5000.0
+    crossover_hz: float | None = None    # None: min(150 Hz, rate/25)
+    drive_limit: float = 10.0            # drive units (clamp)
+    cmd_timeout_frames: float = 3.0      # a command older than this ramps the motor to zero
+    ramp_s: float = 0.05                 # time to ramp the velocity command to zero
+
+
+@dataclass(frozen=True)
+class WaveformConfig:
+    name: str = "sine"
+    params: Mapping[str, Any] = field(default_factory=lambda: {"amplitude": "1mrad", "freq": "1"})
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    frames: str = "all"                  # all | none
+    frame_decimation: int = 1            # log every Nth frame
+    frame_crop: int = 0                  # 0: full frame; N: NxN crop around the spot
+    compression: str = "lz4"             # lz4 | zstd | none
+    block_s: float = 0.02                # length of logged sample blocks (kHz streams)
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    duration_s: float = 20.0
+    settle_s: float = 2.0                # analysis skips this much at the start
+    seed: int = 1
+    rig_id: str = "sim"
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    bench: BenchConfig = field(default_factory=BenchConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    waveform: WaveformConfig = field(default_factory=WaveformConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+
+# ----------------------------------------------------------------------------- loading
+
+def _parse_scalar(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def env_layer(environ: Mapping[str, str] | None = None) -> dict:
+    environ = os.environ if environ is None else environ
+    sections = {f.name for f in dataclasses.fields(TrialConfig)}
+    out: dict = {}
+    for key, value in environ.items():
+        if not key.startswith("RIG_"):
+            continue
+        rest = key[4:].lower()
+        section = next((s for s in sorted(sections, key=len, reverse=True) if rest.startswith(s + "_")), None)
+        if section is None:
+            if rest in sections:
+                out[rest] = _parse_scalar(value)
+            continue
+        _set_path(out, [section] + rest[len(section) + 1:].split("__"), _parse_scalar(value))
+    return out
+
+
+def _set_path(d: dict, path: list[str], value: Any) -> None:
+    for p in path[:-1]:
+        d = d.setdefault(p, {})
+    d[path[-1]] = value
+
+
+def parse_set(items: list[str]) -> dict:
+    """``--set section.key=value`` overrides (dotted path, TOML scalar value)."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        _set_path(out, key.strip().split("."), _parse_scalar(value.strip()))
+    return out
+
+
+def merge(base: dict, over: Mapping) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and k != "params":
+            out[k] = merge(dict(out[k]), v)
+        else:
+            out[k] = v
+    return out
+
+
+def read_toml(path: str | Path) -> dict:
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {p}: {exc}") from None
+
+
+def load_config(file: str | Path | None = None, cli: Mapping | None = None,
+                environ: Mapping[str, str] | None = None) -> TrialConfig:
+    layers: dict = {}
+    if file is not None:
+        layers = merge(layers, read_toml(file))
+    layers = merge(layers, env_layer(environ))
+    if cli:
+        layers = merge(layers, cli)
+    return build(TrialConfig, layers, "")
+
+
+def build(cls: type, data: Mapping, where: str) -> Any:
+    """Build dataclass ``cls`` from ``data``, type-checking every key; then validate."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where or 'config'}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown key {where + unknown[0]!r} (valid: {', '.join(sorted(names))})")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(hints[name], value, f"{where}{name}")
+    obj = cls(**kwargs)
+    _validate(obj, where)
+    return obj
+
+
+def _coerce(hint: Any, value: Any, key: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return build(hint, value, key + ".")
+    args = typing.get_args(hint)
+    if type(None) in args:
+        if value is None or value == "auto":
+            return None
+        hint = next(a for a in args if a is not type(None))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(f"{key} must be finite, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    if typing.get_origin(hint) in (Mapping, dict) or hint is Mapping:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} must be a table, got {value!r}")
+        return dict(value)
+    return value
+
+
+def _positive(obj: Any, where: str, *names: str, allow_zero: bool = False) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if v is None:
+            continue
+        if v < 0 or (v == 0 and not allow_zero):
+            raise ConfigError(f"{where}{n} must be {'>= 0' if allow_zero else '> 0'}, got {v:g}")
+
+
+def _validate(obj: Any, where: str) -> None:
+    if isinstance(obj, ControllerConfig):
+        kind = CONTROLLER_ALIASES.get(obj.kind, obj.kind)
+        if kind not in CONTROLLERS:
+            raise ConfigError(f"unknown controller {obj.kind!r} (valid: {', '.join(CONTROLLERS)})")
+        object.__setattr__(obj, "kind", kind)
+        _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit")
+        _positive(obj, where, "delay_uncertainty")
+    elif isinstance(obj, KalmanConfig):
+        _positive(obj, where, "meas_std", "jerk_std")
+    elif isinstance(obj, CameraConfig):
+        if obj.backend not in ("synthetic", "ideal"):
+            raise ConfigError(f"unknown camera backend {obj.backend!r} (valid: synthetic, ideal)")
+        _positive(obj, where, "width", "height", "urad_per_px", "spot_sigma_px", "spot_peak")
+        _positive(obj, where, "background", "read_noise_sigma", allow_zero=True)
+    elif isinstance(obj, BenchConfig):
+        _positive(obj, where, "physics_rate_hz", "frame_rate_hz", "target_bandwidth_hz")
+        _positive(obj, where, "frame_delay_s", "frame_jitter_s", "exposure_s", "gyro_noise", "gyro_lsb",
+                  allow_zero=True)
+        if obj.exposure_s >= 1.0 / obj.frame_rate_hz:
+            raise ConfigError(f"{where}exposure_s ({obj.exposure_s:g}) must be shorter than a frame")
+    elif isinstance(obj, ServoConfig):
+        _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s")
+    elif isinstance(obj, LogConfig):
+        if obj.frames not in ("all", "none"):
+            raise ConfigError(f"{where}frames must be 'all' or 'none', got {obj.frames!r}")
+        if obj.compression not in ("lz4", "zstd", "none"):
+            raise ConfigError(f"{where}compression must be lz4, zstd or none, got {obj.compression!r}")
+        _positive(obj, where, "frame_decimation", "block_s")
+        _positive(obj, where, "frame_crop", allow_zero=True)
+    elif isinstance(obj, TrialConfig):
+        _positive(obj, where, "duration_s")
+        _positive(obj, where, "settle_s", allow_zero=True)
+        if obj.settle_s >= obj.duration_s:
+            raise ConfigError(f"settle_s ({obj.settle_s:g}) must be shorter than duration_s ({obj.duration_s:g})")
+        _check_rates(obj)
+
+
+def _ratio(a: float, b: float, what: str) -> int:
+    r = a / b
+    n = round(r)
+    if n < 1 or abs(r - n) > 1e-9 * max(1.0, r):
+        raise ConfigError(f"{what} must be an integer multiple (got {a:g} / {b:g} = {r:g})")
+    return n
+
+
+def _check_rates(cfg: TrialConfig) -> None:
+    b, c, s = cfg.bench, cfg.controller, cfg.servo
+    if s.rate_hz != b.physics_rate_hz:
+        raise ConfigError(f"servo.rate_hz ({s.rate_hz:g}) must equal bench.physics_rate_hz "
+                          f"({b.physics_rate_hz:g}) in the in-process rig")
+    _ratio(b.physics_rate_hz, c.rate_hz, "bench.physics_rate_hz / controller.rate_hz")
+    _ratio(c.rate_hz, b.frame_rate_hz, "controller.rate_hz / bench.frame_rate_hz")
+    if 1e9 / b.physics_rate_hz != int(1e9 / b.physics_rate_hz):
+        raise ConfigError(f"bench.physics_rate_hz ({b.physics_rate_hz:g}) must give an integer ns period")
+
+
+def as_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+# ----------------------------------------------------------------------------- derived design
+
+@dataclass(frozen=True)
+class Gains:
+    """Resolved controller gains and the Section V check."""
+
+    cp: float
+    ff_T_s: float | None
+    auto: bool
+    warnings: tuple[str, ...]
+
+
+def resolve_gains(c: ControllerConfig, bench: BenchConfig) -> Gains:
+    """Auto-tune by Section V: SP k = 1/dtau; with feedforward k = 1/T = 1/(2 dtau).
+
+    The dual loop has no model, so its gain comes from the delay alone: C_p = 0.5/(tau_m + T_f/2)
+    gives about 60 deg of phase margin on 1/s with the delay and the frame hold.
+    """
+    warnings: list[str] = []
+    dtau = c.dtau
+    auto = c.cp is None
+    if c.kind == "dual":
+        cp = c.cp if c.cp is not None else 0.5 / (c.tau_m_s + 0.5 / bench.frame_rate_hz)
+        return Gains(cp, None, auto, ())
+    if c.uses_feedforward:
+        cp = c.cp if c.cp is not None else 1.0 / (2.0 * dtau)
+        T = c.ff_T_s if c.ff_T_s is not None else 2.0 * dtau
+        auto = auto and c.ff_T_s is None
+        if cp + 1.0 / T > 1.0 / dtau * (1 + 1e-9):
+            warnings.append(f"k + 1/T = {cp + 1 / T:.1f} exceeds 1/dtau = {1 / dtau:.1f}: the stability "
+                            f"condition (22) for a {100 * c.delay_uncertainty:.0f}% delay uncertainty is broken")
+    else:
+        cp = c.cp if c.cp is not None else 1.0 / dtau
+        T = None
+        if cp > 1.0 / dtau * (1 + 1e-9):
+            warnings.append(f"C_p = {cp:.1f} exceeds 1/dtau = {1 / dtau:.1f}: the SP stability condition "
+                            f"(22 with 1/T -> 0) for a {100 * c.delay_uncertainty:.0f}% delay uncertainty is broken")
+    if cp / c.rate_hz > 0.5:
+        warnings.append(f"C_p T = {cp / c.rate_hz:.2f} at the {c.rate_hz:g} Hz controller rate: raise controller.rate_hz")
+    return Gains(cp, T, auto, tuple(warnings))

@@ -1,0 +1,90 @@
+"""Small discrete LTI systems shared by the nodes (stepping) and the analysis (matrices).
+
+A node steps a 1-3 state system thousands of times per simulated second; numpy's per-call
+overhead dominates at that size, so :class:`FloatStepper` steps with plain Python floats.
+The matrices come from scipy's ``cont2discrete``: the analytic ETF and the simulation use
+the very same coefficients, which is what makes them comparable to a fraction of a dB.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.signal as sig
+
+
+@dataclass(frozen=True)
+class DiscreteSS:
+    """x[n+1] = A x[n] + B u[n],  y[n] = C x[n] + D u[n]  (SISO), sample time ``dt`` (s)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    dt: float
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @staticmethod
+    def from_continuous_ss(A, B, C, D, dt: float, method: str = "zoh") -> "DiscreteSS":
+        Ad, Bd, Cd, Dd, _ = sig.cont2discrete((np.atleast_2d(A), np.atleast_2d(B), np.atleast_2d(C),
+                                               np.atleast_2d(D)), dt, method=method)
+        return DiscreteSS(np.asarray(Ad, float), np.asarray(Bd, float).reshape(-1, 1),
+                          np.asarray(Cd, float).reshape(1, -1), np.asarray(Dd, float).reshape(1, 1), dt)
+
+    @staticmethod
+    def from_continuous_tf(num, den, dt: float, method: str = "bilinear") -> "DiscreteSS":
+        A, B, C, D = sig.tf2ss(num, den)
+        if A.size == 0:  # a pure gain
+            return DiscreteSS(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)),
+                              np.atleast_2d(D).astype(float), dt)
+        return DiscreteSS.from_continuous_ss(A, B, C, D, dt, method)
+
+    def freqresp(self, f_hz: np.ndarray | float) -> np.ndarray:
+        """Frequency response at ``f_hz`` (Hz) of the discrete system."""
+        f = np.atleast_1d(np.asarray(f_hz, float))
+        z = np.exp(2j * np.pi * f * self.dt)
+        out = np.empty(f.shape, complex)
+        eye = np.eye(self.n)
+        for i, zi in enumerate(z):
+            g = self.D[0, 0]
+            if self.n:
+                g = g + (self.C @ np.linalg.solve(zi * eye - self.A, self.B))[0, 0]
+            out[i] = g
+        return out
+
+
+class FloatStepper:
+    """Steps a :class:`DiscreteSS` with plain floats (fast for tiny systems)."""
+
+    __slots__ = ("_A", "_B", "_C", "_D", "x", "_rows")
+
+    def __init__(self, ss: DiscreteSS) -> None:
+        self._A = tuple(tuple(float(v) for v in row) for row in ss.A)
+        self._B = tuple(float(v) for v in ss.B[:, 0]) if ss.n else ()
+        self._C = tuple(float(v) for v in ss.C[0]) if ss.n else ()
+        self._D = float(ss.D[0, 0])
+        self._rows = tuple(zip(self._A, self._B))
+        self.x = [0.0] * ss.n
+
+    def output(self, u: float) -> float:
+        """y[n] for input u[n] (does not advance)."""
+        y = self._D * u
+        for c, xi in zip(self._C, self.x):
+            y += c * xi
+        return y
+
+    def advance(self, u: float) -> None:
+        x = self.x
+        self.x = [sum(a * xj for a, xj in zip(row, x)) + b * u for row, b in self._rows]
+
+    def step(self, u: float) -> float:
+        y = self.output(u)
+        self.advance(u)
+        return y
+
+    def reset(self) -> None:
+        self.x = [0.0] * len(self.x)

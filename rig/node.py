@@ -1,0 +1,129 @@
+"""Nodes: pure, clock-injected steps, and the deterministic multi-rate scheduler that runs them.
+
+A node is like a copper-rs task or a ros2_control controller: ``step(t_ns, inbox)`` gets the
+time and the messages that arrived since its last step, and returns what it publishes. It never
+reads a clock and never touches Zenoh, CAN or a camera, so the same node runs here on simulated
+time and, in a service host, on the wall clock.
+
+The :class:`Scheduler` advances a simulated clock in integer nanoseconds at the base rate (the
+fastest node's rate; every other rate divides it). At each instant the due nodes run in the
+order they were added, and every message published is visible to the nodes that run after it,
+at that instant or later. A node may publish with a later ``deliver_ns`` (a camera's readout
+delay): the scheduler holds the message until then. Same nodes, same seeds -> same messages.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Protocol
+
+
+@dataclass(frozen=True, slots=True)
+class Out:
+    """A message a node publishes on ``topic``; ``deliver_ns`` delays its delivery."""
+
+    topic: str
+    msg: Any
+    deliver_ns: int | None = None
+
+
+class Node(Protocol):
+    name: str
+    period_ns: int
+    subscriptions: tuple[str, ...]
+
+    def step(self, t_ns: int, inbox: dict[str, list[Any]]) -> list[Out]: ...
+
+    def finish(self, t_ns: int) -> list[Out]:
+        """Flush partial blocks and command a safe state at the end of a run."""
+        ...
+
+
+Tap = Callable[[int, str, Any], None]
+
+
+@dataclass
+class _Slot:
+    node: Node
+    every: int
+    inbox: dict[str, list[Any]] = field(default_factory=dict)
+
+
+class Scheduler:
+    """Deterministic in-process host for a graph of nodes on a simulated clock."""
+
+    def __init__(self, base_period_ns: int) -> None:
+        if base_period_ns <= 0:
+            raise ValueError("base period must be > 0 ns")
+        self.base_period_ns = base_period_ns
+        self._slots: list[_Slot] = []
+        self._subs: dict[str, list[_Slot]] = {}
+        self._pending: list[tuple[int, int, str, Any]] = []
+        self._order = 0
+        self._taps: list[Tap] = []
+        self.t_ns = 0
+        self.tick = 0
+
+    def add(self, node: Node) -> None:
+        # period 0: event-driven, the node runs at any instant where it has new input.
+        every, rem = divmod(node.period_ns, self.base_period_ns)
+        if rem or (every < 1 and node.period_ns != 0):
+            raise ValueError(f"{node.name}: period {node.period_ns} ns is not a multiple of the base "
+                             f"period {self.base_period_ns} ns")
+        slot = _Slot(node, every, {t: [] for t in node.subscriptions})
+        self._slots.append(slot)
+        for topic in node.subscriptions:
+            self._subs.setdefault(topic, []).append(slot)
+
+    def tap(self, fn: Tap) -> None:
+        """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``."""
+        self._taps.append(fn)
+
+    def _deliver(self, t_ns: int, topic: str, msg: Any) -> None:
+        for fn in self._taps:
+            fn(t_ns, topic, msg)
+        for slot in self._subs.get(topic, ()):
+            slot.inbox[topic].append(msg)
+
+    def _publish(self, t_ns: int, outs: Iterable[Out]) -> None:
+        for out in outs:
+            if out.deliver_ns is not None and out.deliver_ns > t_ns:
+                self._order += 1
+                heapq.heappush(self._pending, (out.deliver_ns, self._order, out.topic, out.msg))
+            else:
+                self._deliver(t_ns, out.topic, out.msg)
+
+    def run_until(self, end_ns: int, progress: Callable[[int], None] | None = None,
+                  progress_every: int = 0) -> None:
+        """Run every instant t with t < end_ns."""
+        pending = self._pending
+        slots = self._slots
+        while self.t_ns < end_ns:
+            t = self.t_ns
+            while pending and pending[0][0] <= t:
+                _, _, topic, msg = heapq.heappop(pending)
+                self._deliver(t, topic, msg)
+            tick = self.tick
+            for slot in slots:
+                every = slot.every
+                if (every and tick % every == 0) or (not every and any(slot.inbox.values())):
+                    inbox = slot.inbox
+                    outs = slot.node.step(t, inbox)
+                    for lst in inbox.values():
+                        lst.clear()
+                    if outs:
+                        self._publish(t, outs)
+            self.tick = tick + 1
+            self.t_ns = self.tick * self.base_period_ns
+            if progress is not None and progress_every and self.tick % progress_every == 0:
+                progress(self.t_ns)
+
+    def finish(self) -> None:
+        """Let every node flush (partial blocks, safe commands) at the current time."""
+        for slot in self._slots:
+            self._publish(self.t_ns, slot.node.finish(self.t_ns))
+        # Messages still in flight at the end are delivered so that nothing published is lost.
+        while self._pending:
+            _, _, topic, msg = heapq.heappop(self._pending)
+            self._deliver(self.t_ns, topic, msg)

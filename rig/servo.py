@@ -1,0 +1,102 @@
+"""The servo node: velocity loop C_v on the gyro rate, with the safety rules of the servo service.
+
+Per tick: take the newest velocity command (rejecting NaN/inf with a counted fault), ramp it to
+zero if it is older than ``cmd_timeout_frames`` frames, compute the drive C_v(v_cmd - rate) and
+clamp it to ``drive_limit``. The drive is applied by the motor driver until the next tick.
+The gyro and drive streams are published as blocks for the log.
+"""
+
+from __future__ import annotations
+
+from rig import messages as m
+from rig.config import LogConfig, ServoConfig
+from rig.faults import FaultCounter
+from rig.lti import FloatStepper
+from rig.models import VelocityLoopDesign, design_velocity_loop
+from rig.node import Out
+from rig.topics import GYRO, LINK_DRIVE, LINK_GYRO, MOTOR, VELOCITY_CMD
+
+
+class Servo:
+    name = "servo"
+    subscriptions = (LINK_GYRO.name, VELOCITY_CMD.name)
+
+    def __init__(self, cfg: ServoConfig, frame_rate_hz: float, log: LogConfig, source: str = "servo") -> None:
+        self.cfg = cfg
+        self.design: VelocityLoopDesign = design_velocity_loop(cfg.rate_hz, cfg.crossover_hz)
+        self.cv = [FloatStepper(self.design.controller) for _ in range(2)]
+        self.period_ns = round(1e9 / cfg.rate_hz)
+        self.timeout_ns = round(cfg.cmd_timeout_frames / frame_rate_hz * 1e9)
+        self.ramp_per_tick = self.period_ns * 1e-9 / cfg.ramp_s
+        self.source = source
+        self.vcmd = [0.0, 0.0]
+        self.cmd_ns: int | None = None
+        self.ramp = 1.0                  # scale on the command: 1 live, ramps to 0 on timeout
+        self.rate = (0.0, 0.0)
+        self.faults = FaultCounter(source)
+        self.timed_out = False
+        self.clamped = False
+        block = max(1, round(log.block_s * cfg.rate_hz))
+        self.gyro_block = m.BlockBuilder(m.GyroRateBlock, source, self.period_ns, block)
+        self.motor_block = m.BlockBuilder(m.MotorCommandBlock, source, self.period_ns, block)
+
+    def _take_command(self, t_ns: int, msgs: list, outs: list[Out]) -> None:
+        for msg in msgs:
+            if not m.all_finite(msg.vx, msg.vy):
+                f = self.faults.record(t_ns, "velocity_cmd_not_finite", f"rejected vx={msg.vx} vy={msg.vy}",
+                                       m.Severity.ERROR)
+                if f:
+                    outs.append(f)
+                continue
+            self.vcmd = [msg.vx, msg.vy]
+            self.cmd_ns = t_ns
+            if self.timed_out:
+                self.timed_out = False
+            self.ramp = 1.0
+
+    def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
+        outs: list[Out] = []
+        gyro = inbox[LINK_GYRO.name]
+        if gyro:
+            self.rate = gyro[-1]
+        self._take_command(t_ns, inbox[VELOCITY_CMD.name], outs)
+        if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
+            if not self.timed_out:
+                self.timed_out = True
+                f = self.faults.record(t_ns, "velocity_cmd_timeout", "no fresh velocity command: ramping to zero")
+                if f:
+                    outs.append(f)
+            self.ramp = max(0.0, self.ramp - self.ramp_per_tick)
+        lim = self.cfg.drive_limit
+        drive = [0.0, 0.0]
+        used = [0.0, 0.0]
+        clamped = False
+        for a in range(2):
+            v = self.vcmd[a] * self.ramp
+            used[a] = v
+            d = self.cv[a].step(v - self.rate[a])
+            if d > lim or d < -lim:
+                d = lim if d > 0 else -lim
+                clamped = True
+            drive[a] = d
+        if clamped and not self.clamped:
+            f = self.faults.record(t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
+            if f:
+                outs.append(f)
+        self.clamped = clamped
+        outs.append(Out(LINK_DRIVE.name, (drive[0], drive[1])))
+        g = self.gyro_block.add(t_ns, self.rate[0], self.rate[1])
+        if g is not None:
+            outs.append(Out(GYRO.name, g))
+        mo = self.motor_block.add(t_ns, drive[0], drive[1], used[0], used[1])
+        if mo is not None:
+            outs.append(Out(MOTOR.name, mo))
+        return outs
+
+    def finish(self, t_ns: int) -> list[Out]:
+        outs = [Out(LINK_DRIVE.name, (0.0, 0.0))]  # motors commanded safe
+        for builder, topic in ((self.gyro_block, GYRO), (self.motor_block, MOTOR)):
+            b = builder.flush()
+            if b is not None:
+                outs.append(Out(topic.name, b))
+        return outs + self.faults.summary(t_ns)
