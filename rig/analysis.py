@@ -88,11 +88,13 @@ def trial_metrics(truth: Signals, freq: float | None, settle_s: float) -> TrialM
     t = truth.t
     axes = {}
     window = (settle_s, float(t[-1]) if len(t) else 0.0)
+    sel = t >= settle_s
     if freq:
-        sel = whole_period_window(t, settle_s, freq)
-        window = (float(t[sel][0]), float(t[sel][-1]))
-    else:
-        sel = t >= settle_s
+        try:
+            sel = whole_period_window(t, settle_s, freq)
+            window = (float(t[sel][0]), float(t[sel][-1]))
+        except ValueError:
+            freq = None  # shorter than a period after settling: no ETF, RMS and peak still count
     for ax in ("x", "y"):
         r = truth[f"target_{ax}"]
         e = r - truth[f"mirror_{ax}"]

@@ -139,7 +139,7 @@ class LogConfig:
 @dataclass(frozen=True)
 class TrialConfig:
     duration_s: float = 20.0
-    settle_s: float = 2.0                # analysis skips this much at the start
+    settle_s: float | None = None        # analysis skips this much at the start (auto: min(2 s, duration/4))
     seed: int = 1
     rig_id: str = "sim"
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -315,6 +315,8 @@ def _validate(obj: Any, where: str) -> None:
     elif isinstance(obj, TrialConfig):
         _positive(obj, where, "duration_s")
         _positive(obj, where, "settle_s", allow_zero=True)
+        if obj.settle_s is None:
+            object.__setattr__(obj, "settle_s", min(2.0, obj.duration_s / 4.0))
         if obj.settle_s >= obj.duration_s:
             raise ConfigError(f"settle_s ({obj.settle_s:g}) must be shorter than duration_s ({obj.duration_s:g})")
         _check_rates(obj)

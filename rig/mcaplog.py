@@ -75,6 +75,8 @@ class McapRecorder:
                                              sequence=self._seq[topic])
                     self._seq[topic] += 1
                     self.count += 1
+                elif kind == "channel":
+                    self.channel_for(item[1], item[2])
                 elif kind == "meta":
                     self._writer.add_metadata(item[1], item[2])
                 elif kind == "attach":
@@ -93,6 +95,10 @@ class McapRecorder:
 
     def put_bytes(self, topic: str, cls: type, data: bytes, log_ns: int, pub_ns: int) -> None:
         self._queue.put(("msg", topic, cls, log_ns, pub_ns, data))
+
+    def declare(self, topic: str, cls: type) -> None:
+        """Register a channel and its schema up front, so that a topic with no messages is still described."""
+        self._queue.put(("channel", topic, cls))
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self._queue.put(("meta", name, {k: str(v) for k, v in data.items()}))

@@ -120,10 +120,21 @@ class Scheduler:
                 progress(self.t_ns)
 
     def finish(self) -> None:
-        """Let every node flush (partial blocks, safe commands) at the current time."""
-        for slot in self._slots:
-            self._publish(self.t_ns, slot.node.finish(self.t_ns))
-        # Messages still in flight at the end are delivered so that nothing published is lost.
+        """End of run at the current time: deliver what is in flight, let event-driven nodes handle
+        it (a frame read out at the last instant is still centroided), then let every node flush
+        (partial blocks, safe commands). Nothing published is lost."""
+        t = self.t_ns
         while self._pending:
             _, _, topic, msg = heapq.heappop(self._pending)
-            self._deliver(self.t_ns, topic, msg)
+            self._deliver(t, topic, msg)
+        for slot in self._slots:
+            if slot.every == 0 and any(slot.inbox.values()):
+                outs = slot.node.step(t, slot.inbox)
+                for lst in slot.inbox.values():
+                    lst.clear()
+                self._publish(t, outs or [])
+        for slot in self._slots:
+            self._publish(t, slot.node.finish(t))
+        while self._pending:
+            _, _, topic, msg = heapq.heappop(self._pending)
+            self._deliver(t, topic, msg)

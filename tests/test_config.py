@@ -1,0 +1,50 @@
+"""Config layers and validation: defaults < file < environment < command line."""
+
+from __future__ import annotations
+
+import pytest
+
+from rig.config import ConfigError, load_config, parse_set
+
+
+def test_layers_override_in_order(tmp_path):
+    f = tmp_path / "rig.toml"
+    f.write_text('duration_s = 7.0\n[controller]\nkind = "sp"\nrate_hz = 2000.0\n')
+    env = {"RIG_CONTROLLER_RATE_HZ": "5000", "RIG_SEED": "9"}
+    cfg = load_config(f, cli=parse_set(["seed=11"]), environ=env)
+    assert cfg.duration_s == 7.0 and cfg.controller.kind == "sp"
+    assert cfg.controller.rate_hz == 5000.0 and cfg.seed == 11
+
+
+def test_config_objects_are_frozen():
+    cfg = load_config(environ={})
+    with pytest.raises(Exception):
+        cfg.duration_s = 3.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("over,needle", [
+    ({"controller": {"kind": "pid"}}, "unknown controller"),
+    ({"controller": {"rate_hz": -1.0}}, "controller.rate_hz must be > 0"),
+    ({"controller": {"rate_hz": 1234.0}}, "integer multiple"),
+    ({"bench": {"frame_rate_hz": "fast"}}, "must be a number"),
+    ({"bench": {"camera": {"backend": "usb"}}}, "unknown camera backend"),
+    ({"nonsense": 1}, "unknown key"),
+    ({"duration_s": 1.0, "settle_s": 2.0}, "settle_s"),
+    ({"controller": {"cp": float("nan")}}, "finite"),
+])
+def test_bad_values_raise_one_clear_config_error(over, needle):
+    with pytest.raises(ConfigError, match=needle):
+        load_config(cli=over, environ={})
+
+
+def test_missing_or_broken_file_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.toml", environ={})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("controller = [")
+    with pytest.raises(ConfigError, match="bad.toml"):
+        load_config(bad, environ={})
+
+
+def test_controller_aliases_are_accepted():
+    assert load_config(cli={"controller": {"kind": "sp+tp"}}, environ={}).controller.kind == "sp_tp"

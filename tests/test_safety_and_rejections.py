@@ -1,0 +1,78 @@
+"""Bad input is rejected and counted, never passed on: controller and servo nodes."""
+
+from __future__ import annotations
+
+import math
+
+from rig import messages as m
+from rig.config import BenchConfig, ControllerConfig, LogConfig, ServoConfig
+from rig.control import Controller
+from rig.servo import Servo
+from rig.topics import BORESIGHT, FAULTS, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
+
+
+def boresight(seq, ex, ey, status=m.SpotStatus.OK):
+    return m.BoresightError(header=m.header(seq, seq, "cam"), ex=ex, ey=ey, status=int(status), frame_seq=seq)
+
+
+def outs_of(outs, topic):
+    return [o.msg for o in outs if o.topic == topic]
+
+
+def test_controller_rejects_nan_and_lost_target_and_counts_them():
+    c = Controller(ControllerConfig(kind="dccc"), BenchConfig(), LogConfig())
+    outs = c.step(0, {BORESIGHT.name: [boresight(1, math.nan, 0.0)]})
+    outs += c.step(1_000_000, {BORESIGHT.name: [boresight(2, 0.0, 0.0, m.SpotStatus.SATURATED)]})
+    cmds = outs_of(outs, VELOCITY_CMD.name)
+    assert all(math.isfinite(x.vx) and math.isfinite(x.vy) for x in cmds)
+    assert c.faults.counts == {"boresight_not_finite": 1, "target_lost": 1}
+    assert {f.code for f in outs_of(outs, FAULTS.name)} == {"boresight_not_finite", "target_lost"}
+
+
+def test_controller_clamps_the_velocity_command_with_a_fault():
+    c = Controller(ControllerConfig(kind="sp", velocity_limit=0.01), BenchConfig(), LogConfig())
+    outs = c.step(0, {BORESIGHT.name: [boresight(1, 1.0, -1.0)]})
+    cmd = outs_of(outs, VELOCITY_CMD.name)[0]
+    assert (cmd.vx, cmd.vy) == (0.01, -0.01)
+    assert c.faults.counts["velocity_limited"] == 1
+
+
+def run_servo(servo, t_end_ns, cmd_until_ns, vx):
+    period = servo.period_ns
+    drives, t = [], 0
+    while t < t_end_ns:
+        inbox = {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: []}
+        if t < cmd_until_ns and t % 1_000_000 == 0:
+            inbox[VELOCITY_CMD.name].append(m.VelocityCommand(header=m.header(t, t, "ctl"), vx=vx, vy=0.0))
+        outs = servo.step(t, inbox)
+        drives.append((t, outs_of(outs, LINK_DRIVE.name)[0], servo.vcmd[0] * servo.ramp))
+        t += period
+    return drives
+
+
+def test_servo_ramps_to_zero_when_commands_stop_within_the_timeout():
+    cfg = ServoConfig()
+    servo = Servo(cfg, 50.0, LogConfig())
+    drives = run_servo(servo, 400_000_000, 100_000_000, 0.01)
+    timeout_ns = cfg.cmd_timeout_frames / 50.0 * 1e9
+    ramp_ns = cfg.ramp_s * 1e9
+    used_late = [v for t, _, v in drives if t > 100_000_000 + timeout_ns + ramp_ns]
+    used_live = [v for t, _, v in drives if t < 100_000_000]
+    assert used_live[-1] == 0.01 and used_late and all(v == 0.0 for v in used_late)
+    assert servo.faults.counts["velocity_cmd_timeout"] == 1
+
+
+def test_servo_never_passes_a_nan_command_to_the_motor():
+    servo = Servo(ServoConfig(), 50.0, LogConfig())
+    bad = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=math.nan, vy=math.inf)
+    outs = servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [bad]})
+    drive = outs_of(outs, LINK_DRIVE.name)[0]
+    assert all(math.isfinite(d) for d in drive) and drive == (0.0, 0.0)
+    assert servo.faults.counts["velocity_cmd_not_finite"] == 1
+
+
+def test_servo_clamps_the_drive_to_its_limit():
+    servo = Servo(ServoConfig(drive_limit=0.5), 50.0, LogConfig())
+    drives = run_servo(servo, 20_000_000, 20_000_000, 0.5)
+    assert max(abs(d[1][0]) for d in drives) <= 0.5
+    assert servo.faults.counts["drive_limited"] >= 1

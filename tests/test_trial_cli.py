@@ -1,0 +1,96 @@
+"""`rig trial` end to end, through the same entry point a user types."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from mcap.reader import make_reader
+
+from rig import messages as m
+from rig.cli import main
+from rig.mcaplog import read_messages
+from rig.topics import ALL
+
+
+@pytest.fixture(scope="module")
+def trial_log(tmp_path_factory):
+    out = tmp_path_factory.mktemp("trial") / "trial.mcap"
+    rc = main(["trial", "--controller", "dccc", "--waveform", "sine", "--freq", "1", "--amplitude", "1mrad",
+               "--duration", "3", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_trial_log_reads_back_in_full_with_a_schema_for_every_message_type(trial_log):
+    with open(trial_log, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        n = sum(1 for _ in reader.iter_messages())
+    assert n == sum(summary.statistics.channel_message_counts.values()) > 0
+    topics = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+    for topic in ALL:
+        assert topic.channel in topics, f"no channel for {topic.name}"
+        schema = topics[topic.channel]
+        assert schema.encoding == "protobuf" and schema.name == m.schema_name(topic.cls)
+        assert len(schema.data) > 0
+
+
+def test_trial_log_holds_every_frame_and_decodes_them_as_foxglove_raw_images(trial_log):
+    log = read_messages(trial_log)
+    frames = log.messages["camera/frame"]
+    assert len(frames) == 3 * 50
+    f = frames[10]
+    assert (f.width, f.height, f.encoding, f.step) == (640, 480, "mono8", 640) and len(f.data) == 640 * 480
+    assert [fr.header.seq for fr in frames] == list(range(len(frames)))
+    assert log.count("camera/boresight") == 150
+    assert log.count("controller/velocity_cmd") == 3000
+    assert log.warning is None and log.undecodable == 0
+
+
+def test_trial_log_records_config_seed_version_and_git_revision(trial_log):
+    md = read_messages(trial_log).metadata
+    cfg = json.loads(md["trial"]["config_json"])
+    assert cfg["controller"]["kind"] == "dccc" and md["trial"]["seed"] == "1"
+    assert md["provenance"]["version"] and md["provenance"]["git_revision"]
+    assert json.loads(md["trial"]["stimulus_hz"]) == [1.0]
+
+
+def test_trial_prints_rms_peak_and_etf_per_axis(tmp_path, capsys):
+    assert main(["trial", "--duration", "3", "--camera", "ideal", "--out", str(tmp_path / "t.mcap")]) == 0
+    out = capsys.readouterr().out
+    assert "ETF at 1 Hz" in out
+    rows = [line.split() for line in out.splitlines() if line.strip().startswith(("x ", "y "))]
+    assert len(rows) == 2 and all(float(r[3]) == pytest.approx(-23.5, abs=1.0) for r in rows)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--controller", "pid"], "unknown controller"),
+    (["--controller-rate", "-5"], "rate_hz must be > 0"),
+    (["--cp", "2500", "--controller", "sp"], "unstable gains"),
+    (["--waveform", "square"], "waveform"),
+    (["--amplitude", "lots"], "amplitude"),
+    (["--set", "bench.no_such_key=1"], "unknown key"),
+])
+def test_bad_config_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, needle):
+    out = tmp_path / "t.mcap"
+    rc = main(["trial", "--duration", "1", "--out", str(out), *argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and not out.exists()
+    assert err.startswith("rig: error:") and needle in err and len(err.splitlines()) == 1
+
+
+def test_existing_output_is_not_overwritten_without_force(tmp_path, capsys):
+    out = tmp_path / "t.mcap"
+    out.write_bytes(b"keep")
+    assert main(["trial", "--duration", "1", "--out", str(out)]) == 2
+    assert out.read_bytes() == b"keep"
+
+
+def test_frames_can_be_decimated_and_cropped(tmp_path):
+    out = tmp_path / "t.mcap"
+    assert main(["trial", "--duration", "2", "--out", str(out), "--frame-decimation", "5", "--frame-crop", "64",
+                 "--quiet"]) == 0
+    frames = read_messages(out).messages["camera/frame"]
+    assert len(frames) == 20 and {(f.width, f.height) for f in frames} == {(64, 64)}
+    assert all(f.sensor_width == 640 for f in frames)
