@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -41,6 +42,8 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._batch: list[tuple] = []
+        self.busy_s = 0.0          # time the writer thread spent writing (compression included)
         self._error: BaseException | None = None
         self.count = 0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
@@ -68,13 +71,15 @@ class McapRecorder:
                 if item is _STOP:
                     return
                 kind = item[0]
-                if kind == "msg":
-                    _, topic, cls, log_ns, pub_ns, data = item
-                    ch = self.channel_for(topic, cls)
-                    self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
-                                             sequence=self._seq[topic])
-                    self._seq[topic] += 1
-                    self.count += 1
+                if kind == "batch":
+                    t0 = time.perf_counter()
+                    for topic, cls, log_ns, pub_ns, data in item[1]:
+                        ch = self.channel_for(topic, cls)
+                        self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
+                                                 sequence=self._seq[topic])
+                        self._seq[topic] += 1
+                        self.count += 1
+                    self.busy_s += time.perf_counter() - t0
                 elif kind == "channel":
                     self.channel_for(item[1], item[2])
                 elif kind == "meta":
@@ -91,25 +96,38 @@ class McapRecorder:
         """Log ``msg`` (encoded once here unless its wire bytes ``data`` are given)."""
         if data is None:
             data = msg.SerializeToString()
-        self._queue.put(("msg", topic, type(msg), log_ns, msg.header.stamp_ns, data))
+        self.put_bytes(topic, type(msg), data, log_ns, msg.header.stamp_ns)
 
     def put_bytes(self, topic: str, cls: type, data: bytes, log_ns: int, pub_ns: int) -> None:
-        self._queue.put(("msg", topic, cls, log_ns, pub_ns, data))
+        # Messages travel to the writer thread in batches: one queue hand-off per 64 messages.
+        self._batch.append((topic, cls, log_ns, pub_ns, data))
+        if len(self._batch) >= 64:
+            self._flush_batch()
+
+    def _flush_batch(self) -> None:
+        if self._batch:
+            self._queue.put(("batch", self._batch))
+            self._batch = []
+
+    def _put(self, item: tuple) -> None:
+        self._flush_batch()  # keep the order of messages, channels and metadata
+        self._queue.put(item)
 
     def declare(self, topic: str, cls: type) -> None:
         """Register a channel and its schema up front, so that a topic with no messages is still described."""
-        self._queue.put(("channel", topic, cls))
+        self._put(("channel", topic, cls))
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
-        self._queue.put(("meta", name, {k: str(v) for k, v in data.items()}))
+        self._put(("meta", name, {k: str(v) for k, v in data.items()}))
 
     def attachment(self, name: str, data: bytes, log_ns: int = 0, media_type: str = "application/octet-stream") -> None:
-        self._queue.put(("attach", name, log_ns, media_type, data))
+        self._put(("attach", name, log_ns, media_type, data))
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        self._flush_batch()
         self._queue.put(_STOP)
         self._thread.join()
         try:

@@ -15,6 +15,7 @@ delay): the scheduler holds the message until then. Same nodes, same seeds -> sa
 from __future__ import annotations
 
 import heapq
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Protocol
 
@@ -61,9 +62,14 @@ class Scheduler:
         self._subs: dict[str, list[_Slot]] = {}
         self._pending: list[tuple[int, int, str, Any]] = []
         self._order = 0
-        self._taps: list[Tap] = []
+        self._taps: list[tuple[Tap, frozenset[str] | None]] = []
         self.t_ns = 0
         self.tick = 0
+        self.step_seconds: dict[str, float] | None = None   # per-node CPU time, when profiling
+
+    def profile(self) -> None:
+        """Measure the time spent in each node's step (for benchmarks; costs ~0.2 us a step)."""
+        self.step_seconds = {slot.node.name: 0.0 for slot in self._slots}
 
     def add(self, node: Node) -> None:
         # period 0: event-driven, the node runs at any instant where it has new input.
@@ -76,13 +82,15 @@ class Scheduler:
         for topic in node.subscriptions:
             self._subs.setdefault(topic, []).append(slot)
 
-    def tap(self, fn: Tap) -> None:
-        """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``."""
-        self._taps.append(fn)
+    def tap(self, fn: Tap, topics: Iterable[str] | None = None) -> None:
+        """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``, optionally
+        only on ``topics``."""
+        self._taps.append((fn, frozenset(topics) if topics is not None else None))
 
     def _deliver(self, t_ns: int, topic: str, msg: Any) -> None:
-        for fn in self._taps:
-            fn(t_ns, topic, msg)
+        for fn, only in self._taps:
+            if only is None or topic in only:
+                fn(t_ns, topic, msg)
         for slot in self._subs.get(topic, ()):
             slot.inbox[topic].append(msg)
 
@@ -109,7 +117,12 @@ class Scheduler:
                 every = slot.every
                 if (every and tick % every == 0) or (not every and any(slot.inbox.values())):
                     inbox = slot.inbox
-                    outs = slot.node.step(t, inbox)
+                    if self.step_seconds is None:
+                        outs = slot.node.step(t, inbox)
+                    else:
+                        t0 = time.perf_counter()
+                        outs = slot.node.step(t, inbox)
+                        self.step_seconds[slot.node.name] += time.perf_counter() - t0
                     for lst in inbox.values():
                         lst.clear()
                     if outs:

@@ -17,6 +17,9 @@ from rig.node import Out
 from rig.topics import GYRO, LINK_DRIVE, LINK_GYRO, MOTOR, VELOCITY_CMD
 
 
+_GYRO, _VCMD, _DRIVE = LINK_GYRO.name, VELOCITY_CMD.name, LINK_DRIVE.name
+
+
 class Servo:
     name = "servo"
     subscriptions = (LINK_GYRO.name, VELOCITY_CMD.name)
@@ -56,10 +59,12 @@ class Servo:
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
-        gyro = inbox[LINK_GYRO.name]
+        gyro = inbox[_GYRO]
         if gyro:
             self.rate = gyro[-1]
-        self._take_command(t_ns, inbox[VELOCITY_CMD.name], outs)
+        cmds = inbox[_VCMD]
+        if cmds:
+            self._take_command(t_ns, cmds, outs)
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
@@ -68,27 +73,30 @@ class Servo:
                     outs.append(f)
             self.ramp = max(0.0, self.ramp - self.ramp_per_tick)
         lim = self.cfg.drive_limit
-        drive = [0.0, 0.0]
-        used = [0.0, 0.0]
+        ramp = self.ramp
+        rx, ry = self.rate
+        vx = self.vcmd[0] * ramp
+        vy = self.vcmd[1] * ramp
+        cvx, cvy = self.cv
+        dx = cvx.step(vx - rx)
+        dy = cvy.step(vy - ry)
         clamped = False
-        for a in range(2):
-            v = self.vcmd[a] * self.ramp
-            used[a] = v
-            d = self.cv[a].step(v - self.rate[a])
-            if d > lim or d < -lim:
-                d = lim if d > 0 else -lim
-                clamped = True
-            drive[a] = d
+        if dx > lim or dx < -lim:
+            dx = lim if dx > 0 else -lim
+            clamped = True
+        if dy > lim or dy < -lim:
+            dy = lim if dy > 0 else -lim
+            clamped = True
         if clamped and not self.clamped:
             f = self.faults.record(t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
             if f:
                 outs.append(f)
         self.clamped = clamped
-        outs.append(Out(LINK_DRIVE.name, (drive[0], drive[1])))
-        g = self.gyro_block.add(t_ns, self.rate[0], self.rate[1])
+        outs.append(Out(_DRIVE, (dx, dy)))
+        g = self.gyro_block.add(t_ns, rx, ry)
         if g is not None:
             outs.append(Out(GYRO.name, g))
-        mo = self.motor_block.add(t_ns, drive[0], drive[1], used[0], used[1])
+        mo = self.motor_block.add(t_ns, dx, dy, vx, vy)
         if mo is not None:
             outs.append(Out(MOTOR.name, mo))
         return outs

@@ -45,7 +45,7 @@ FAULTS = Topic("rig/faults", m.Fault, "faults and counted rejections of every se
 
 LINK_GYRO = Topic("link/gyro", None, "bench -> servo: (rate_x, rate_y) measured by the gyro")
 LINK_DRIVE = Topic("link/drive", None, "servo -> bench: (drive_x, drive_y)")
-LINK_TARGET = Topic("link/target", None, "target -> bench: (x, y) target-mirror setpoint")
+LINK_TARGET = Topic("link/target", None, "target -> bench: a TargetSetpointBlock for the target-mirror driver")
 LINK_FRAME = Topic("link/frame", None, "camera driver -> camera node: a RawFrame (image and timing)")
 
 ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS)

@@ -58,6 +58,7 @@ class TrialResult:
     faults: dict[str, int] = field(default_factory=dict)
     truth: Signals | None = None
     payloads: list[tuple[str, int, bytes]] | None = None
+    timing: dict[str, float] = field(default_factory=dict)
 
     @property
     def realtime_factor(self) -> float:
@@ -106,7 +107,8 @@ def prepare(cfg: TrialConfig) -> PreparedTrial:
 def build_nodes(cfg: TrialConfig, waveform) -> list:
     seeds = np.random.SeedSequence(cfg.seed).spawn(2)
     bench = Bench(cfg.bench, cfg.log, np.random.default_rng(seeds[0]))
-    nodes = [bench, Target(waveform, cfg.bench.physics_rate_hz, cfg.log.block_s)]
+    # The target runs first so that the block it publishes at t is in the driver's buffer at t.
+    nodes = [Target(waveform, cfg.bench.physics_rate_hz, cfg.log.block_s), bench]
     if cfg.bench.camera.backend == "synthetic":
         nodes.append(Camera(cfg.bench.camera, cfg.log, period_ns=0))
     nodes.append(Controller(cfg.controller, cfg.bench, cfg.log))
@@ -148,33 +150,43 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
 
 def run_trial(prep: PreparedTrial, out: str | Path | None = None,
               progress: Callable[[float, float], None] | None = None,
-              keep_payloads: bool = False) -> TrialResult:
-    """Run a prepared trial; log to ``out`` if given. Always finishes the MCAP."""
+              keep_payloads: bool = False, profile: bool = False) -> TrialResult:
+    """Run a prepared trial; log to ``out`` if given. Always finishes the MCAP.
+
+    ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
+    """
     cfg = prep.cfg
     nodes = build_nodes(cfg, prep.waveform)
     sched = Scheduler(round(1e9 / cfg.bench.physics_rate_hz))
     for node in nodes:
         sched.add(node)
+    if profile:
+        sched.profile()
+    encode_s = 0.0
     truth_blocks: list = []
     payloads: list[tuple[str, int, bytes]] | None = [] if keep_payloads else None
     recorder = McapRecorder(out, cfg.log.compression) if out is not None else None
     count = 0
 
     def tap(t_ns: int, topic: str, msg) -> None:
-        nonlocal count
-        if topic not in BY_NAME:
-            return  # link topics: CAN-level stand-ins, logged through their consumers' blocks
+        nonlocal count, encode_s
         count += 1
         if topic == TRUTH.name:
             truth_blocks.append(msg)
         if recorder is not None or payloads is not None:
-            data = msg.SerializeToString()
+            if profile:
+                t0 = time.perf_counter()
+                data = msg.SerializeToString()
+                encode_s += time.perf_counter() - t0
+            else:
+                data = msg.SerializeToString()
             if recorder is not None:
                 recorder.put(topic, msg, t_ns, data)
             if payloads is not None:
                 payloads.append((topic, t_ns, data))
 
-    sched.tap(tap)
+    # Link topics (CAN-level stand-ins) are not tapped: they are logged through their consumers' blocks.
+    sched.tap(tap, BY_NAME)
     end_ns = round(cfg.duration_s * 1e9)
     t_wall = time.perf_counter()
     try:
@@ -189,9 +201,18 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         sched.finish()
         _event(sched, tap, sched.t_ns, m.EventKind.TRIAL_STOP, "trial stop", prep)
     finally:
+        t_close = time.perf_counter()
         if recorder is not None:
             recorder.close()
+        close_s = time.perf_counter() - t_close
     wall = time.perf_counter() - t_wall
+    timing = {}
+    if profile:
+        timing = {f"step:{k}": v for k, v in (sched.step_seconds or {}).items()}
+        timing["encode"] = encode_s
+        timing["log_wait_at_close"] = close_s
+        if recorder is not None:
+            timing["log_writer_thread"] = recorder.busy_s
     truth = concat_blocks(truth_blocks)
     freqs = prep.waveform.frequencies()
     metrics = trial_metrics(truth, freqs[0] if len(freqs) == 1 else None, cfg.settle_s)
@@ -201,7 +222,8 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         if fc is not None:
             for code, n in fc.counts.items():
                 faults[f"{node.name}.{code}"] = n
-    return TrialResult(cfg, metrics, Path(out) if out else None, count, wall, prep.warnings, faults, truth, payloads)
+    return TrialResult(cfg, metrics, Path(out) if out else None, count, wall, prep.warnings, faults, truth, payloads,
+                       timing)
 
 
 _event_seq = {"n": 0}

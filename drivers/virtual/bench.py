@@ -20,7 +20,7 @@ import numpy as np
 from drivers.virtual.camera import SyntheticCamera, SyntheticCameraConfig
 from rig import messages as m
 from rig.config import BenchConfig, LogConfig
-from rig.lti import DiscreteSS, FloatStepper
+from rig.lti import DiscreteSS, FloatStepper, _compile_output
 from rig.models import discretize_plant, target_mirror_ss
 from rig.node import Out
 from rig.topics import BORESIGHT, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, TRUTH
@@ -51,6 +51,9 @@ class Optics:
         return (cx - self.cx0) * self.rad_per_px, (cy - self.cy0) * self.rad_per_px
 
 
+_DRIVE, _TARGET, _GYRO = LINK_DRIVE.name, LINK_TARGET.name, LINK_GYRO.name
+
+
 class Bench:
     name = "bench"
     subscriptions = (LINK_DRIVE.name, LINK_TARGET.name)
@@ -62,8 +65,8 @@ class Bench:
         dt = self.period_ns * 1e-9
         plant, c_rate = discretize_plant(dt)
         self.plant = [FloatStepper(plant) for _ in range(2)]
-        self.c_angle = tuple(float(v) for v in plant.C[0])
-        self.c_rate = tuple(float(v) for v in c_rate[0])
+        self._angle = _compile_output(tuple(float(v) for v in plant.C[0]), 0.0)
+        self._rate = _compile_output(tuple(float(v) for v in c_rate[0]), 0.0)
         A, B, C = target_mirror_ss(cfg.target_bandwidth_hz)
         tm = DiscreteSS.from_continuous_ss(A, B, C, np.zeros((1, 1)), dt, "zoh")
         self.target = [FloatStepper(tm) for _ in range(2)]
@@ -83,6 +86,8 @@ class Bench:
                 rng)
         self.drive = (0.0, 0.0)
         self.target_cmd = (0.0, 0.0)
+        self._setpoints = None            # the target-mirror driver's sample buffer (last block)
+        self._noisy_gyro = bool(cfg.gyro_noise or cfg.gyro_bias or cfg.gyro_lsb)
         self.frame_seq = 0
         self._acc = [0.0, 0.0]
         self._acc_n = 0
@@ -98,14 +103,9 @@ class Bench:
 
     def _angles(self) -> tuple[float, float, float, float, float, float]:
         """(target_x, target_y, mirror_x, mirror_y, rate_x, rate_y) now."""
-        out = []
-        for a in range(2):
-            out.append(self.target[a].output(0.0))
-        for a in range(2):
-            out.append(sum(c * x for c, x in zip(self.c_angle, self.plant[a].x)))
-        for a in range(2):
-            out.append(sum(c * x for c, x in zip(self.c_rate, self.plant[a].x)))
-        return tuple(out)  # type: ignore[return-value]
+        px, py = self.plant[0].x, self.plant[1].x
+        return (self.target[0].output(0.0), self.target[1].output(0.0), self._angle(px, 0.0),
+                self._angle(py, 0.0), self._rate(px, 0.0), self._rate(py, 0.0))
 
     def _gyro(self, rate: float) -> float:
         cfg = self.cfg
@@ -121,14 +121,21 @@ class Bench:
         if self._started:
             self._advance()          # from t - dt to t with the inputs held over that tick
         self._started = True
-        drive = inbox[LINK_DRIVE.name]
+        drive = inbox[_DRIVE]
         if drive:
             self.drive = drive[-1]
-        target = inbox[LINK_TARGET.name]
-        if target:
-            self.target_cmd = target[-1]
+        for block in inbox[_TARGET]:
+            self._setpoints = (block.t0_ns, block.dt_ns, block.x, block.y)
+        if self._setpoints is not None:
+            t0, dts, xs, ys = self._setpoints
+            i = (t_ns - t0) // dts
+            if 0 <= i < len(xs):           # past the end of the buffer: hold the last setpoint
+                self.target_cmd = (xs[i], ys[i])
         tx, ty, yx, yy, wx, wy = self._angles()
-        outs = [Out(LINK_GYRO.name, (self._gyro(wx), self._gyro(wy)))]
+        if self._noisy_gyro:
+            outs = [Out(_GYRO, (self._gyro(wx), self._gyro(wy)))]
+        else:
+            outs = [Out(_GYRO, (wx, wy))]
         block = self.truth.add(t_ns, tx, ty, yx, yy)
         if block is not None:
             outs.append(Out(TRUTH.name, block))
