@@ -42,6 +42,9 @@ class KalmanConfig:
 
     meas_std: float = 1e-6
     jerk_std: float = 1e-6 * math.sqrt(3e8)
+    # "tick": predict to every control tick (horizon tau_m + time since the frame);
+    # "frame": predict once per frame to tau_m and hold it (for comparison; ~30 dB worse at 0.1 Hz).
+    propagate: str = "tick"
 
     @property
     def ratio(self) -> float:
@@ -292,6 +295,8 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "delay_uncertainty")
     elif isinstance(obj, KalmanConfig):
         _positive(obj, where, "meas_std", "jerk_std")
+        if obj.propagate not in ("tick", "frame"):
+            raise ConfigError(f"{where}propagate must be 'tick' or 'frame', got {obj.propagate!r}")
     elif isinstance(obj, CameraConfig):
         if obj.backend not in ("synthetic", "ideal"):
             raise ConfigError(f"unknown camera backend {obj.backend!r} (valid: synthetic, ideal)")

@@ -80,6 +80,7 @@ class Controller:
         self.tau_m_ns = round(cfg.tau_m_s * 1e9)
         self.taps = DelayTaps.of(cfg.tau_m_s, self.dt)
         self.kind = cfg.kind
+        self.every_tick = cfg.kalman.propagate == "tick"
         frame_T = 1.0 / bench.frame_rate_hz
         self.kalman = [TrajectoryPredictor(cfg.kalman, frame_T) for _ in range(AXES)]
         self.ff = ([FloatStepper(feedforward_filter(self.gains.ff_T_s, self.dt)) for _ in range(AXES)]
@@ -141,12 +142,13 @@ class Controller:
             if kind == "dual":
                 u = cp * e
             else:
+                t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.tau_m_ns
                 if kind in ("sp_tp", "dccc") and kf.initialised:
-                    rhat = kf.position_at(t_ns)
+                    rhat = kf.position_at(t_pred)
                 u = cp * (rhat - ym)
                 if self.ff is not None:
                     if kf.initialised:
-                        vhat = kf.velocity_at(t_ns) if kind == "dccc" else kf.velocity
+                        vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
                     ff = self.ff[a].step(vhat)
                     u += ff
             if u > limit or u < -limit:

@@ -36,7 +36,7 @@ class McapRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
-        self._writer = Writer(self._fh, compression=comp, chunk_size=4 * 1024 * 1024)
+        self._writer = Writer(self._fh, compression=comp, chunk_size=1024 * 1024)
         self._writer.start(profile=PROFILE, library="pts-rig")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

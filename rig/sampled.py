@@ -211,7 +211,7 @@ def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
                 ref = e + ymd
                 # time since the last measurement (estimated exposure time t_arrival - tau_m)
                 since = (n - a_tick) * dt if n >= a_tick else (n - a_tick + N) * dt
-                h = since + tau_m_ns * 1e-9
+                h = (since if c.kalman.propagate == "tick" else 0.0) + tau_m_ns * 1e-9
                 if kind in ("sp_tp", "dccc"):
                     p, vel, acc = v["kf"]
                     ref = p + vel * h + acc * (0.5 * h * h)
