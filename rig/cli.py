@@ -203,6 +203,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--freqs-out", dest="freqs", default="0.1,0.2,0.5,1,2,5,10", metavar="LIST",
                    help="frequencies to print (default 0.1,0.2,0.5,1,2,5,10)")
     p.set_defaults(func=cmd_design)
+    # Commands of other modules register themselves here (campaigns/analysis; services).
+    from rig import campaign_cli, services_cli
+
+    campaign_cli.add_commands(sub)
+    services_cli.add_commands(sub)
     return parser
 
 
