@@ -1,6 +1,6 @@
 """The camera node: centroids each frame from a camera driver and publishes the boresight error.
 
-Input: :class:`drivers.virtual.bench.RawFrame` from any camera driver. Output per frame: one
+Input: :class:`drivers.camera.base.RawFrame` from any camera driver. Output per frame: one
 BoresightError (stamped at mid-exposure; ``status`` says when no usable spot was found, with
 NaN angles, never a wrong number) and, decimated and optionally cropped around the spot, the
 frame itself as a ``foxglove.RawImage`` for the recorder and viewers.

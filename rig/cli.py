@@ -109,6 +109,10 @@ def cmd_trial(args: argparse.Namespace) -> int:
     from rig.trial import prepare, run_trial
 
     cfg = _load_trial_config(args)
+    if args.distributed:
+        from rig.distributed import distributed_defaults
+
+        cfg = distributed_defaults(cfg)
     prep = prepare(cfg)
     for w in prep.warnings:
         print(f"rig: warning: {w}", file=sys.stderr)
@@ -116,6 +120,8 @@ def cmd_trial(args: argparse.Namespace) -> int:
     if out is not None and out.exists() and not args.force:
         raise ConfigError(f"{out} exists (use --force to overwrite)")
     show = None if args.quiet or cfg.duration_s < 5 else _progress(sys.stderr)
+    if args.distributed:
+        return _distributed_trial(args, prep, out, show)
     res = run_trial(prep, out, show)
     print(f"trial: {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s simulated in "
           f"{res.wall_s:.2f} s ({res.realtime_factor:.1f}x real time), {res.messages} messages"
@@ -128,6 +134,28 @@ def cmd_trial(args: argparse.Namespace) -> int:
               f"{_fmt(am.etf_phase_deg, 1, '9.1f')}")
     if res.faults:
         print("  faults: " + ", ".join(f"{k}={v}" for k, v in sorted(res.faults.items())))
+    return 0
+
+
+def _distributed_trial(args, prep, out, show) -> int:
+    from rig.distributed import run_distributed
+
+    if out is None:
+        raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
+    if out.exists():
+        out.unlink()  # --force was given (checked above)
+    res = run_distributed(prep, out, attach=args.attach, zenoh_config=args.zenoh_config,
+                          log_dir=Path(args.log_dir) if args.log_dir else None, progress=show)
+    cfg = prep.cfg
+    rec = res.recorder
+    print(f"trial (distributed): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s in real time, "
+          f"{rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {out}")
+    f = res.metrics.freq_hz
+    print(f"  true error R - Y after {cfg.settle_s:g} s" + (f", ETF at {f:g} Hz" if f else ""))
+    print("  axis   rms [urad]  peak [urad]  ETF [dB]  phase [deg]")
+    for ax, am in res.metrics.axes.items():
+        print(f"  {ax:4} {_fmt(am.rms, 1e6)}    {_fmt(am.peak, 1e6)} {_fmt(am.etf_db, 1, '9.2f')} "
+              f"{_fmt(am.etf_phase_deg, 1, '9.1f')}")
     return 0
 
 
@@ -195,6 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-decimation", type=int, metavar="N", help="log every Nth frame (default 1)")
     p.add_argument("--frame-crop", type=int, metavar="N", help="log NxN crops around the spot (default 0: full)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--distributed", action="store_true",
+                   help="run across the services in real time (starts them locally unless --attach)")
+    p.add_argument("--attach", action="store_true", help="with --distributed: use services already running")
+    p.add_argument("--zenoh-config", metavar="FILE", help="with --distributed: Zenoh JSON5 config")
+    p.add_argument("--log-dir", metavar="DIR", help="with --distributed: write service logs to DIR")
     p.set_defaults(func=cmd_trial)
     p = sub.add_parser("design", help="print gains, velocity-loop margins and the analytic ETF of a config",
                        description="Resolve the controller gains (Section V auto-tune), design C_v for the servo "

@@ -62,6 +62,7 @@ class ControllerConfig:
     cp: float | None = None              # C_p (= k), 1/s
     ff_T_s: float | None = None          # T of F = 1/(1 + T s), s
     velocity_limit: float = 0.5          # rad/s, clamp on the velocity command
+    frame_timeout_frames: float = 3.0    # no usable frame for this long: stop correcting (e = 0, no prediction)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
 
     @property
@@ -140,6 +141,22 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class ServicesConfig:
+    """How the services of a distributed rig reach their hardware (ignored in-process)."""
+
+    can_interface: str = "zenoh"         # socketcan (lab) | zenoh (across processes) | virtual (one process)
+    can_channel: str = "pts0"            # vcan0 / can0 for socketcan; the bus name for zenoh
+    camera_driver: str = "virtual"       # virtual (frames from the bench process) | opencv
+    camera_device: str = "0"             # opencv: V4L2 index or a video file
+    camera_fps: float | None = None
+    camera_exposure: float | None = None
+    target_can_rate_hz: float = 1000.0   # target-mirror setpoint frames per second
+    host_tick_hz: float = 1000.0         # how often service hosts wake up
+    recorder_dir: str = "recordings"     # where the recorder writes one MCAP per trial
+    base_port: int = 7447                # default loopback port plan (rig/zenoh_session.py)
+
+
+@dataclass(frozen=True)
 class TrialConfig:
     duration_s: float = 20.0
     settle_s: float | None = None        # analysis skips this much at the start (auto: min(2 s, duration/4))
@@ -150,6 +167,7 @@ class TrialConfig:
     servo: ServoConfig = field(default_factory=ServoConfig)
     waveform: WaveformConfig = field(default_factory=WaveformConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    services: ServicesConfig = field(default_factory=ServicesConfig)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -291,7 +309,7 @@ def _validate(obj: Any, where: str) -> None:
         if kind not in CONTROLLERS:
             raise ConfigError(f"unknown controller {obj.kind!r} (valid: {', '.join(CONTROLLERS)})")
         object.__setattr__(obj, "kind", kind)
-        _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit")
+        _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit", "frame_timeout_frames")
         _positive(obj, where, "delay_uncertainty")
     elif isinstance(obj, KalmanConfig):
         _positive(obj, where, "meas_std", "jerk_std")
@@ -310,6 +328,12 @@ def _validate(obj: Any, where: str) -> None:
             raise ConfigError(f"{where}exposure_s ({obj.exposure_s:g}) must be shorter than a frame")
     elif isinstance(obj, ServoConfig):
         _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s")
+    elif isinstance(obj, ServicesConfig):
+        if obj.can_interface not in ("socketcan", "zenoh", "virtual"):
+            raise ConfigError(f"unknown CAN interface {obj.can_interface!r} (valid: socketcan, zenoh, virtual)")
+        if obj.camera_driver not in ("virtual", "opencv"):
+            raise ConfigError(f"unknown camera driver {obj.camera_driver!r} (valid: virtual, opencv)")
+        _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure")
     elif isinstance(obj, LogConfig):
         if obj.frames not in ("all", "none"):
             raise ConfigError(f"{where}frames must be 'all' or 'none', got {obj.frames!r}")
@@ -337,9 +361,8 @@ def _ratio(a: float, b: float, what: str) -> int:
 
 def _check_rates(cfg: TrialConfig) -> None:
     b, c, s = cfg.bench, cfg.controller, cfg.servo
-    if s.rate_hz != b.physics_rate_hz:
-        raise ConfigError(f"servo.rate_hz ({s.rate_hz:g}) must equal bench.physics_rate_hz "
-                          f"({b.physics_rate_hz:g}) in the in-process rig")
+    _ratio(b.physics_rate_hz, s.rate_hz, "bench.physics_rate_hz / servo.rate_hz")
+    _ratio(s.rate_hz, b.frame_rate_hz, "servo.rate_hz / bench.frame_rate_hz")
     _ratio(b.physics_rate_hz, c.rate_hz, "bench.physics_rate_hz / controller.rate_hz")
     _ratio(c.rate_hz, b.frame_rate_hz, "controller.rate_hz / bench.frame_rate_hz")
     if 1e9 / b.physics_rate_hz != int(1e9 / b.physics_rate_hz):
@@ -390,3 +413,33 @@ def resolve_gains(c: ControllerConfig, bench: BenchConfig) -> Gains:
     if cp / c.rate_hz > 0.5:
         warnings.append(f"C_p T = {cp / c.rate_hz:.2f} at the {c.rate_hz:g} Hz controller rate: raise controller.rate_hz")
     return Gains(cp, T, auto, tuple(warnings))
+
+
+def to_toml(cfg: Any) -> str:
+    """Serialise a config (dataclass or nested dict) as TOML, so that it can be handed to services."""
+    data = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else dict(cfg)
+    lines: list[str] = []
+
+    def scalar(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(scalar(x) for x in v) + "]"
+        raise ConfigError(f"cannot write {v!r} to TOML")
+
+    def table(prefix: str, d: Mapping) -> None:
+        plain = {k: v for k, v in d.items() if not isinstance(v, Mapping) and v is not None}
+        nested = {k: v for k, v in d.items() if isinstance(v, Mapping)}
+        if prefix:
+            lines.append(f"[{prefix}]")
+        for k, v in plain.items():
+            lines.append(f"{k} = {scalar(v)}")
+        for k, v in nested.items():
+            table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", data)
+    return "\n".join(lines) + "\n"

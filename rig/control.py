@@ -90,7 +90,11 @@ class Controller:
         self.hist = [deque([0.0] * depth, maxlen=depth) for _ in range(AXES)]  # hist[0] = y_m now
         self.e_held = [0.0] * AXES
         self.frame_seq = 0
+        self.frame_available_ns = 0
         self.have_frame = False
+        self.last_frame_ns = 0
+        self.stale = False
+        self.stale_ns = round(cfg.frame_timeout_frames / bench.frame_rate_hz * 1e9)
         self.seq = 0
         self.faults = FaultCounter(source)
         self.saturated = False
@@ -114,17 +118,40 @@ class Controller:
                 outs.append(f)
             return
         t_meas = t_ns - self.tau_m_ns
+        if self.stale:  # re-acquired after a loss: the filter starts afresh from this frame
+            for kf in self.kalman:
+                kf.initialised = False
         for a, e in enumerate((msg.ex, msg.ey)):
             self.e_held[a] = e
             if self.cfg.uses_prediction or self.cfg.uses_feedforward:
                 self.kalman[a].update(e + self._delayed(a), t_meas)
         self.frame_seq = msg.frame_seq
+        self.frame_available_ns = msg.available_ns
         self.have_frame = True
+        self.last_frame_ns = t_ns
+        if self.stale:
+            self.stale = False
+            f = self.faults.record(t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)
+            if f:
+                outs.append(f)
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
         for msg in inbox[BORESIGHT.name]:
             self._accept(t_ns, msg, outs)
+        if self.have_frame and not self.stale and t_ns - self.last_frame_ns > self.stale_ns:
+            # Target lost (or the camera stopped): a held error would be integrated without end.
+            # Stop correcting: e = 0, no prediction, no feedforward, until a frame comes back.
+            self.stale = True
+            self.e_held = [0.0] * AXES
+            if self.ff is not None:
+                for st in self.ff:
+                    st.reset()
+            f = self.faults.record(t_ns, "frames_stale", f"no usable frame for {self.stale_ns / 1e6:.0f} ms: "
+                                   "holding the mirror", m.Severity.ERROR)
+            if f:
+                outs.append(f)
+        stale = self.stale
         cp = self.gains.cp
         limit = self.cfg.velocity_limit
         kind = self.kind
@@ -143,11 +170,11 @@ class Controller:
                 u = cp * e
             else:
                 t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.tau_m_ns
-                if kind in ("sp_tp", "dccc") and kf.initialised:
+                if kind in ("sp_tp", "dccc") and kf.initialised and not stale:
                     rhat = kf.position_at(t_pred)
                 u = cp * (rhat - ym)
                 if self.ff is not None:
-                    if kf.initialised:
+                    if kf.initialised and not stale:
                         vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
                     ff = self.ff[a].step(vhat)
                     u += ff
@@ -165,7 +192,8 @@ class Controller:
                 outs.append(f)
         self.saturated = clipped
         cmd = m.VelocityCommand(header=m.Header(stamp_ns=t_ns, seq=self.seq, source=self.source),
-                                vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq)
+                                vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq,
+                                frame_available_ns=self.frame_available_ns)
         self.seq += 1
         outs.append(Out(VELOCITY_CMD.name, cmd))
         # Telemetry signals are interleaved per axis in TELEMETRY_SIGNALS order (x, y pairs).

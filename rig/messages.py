@@ -113,6 +113,7 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         ("vx", 2, _DOUBLE, _ONE, None),           # rad/s
         ("vy", 3, _DOUBLE, _ONE, None),
         ("frame_seq", 4, _UINT64, _ONE, None),    # the latest frame this command used
+        ("frame_available_ns", 5, _INT64, _ONE, None),  # when that frame reached the camera node
     ],
     "GyroRateBlock": _block(*GYRO_SIGNALS),
     "MotorCommandBlock": _block(*MOTOR_SIGNALS),
@@ -124,6 +125,23 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         ("kind", 2, _ENUM, _ONE, ".rig.EventKind"),
         ("text", 3, _STRING, _ONE, None),
         ("json", 4, _STRING, _ONE, None),
+    ],
+    "ServiceStatus": [
+        _hdr(),
+        ("service", 2, _STRING, _ONE, None),
+        ("rate_hz", 3, _DOUBLE, _ONE, None),          # achieved tick rate
+        ("jitter_p50_us", 4, _DOUBLE, _ONE, None),    # tick start lateness vs schedule
+        ("jitter_p99_us", 5, _DOUBLE, _ONE, None),
+        ("latency_p50_us", 6, _DOUBLE, _ONE, None),   # input latency from message headers
+        ("latency_p99_us", 7, _DOUBLE, _ONE, None),
+        ("on_time", 8, _DOUBLE, _ONE, None),          # fraction of ticks on time
+        ("received", 9, _UINT64, _ONE, None),
+        ("sent", 10, _UINT64, _ONE, None),
+        ("undecodable", 11, _UINT64, _ONE, None),
+        ("rejected", 12, _UINT64, _ONE, None),
+        ("uptime_s", 13, _DOUBLE, _ONE, None),
+        ("state", 14, _STRING, _ONE, None),
+        ("json", 15, _STRING, _ONE, None),            # service-specific counters
     ],
     "Fault": [
         _hdr(),
@@ -201,11 +219,12 @@ ControllerTelemetryBlock = _cls("rig.ControllerTelemetryBlock")
 BenchTruthBlock = _cls("rig.BenchTruthBlock")
 TrialEvent = _cls("rig.TrialEvent")
 Fault = _cls("rig.Fault")
+ServiceStatus = _cls("rig.ServiceStatus")
 CameraFrame = _cls("foxglove.RawImage")
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     BoresightError, VelocityCommand, GyroRateBlock, MotorCommandBlock, TargetSetpointBlock,
-    ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame,
+    ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus,
 )
 _BY_NAME = {cls.DESCRIPTOR.full_name: cls for cls in MESSAGE_TYPES}
 

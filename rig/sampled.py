@@ -127,6 +127,7 @@ def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
     dt = dt_ns * 1e-9
     N = round(b.physics_rate_hz / b.frame_rate_hz)
     nc = round(b.physics_rate_hz / c.rate_hz)
+    ns = round(b.physics_rate_hz / s.rate_hz)   # servo ticks every ns physics ticks, drive held between
     dtc = nc * dt
     gains = resolve_gains(c, b)
     kind = c.kind
@@ -226,6 +227,8 @@ def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
                 v["hist"] = [ym + u * dtc] + hist[:-1]
             v["vcmd"] = [u]
         # --- servo: C_v on (command - gyro rate)
+        if n % ns:
+            continue
         ev = v["vcmd"][0] - rate
         xv = v.get("xv", [])
         drive = cv.D[0, 0] * ev + sum(cv.C[0, i] * xv[i] for i in range(cv.n))

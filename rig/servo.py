@@ -14,15 +14,15 @@ from rig.faults import FaultCounter
 from rig.lti import FloatStepper
 from rig.models import VelocityLoopDesign, design_velocity_loop
 from rig.node import Out
-from rig.topics import GYRO, LINK_DRIVE, LINK_GYRO, MOTOR, VELOCITY_CMD
+from rig.topics import ESTOP, GYRO, LINK_DRIVE, LINK_GYRO, MOTOR, VELOCITY_CMD
 
 
-_GYRO, _VCMD, _DRIVE = LINK_GYRO.name, VELOCITY_CMD.name, LINK_DRIVE.name
+_GYRO, _VCMD, _DRIVE, _ESTOP = LINK_GYRO.name, VELOCITY_CMD.name, LINK_DRIVE.name, ESTOP.name
 
 
 class Servo:
     name = "servo"
-    subscriptions = (LINK_GYRO.name, VELOCITY_CMD.name)
+    subscriptions = (LINK_GYRO.name, VELOCITY_CMD.name, ESTOP.name)
 
     def __init__(self, cfg: ServoConfig, frame_rate_hz: float, log: LogConfig, source: str = "servo") -> None:
         self.cfg = cfg
@@ -39,6 +39,7 @@ class Servo:
         self.faults = FaultCounter(source)
         self.timed_out = False
         self.clamped = False
+        self.estopped = False
         block = max(1, round(log.block_s * cfg.rate_hz))
         self.gyro_block = m.BlockBuilder(m.GyroRateBlock, source, self.period_ns, block)
         self.motor_block = m.BlockBuilder(m.MotorCommandBlock, source, self.period_ns, block)
@@ -62,9 +63,23 @@ class Servo:
         gyro = inbox[_GYRO]
         if gyro:
             self.rate = gyro[-1]
+        for ev in inbox.get(_ESTOP, ()):
+            if ev.text == "stop" and not self.estopped:
+                self.estopped = True
+                f = self.faults.record(t_ns, "estop", f"e-stop from {ev.header.source}: latched", m.Severity.FATAL)
+                if f:
+                    outs.append(f)
+            elif ev.text == "reset" and self.estopped:
+                self.estopped = False
+                self.cmd_ns = None          # a command is needed again before anything moves
+                self.vcmd = [0.0, 0.0]
+                for cv in self.cv:
+                    cv.reset()
         cmds = inbox[_VCMD]
-        if cmds:
+        if cmds and not self.estopped:
             self._take_command(t_ns, cmds, outs)
+        if self.estopped:
+            self.vcmd = [0.0, 0.0]
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
@@ -78,8 +93,11 @@ class Servo:
         vx = self.vcmd[0] * ramp
         vy = self.vcmd[1] * ramp
         cvx, cvy = self.cv
-        dx = cvx.step(vx - rx)
-        dy = cvy.step(vy - ry)
+        if self.estopped:    # latched: no drive at all, the loop state is frozen until reset
+            dx = dy = 0.0
+        else:
+            dx = cvx.step(vx - rx)
+            dy = cvy.step(vy - ry)
         clamped = False
         if dx > lim or dx < -lim:
             dx = lim if dx > 0 else -lim

@@ -12,29 +12,48 @@ import numpy as np
 
 from rig import messages as m
 from rig.node import Out
-from rig.topics import LINK_TARGET, TARGET
+from rig.topics import EVENTS, LINK_TARGET, TARGET
 
 
 class Target:
-    name = "target"
-    subscriptions: tuple[str, ...] = ()
+    """``wait_for_start``: idle at zero until a TRIAL_START event, whose stamp is the waveform's
+    t = 0, and back to zero at TRIAL_STOP (the service); otherwise t = 0 is the node's time 0."""
 
-    def __init__(self, waveform, sample_rate_hz: float, block_s: float, source: str = "target") -> None:
+    name = "target"
+
+    def __init__(self, waveform, sample_rate_hz: float, block_s: float, source: str = "target",
+                 wait_for_start: bool = False) -> None:
         self.waveform = waveform
         self.sample_ns = round(1e9 / sample_rate_hz)
         self.block = max(1, round(block_s * sample_rate_hz))
         self.period_ns = self.block * self.sample_ns
         self.source = source
         self.seq = 0
+        self.subscriptions: tuple[str, ...] = (EVENTS.name,) if wait_for_start else ()
+        self.armed = not wait_for_start
+        self.origin_ns = 0
+
+    def _events(self, inbox: dict[str, list]) -> list[Out]:
+        outs: list[Out] = []
+        for ev in inbox.get(EVENTS.name, ()):
+            if ev.kind == m.EventKind.TRIAL_START:
+                self.armed, self.origin_ns = True, ev.header.stamp_ns
+            elif ev.kind == m.EventKind.TRIAL_STOP and self.armed:
+                self.armed = False
+                outs.append(Out(LINK_TARGET.name, (0.0, 0.0)))
+        return outs
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
-        t = (t_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
+        outs = self._events(inbox) if self.subscriptions else []
+        if not self.armed:
+            return outs
+        t = (t_ns - self.origin_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
         x, y = self.waveform.value(t)
         msg = m.TargetSetpointBlock(header=m.header(t_ns, self.seq, self.source), t0_ns=t_ns, dt_ns=self.sample_ns,
                                     x=np.broadcast_to(np.asarray(x, float), t.shape).tolist(),
                                     y=np.broadcast_to(np.asarray(y, float), t.shape).tolist())
         self.seq += 1
-        return [Out(TARGET.name, msg), Out(LINK_TARGET.name, msg)]
+        return outs + [Out(TARGET.name, msg), Out(LINK_TARGET.name, msg)]
 
     def finish(self, t_ns: int) -> list[Out]:
         return []

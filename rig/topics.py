@@ -42,6 +42,10 @@ TARGET = Topic("target/setpoint", m.TargetSetpointBlock, "commanded target traje
 TRUTH = Topic("bench/truth", m.BenchTruthBlock, "true target and mirror angles (virtual bench only)")
 EVENTS = Topic("trial/events", m.TrialEvent, "trial start/stop and notes")
 FAULTS = Topic("rig/faults", m.Fault, "faults and counted rejections of every service")
+STATUS = Topic("rig/status", m.ServiceStatus, "per-service heartbeat: rate, jitter, latency, counters (1 Hz)")
+RAW_FRAMES = Topic("bench/frames", m.CameraFrame, "virtual camera driver stream: full frames from the bench")
+ESTOP = Topic("servo/estop", m.TrialEvent, "emergency stop: text 'stop' latches the servo at zero, 'reset' releases")
+RECORDER_CONTROL = "recorder/control"   # queryable: start / stop / info (not a message topic)
 
 LINK_GYRO = Topic("link/gyro", None, "bench -> servo: (rate_x, rate_y) measured by the gyro")
 LINK_DRIVE = Topic("link/drive", None, "servo -> bench: (drive_x, drive_y)")
@@ -50,3 +54,12 @@ LINK_FRAME = Topic("link/frame", None, "camera driver -> camera node: a RawFrame
 
 ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS)
 BY_NAME = {t.name: t for t in ALL}
+# Topics that exist on the wire of a distributed rig only (the in-process trial has no services).
+WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP)
+WIRE = {t.name: t for t in ALL + WIRE_ONLY}
+
+
+def topic_of_key(key: str, rig_id: str) -> Topic | None:
+    """The topic of a Zenoh key ``rig/<rig-id>/<service>/<name>``, or None."""
+    prefix = f"rig/{rig_id}/"
+    return WIRE.get(key[len(prefix):]) if key.startswith(prefix) else None

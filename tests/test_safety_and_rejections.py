@@ -76,3 +76,40 @@ def test_servo_clamps_the_drive_to_its_limit():
     drives = run_servo(servo, 20_000_000, 20_000_000, 0.5)
     assert max(abs(d[1][0]) for d in drives) <= 0.5
     assert servo.faults.counts["drive_limited"] >= 1
+
+
+def test_estop_latches_the_drive_at_zero_until_reset():
+    servo = Servo(ServoConfig(), 50.0, LogConfig())
+    cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
+    stop = m.TrialEvent(header=m.header(0, 0, "operator"), text="stop")
+    reset = m.TrialEvent(header=m.header(0, 0, "operator"), text="reset")
+
+    def step(t, cmds=(), estop=()):
+        outs = servo.step(t, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: list(cmds), "servo/estop": list(estop)})
+        return outs_of(outs, LINK_DRIVE.name)[0]
+
+    assert step(0, [cmd]) != (0.0, 0.0)
+    assert step(200_000, [cmd], [stop]) == (0.0, 0.0)
+    assert step(400_000, [cmd]) == (0.0, 0.0)          # commands are ignored while latched
+    assert step(600_000, [], [reset]) == (0.0, 0.0)    # reset alone does not move the motor
+    assert step(800_000, [cmd]) != (0.0, 0.0)
+    assert servo.faults.counts["estop"] == 1
+
+
+def test_controller_stops_correcting_when_frames_stop_instead_of_integrating_a_stale_error():
+    c = Controller(ControllerConfig(kind="dccc"), BenchConfig(), LogConfig())
+    period = c.period_ns
+    t = 0
+    for k in range(10):                       # frames every 20 ms with a steady 100 urad error
+        for j in range(20):
+            inbox = {BORESIGHT.name: [boresight(k, 1e-4, 0.0)] if j == 0 else []}
+            c.step(t, inbox)
+            t += period
+    outs = []
+    for _ in range(2000):                     # 2 s with no frame at all
+        outs += c.step(t, {BORESIGHT.name: []})
+        t += period
+    cmds = outs_of(outs, VELOCITY_CMD.name)
+    assert abs(cmds[-1].vx) < 1e-6            # the command has decayed: the mirror is held
+    assert abs(c.ym[0]) < 1e-2                # and the model did not run away
+    assert c.faults.counts["frames_stale"] == 1

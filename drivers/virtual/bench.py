@@ -13,10 +13,9 @@ what the ETF checks use so that they see the loop and not the sensor).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from drivers.camera.base import RawFrame
 from drivers.virtual.camera import SyntheticCamera, SyntheticCameraConfig
 from rig import messages as m
 from rig.config import BenchConfig, LogConfig
@@ -24,16 +23,6 @@ from rig.lti import DiscreteSS, FloatStepper, _compile_output
 from rig.models import discretize_plant, target_mirror_ss
 from rig.node import Out
 from rig.topics import BORESIGHT, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, TRUTH
-
-
-@dataclass(frozen=True, slots=True)
-class RawFrame:
-    """What a camera driver hands the camera node: the image and its timing."""
-
-    stamp_ns: int        # mid-exposure
-    seq: int
-    exposure_ns: int
-    image: np.ndarray    # (H, W) uint8
 
 
 class Optics:
@@ -124,8 +113,12 @@ class Bench:
         drive = inbox[_DRIVE]
         if drive:
             self.drive = drive[-1]
-        for block in inbox[_TARGET]:
-            self._setpoints = (block.t0_ns, block.dt_ns, block.x, block.y)
+        for sp in inbox[_TARGET]:
+            if isinstance(sp, tuple):      # a single setpoint (a CAN frame): held until the next one
+                self._setpoints = None
+                self.target_cmd = sp
+            else:                          # a block: played sample by sample
+                self._setpoints = (sp.t0_ns, sp.dt_ns, sp.x, sp.y)
         if self._setpoints is not None:
             t0, dts, xs, ys = self._setpoints
             i = (t_ns - t0) // dts

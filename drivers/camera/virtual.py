@@ -1,0 +1,73 @@
+"""Virtual camera driver: receives the bench's synthetic frames over Zenoh (``bench/frames``).
+
+The bench process renders and delays the frames (exposure, readout delay, jitter); this driver
+only decodes them, so the camera service is the same process on the virtual and the real bench.
+Payloads that do not decode are counted, never raised.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import zenoh
+
+from drivers.camera.base import RawFrame
+from rig import messages as m
+
+log = logging.getLogger("rig.camera.virtual")
+
+
+class VirtualCamera:
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
+        self.key = key
+        self.rejected = 0
+        self.frames = 0
+
+    def poll(self, now_ns: int) -> list[RawFrame]:
+        out = []
+        while True:
+            sample = self.sub.try_recv()
+            if sample is None:
+                return out
+            try:
+                msg = m.decode(m.CameraFrame, sample.payload.to_bytes())
+                if msg.encoding != "mono8" or len(msg.data) != msg.width * msg.height:
+                    raise m.DecodeError(f"{msg.encoding} {msg.width}x{msg.height} with {len(msg.data)} bytes")
+            except m.DecodeError as exc:
+                self.rejected += 1
+                if self.rejected == 1 or self.rejected % 100 == 0:
+                    log.warning("rejected frame on %s (%d so far): %s", self.key, self.rejected, exc)
+                continue
+            img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
+            out.append(RawFrame(msg.header.stamp_ns, msg.header.seq, msg.exposure_ns, img))
+            self.frames += 1
+
+    def send(self, now_ns: int, msg) -> None:
+        raise TypeError("a camera is an input")
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+class FramePublisher:
+    """Bench side of the virtual camera: publishes each RawFrame as a full CameraFrame."""
+
+    def __init__(self, session: zenoh.Session, key: str, source: str = "bench.camera") -> None:
+        self.pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.source = source
+
+    def poll(self, now_ns: int) -> list:
+        return []
+
+    def send(self, now_ns: int, raw: RawFrame) -> None:
+        h, w = raw.image.shape
+        msg = m.CameraFrame(frame_id="ccd", width=w, height=h, encoding="mono8", step=w, data=raw.image.tobytes(),
+                            sensor_width=w, sensor_height=h, exposure_ns=raw.exposure_ns)
+        msg.timestamp.FromNanoseconds(raw.stamp_ns)
+        msg.header.stamp_ns, msg.header.seq, msg.header.source = raw.stamp_ns, raw.seq, self.source
+        self.pub.put(msg.SerializeToString())
+
+    def close(self) -> None:
+        self.pub.undeclare()

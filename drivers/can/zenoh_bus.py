@@ -1,0 +1,494 @@
+"""A CAN bus shared by processes over Zenoh, as a python-can interface (``interface="zenoh"``).
+
+This machine's kernel has no SocketCAN/vcan, and python-can's ``virtual`` bus works inside one
+process only, so the rig's services and the virtual bench share a CAN bus through Zenoh: every
+:class:`ZenohCanBus` with the same ``channel`` puts its frames on the key ``can/<channel>`` and
+receives everybody else's. python-can finds the class through the ``can.interface`` entry point
+declared in ``pyproject.toml``::
+
+    bus = can.Bus(interface="zenoh", channel="rig", listen=["tcp/127.0.0.1:7447"])
+    bus = can.Bus(interface="zenoh", channel="rig", connect=["tcp/127.0.0.1:7447"])
+
+Semantics, and why:
+
+* Lossless and ordered per sender: the publisher is ``RELIABLE`` with congestion control
+  ``BLOCK`` (Zenoh's default ``DROP`` loses frames silently when a queue fills). Receiving goes
+  through a bounded :class:`zenoh.handlers.FifoChannel` (no work on Zenoh's receive thread); when
+  a reader falls behind by ``rx_queue_size`` frames, back-pressure slows the senders down instead
+  of dropping. So every bus must be read (or shut down): an unread bus eventually stalls the
+  senders, as an unacknowledged frame would on a real bus. Every frame carries the sender's id
+  and a sequence number; gaps are counted in ``lost`` (0 unless Zenoh misbehaves).
+* A bus never receives its own frames (``Locality.REMOTE`` on both ends), like SocketCAN
+  without ``receive_own_messages``.
+* ``Message.timestamp`` of a received frame is the sender's ``time.time()`` at ``send``: the
+  moment the frame was "on the bus". ``time.time() - msg.timestamp`` is the transport latency.
+* Frames sent before a peer's subscriber is known to Zenoh go nowhere (as on a bus with no other
+  node); :meth:`ZenohCanBus.wait_for_peers` waits until ``count`` other buses are reachable.
+* Topology: one bus listens on a known port (e.g. the bench, ``listen=["tcp/127.0.0.1:7447"]``),
+  the others ``connect`` to it. Each bus also listens on an OS-chosen loopback port, so Zenoh's
+  gossip (over the existing connections, not multicast) links every pair directly: Zenoh peers
+  do not forward for each other, so without that, two connecting buses would not hear each
+  other.
+* Malformed payloads (not from a ZenohCanBus, wrong version, impossible id/dlc) are counted in
+  ``rejected`` by reason and skipped; they never raise into the caller.
+* Network: loopback/explicit endpoints only. Multicast scouting is always switched off (also in
+  a config passed in), and a peer listens only where ``listen`` says, by default on a loopback
+  port (Zenoh's default would be every interface). A config passed as ``zenoh_config`` keeps its
+  own ``listen``: give it one explicitly.
+
+Wire format (little-endian, 24-byte header + data)::
+
+    u8 magic 0x5A | u8 version 1 | u8 flags | u8 dlc | u32 arbitration id | u32 sender id
+    | u32 sequence | f64 timestamp (s, sender's time.time()) | data (0..8, FD 0..64 bytes)
+
+flags: bit0 extended id, bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI.
+
+Waiting in :meth:`recv` polls the FIFO with short sleeps (20 us, growing to 0.5 ms once idle
+for 5 ms): Zenoh's ``recv()`` has no timeout, and a helper thread blocked in it cannot be
+stopped safely. Measured cost: a few tens of us of latency, no busy loop.
+"""
+
+from __future__ import annotations
+
+import atexit
+import collections
+import json
+import logging
+import math
+import os
+import queue
+import secrets
+import struct
+import threading
+import time
+import weakref
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import can
+import zenoh
+from can.bus import CanProtocol
+
+__all__ = ["ZenohCanBus", "default_zenoh_config", "encode_frame", "KEY_PREFIX"]
+
+log = logging.getLogger(__name__)
+
+KEY_PREFIX = "can"
+MAGIC = 0x5A
+VERSION = 1
+_HEADER = struct.Struct("<BBBBIIId")
+HEADER_SIZE = _HEADER.size  # 24
+
+F_EXTENDED = 0x01
+F_REMOTE = 0x02
+F_ERROR = 0x04
+F_FD = 0x08
+F_BRS = 0x10
+F_ESI = 0x20
+_KNOWN_FLAGS = F_EXTENDED | F_REMOTE | F_ERROR | F_FD | F_BRS | F_ESI
+_FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+
+# Generic python-can configuration keys (from can.Bus / config files) that mean nothing for a
+# Zenoh bus; accepted and ignored so that shared configs work. Anything else is a typo.
+_IGNORED_KWARGS = frozenset(
+    {"bitrate", "data_bitrate", "timing", "state", "app_name", "serial", "receive_own_messages"}
+)
+
+# Buses not shut down by their owner are closed at interpreter exit, before Python tears down
+# threads: a reader thread still inside Zenoh's recv() at finalization would abort the process.
+_OPEN_BUSES: weakref.WeakSet[ZenohCanBus] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_buses() -> None:
+    for bus in list(_OPEN_BUSES):
+        bus.shutdown()
+
+
+LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
+
+
+def default_zenoh_config(
+    connect: Iterable[str] = (), listen: Iterable[str] | None = None, mode: str = "peer"
+) -> zenoh.Config:
+    """A Zenoh config with multicast scouting off and explicit endpoints.
+
+    ``connect``/``listen`` are endpoint strings such as ``"tcp/127.0.0.1:7447"``.
+    ``listen=None`` (default) means a loopback port chosen by the OS in peer mode (none in
+    client mode): peers that only connect cannot reach each other (Zenoh peers do not forward
+    for one another), while peers that listen are found through gossip over the existing
+    connections and form a full mesh, so three or more processes share one bus. ``listen=()``
+    means listen nowhere. (Zenoh's own default would be every interface.)
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be 'peer', 'client' or 'router', not {mode!r}")
+    if listen is None:
+        listen = () if mode == "client" else (LOOPBACK_EPHEMERAL,)
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    if mode == "peer":
+        # open() would otherwise sometimes sit out the whole scouting delay (500 ms) although
+        # connected; readiness is what wait_for_peers() checks.
+        config.insert_json5("scouting/delay", "0")
+    _apply_endpoints(config, connect, listen)
+    _disable_multicast(config)
+    return config
+
+
+def _apply_endpoints(config: zenoh.Config, connect: Iterable[str] | None, listen: Iterable[str] | None) -> None:
+    for key, endpoints in (("connect/endpoints", connect), ("listen/endpoints", listen)):
+        if endpoints is None:
+            continue
+        if isinstance(endpoints, str):
+            endpoints = [endpoints]
+        eps = [str(e) for e in endpoints]
+        for e in eps:
+            if "/" not in e:
+                raise ValueError(f"zenoh endpoint {e!r} must look like 'tcp/127.0.0.1:7447'")
+        config.insert_json5(key, json.dumps(eps))
+
+
+def _disable_multicast(config: zenoh.Config) -> None:
+    # Rig policy: no multicast discovery, ever; peers are found through explicit endpoints.
+    config.insert_json5("scouting/multicast/enabled", "false")
+
+
+def _load_config(zenoh_config: zenoh.Config | str | os.PathLike[str]) -> zenoh.Config:
+    if isinstance(zenoh_config, zenoh.Config):
+        return zenoh_config
+    if isinstance(zenoh_config, os.PathLike):
+        return zenoh.Config.from_file(os.fspath(zenoh_config))
+    if isinstance(zenoh_config, str):
+        text = zenoh_config.strip()
+        if text.startswith("{"):
+            return zenoh.Config.from_json5(text)
+        if Path(text).is_file():
+            return zenoh.Config.from_file(text)
+        raise ValueError(f"zenoh_config {zenoh_config!r} is neither JSON5 text nor an existing file")
+    raise TypeError(f"zenoh_config must be a zenoh.Config, JSON5 text or a path, not {type(zenoh_config).__name__}")
+
+
+def _check_message(msg: can.Message, fd_bus: bool) -> None:
+    """Refuse what a controller could not put on the wire (instead of sending garbage)."""
+    arb = msg.arbitration_id
+    if not 0 <= arb <= (0x1FFFFFFF if msg.is_extended_id else 0x7FF):
+        raise ValueError(f"arbitration id 0x{arb:X} out of range for {'extended' if msg.is_extended_id else 'standard'} id")
+    n = len(msg.data)
+    if msg.is_fd:
+        if not fd_bus:
+            raise ValueError("CAN FD frame on a classic bus (open it with fd=True)")
+        if msg.is_remote_frame:
+            raise ValueError("CAN FD has no remote frames")
+        if n not in _FD_LENGTHS or msg.dlc != n:
+            raise ValueError(f"invalid CAN FD length: dlc={msg.dlc} len(data)={n}")
+    elif msg.is_remote_frame:
+        if n or not 0 <= msg.dlc <= 8:
+            raise ValueError(f"remote frame must have no data and dlc 0..8 (dlc={msg.dlc}, len={n})")
+    elif n > 8 or msg.dlc != n:
+        raise ValueError(f"classic frame needs dlc == len(data) <= 8 (dlc={msg.dlc}, len={n})")
+
+
+def encode_frame(msg: can.Message, sender: int, seq: int, timestamp: float) -> bytes:
+    """The wire payload of ``msg`` (see the module docstring); no validation."""
+    flags = (
+        (F_EXTENDED if msg.is_extended_id else 0)
+        | (F_REMOTE if msg.is_remote_frame else 0)
+        | (F_ERROR if msg.is_error_frame else 0)
+        | (F_FD if msg.is_fd else 0)
+        | (F_BRS if msg.bitrate_switch else 0)
+        | (F_ESI if msg.error_state_indicator else 0)
+    )
+    return _HEADER.pack(MAGIC, VERSION, flags, msg.dlc, msg.arbitration_id, sender, seq, timestamp) + bytes(msg.data)
+
+
+def _read_loop(sub: zenoh.Subscriber, rxq: queue.Queue[bytes], closing: threading.Event, name: str) -> None:
+    """Reader thread of a bus: move payloads from Zenoh's FIFO to the bus's queue, nothing else.
+
+    It blocks in ``recv()`` with the GIL released, so an idle bus costs no CPU and a frame
+    wakes the reader at once. It is the only user of the subscriber (a PyO3 object must not be
+    used from two threads at once), and holds no reference to the bus, so an abandoned bus can
+    still be collected (and shut down). A full queue blocks it, which back-pressures Zenoh and,
+    through congestion control BLOCK, the senders: nothing is dropped.
+    """
+    recv = sub.recv
+    put = rxq.put
+    try:
+        while True:
+            payload = recv().payload.to_bytes()
+            while True:
+                try:
+                    put(payload, timeout=0.1)
+                    break
+                except queue.Full:
+                    if closing.is_set():
+                        return
+    except zenoh.ZError:
+        pass  # session closed: the channel is empty and disconnected
+    except Exception:  # never let the thread die silently
+        log.exception("reader of %s stopped", name)
+
+
+class ZenohCanBus(can.BusABC):
+    """A python-can bus whose frames travel over Zenoh between processes.
+
+    :param channel: bus name; frames use the key ``can/<channel>``.
+    :param zenoh_config: a :class:`zenoh.Config`, JSON5 text or a path to a config file.
+        Multicast scouting is switched off in it (a passed Config object is modified).
+    :param connect: endpoints to connect to, e.g. ``["tcp/127.0.0.1:7447"]``.
+    :param listen: endpoints to listen on. Without ``zenoh_config``, omitted means an OS-chosen
+        loopback port (so that every bus of a channel reaches every other, see
+        :func:`default_zenoh_config`); ``[]`` means none.
+    :param mode: Zenoh mode, ``"peer"`` (default) or ``"client"`` (through a router).
+    :param fd: accept CAN FD frames (the rig's DBC is classic; default False).
+    :param rx_queue_size: capacity of the receive FIFO, in frames.
+    :param can_filters: python-can filters, applied in software.
+    """
+
+    def __init__(
+        self,
+        channel: str = "rig",
+        can_filters: can.typechecking.CanFilters | None = None,
+        *,
+        zenoh_config: zenoh.Config | str | os.PathLike[str] | None = None,
+        connect: Sequence[str] | str | None = None,
+        listen: Sequence[str] | str | None = None,
+        mode: str | None = None,
+        fd: bool = False,
+        rx_queue_size: int = 16384,
+        **kwargs: Any,
+    ) -> None:
+        unknown = set(kwargs) - _IGNORED_KWARGS
+        if unknown:
+            raise TypeError(f"ZenohCanBus got unexpected arguments: {', '.join(sorted(unknown))}")
+        if kwargs.get("receive_own_messages"):
+            raise ValueError("ZenohCanBus never receives its own frames (receive_own_messages=True unsupported)")
+        channel = str(channel)
+        if not channel or any(c in channel for c in "*$?#") or channel.startswith("/") or channel.endswith("/"):
+            raise ValueError(f"invalid CAN channel name for a Zenoh key: {channel!r}")
+        if rx_queue_size < 1:
+            raise ValueError("rx_queue_size must be >= 1")
+
+        if zenoh_config is None:
+            config = default_zenoh_config(connect or (), listen, mode or "peer")
+        else:
+            config = _load_config(zenoh_config)
+            _apply_endpoints(config, connect, listen)
+            if mode is not None:
+                config.insert_json5("mode", json.dumps(mode))
+            _disable_multicast(config)
+
+        self.channel = channel
+        self.key = f"{KEY_PREFIX}/{channel}"
+        self._nodes_key = f"{KEY_PREFIX}/{channel}/_bus"
+        self.channel_info = f"zenoh CAN bus {self.key!r}"
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd = bool(fd)
+        # Random sender id: lets receivers count per-sender sequence gaps.
+        self.sender_id: int = secrets.randbits(32)
+        self._seq = 0
+        self._send_lock = threading.Lock()
+        self._next_seq: dict[int, int] = {}
+        self._peer_keys: set[str] = set()
+
+        #: Received payloads skipped, by reason (``short``, ``bad_magic``, ``bad_version``, ...).
+        self.rejected: collections.Counter[str] = collections.Counter()
+        #: Frames missing from some sender's sequence (should stay 0).
+        self.lost = 0
+        #: Frames delivered to the caller / put on the bus.
+        self.received = 0
+        self.sent = 0
+
+        try:
+            self._session = zenoh.open(config)
+        except zenoh.ZError as e:
+            raise can.CanInitializationError(f"cannot open Zenoh session for {self.key!r}: {e}") from e
+        try:
+            self._pub = self._session.declare_publisher(
+                self.key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                allowed_destination=zenoh.Locality.REMOTE,
+            )
+            self._sub = self._session.declare_subscriber(
+                self.key,
+                zenoh.handlers.FifoChannel(min(rx_queue_size, 1024)),
+                allowed_origin=zenoh.Locality.REMOTE,
+            )
+            # Declared after the subscriber, so a peer that sees the token also knows the
+            # subscriber (declarations travel in order): wait_for_peers counts these.
+            self._token = self._session.liveliness().declare_token(f"{self._nodes_key}/{self.sender_id:08x}")
+            # Tokens appear (PUT) and vanish (DELETE) as buses come and go; history=True also
+            # reports those already there. Drained by peers(), never worked on in Zenoh's thread.
+            self._nodes_sub = self._session.liveliness().declare_subscriber(
+                f"{self._nodes_key}/*", zenoh.handlers.FifoChannel(1024), history=True
+            )
+        except zenoh.ZError as e:
+            self._session.close()
+            raise can.CanInitializationError(f"cannot declare Zenoh CAN bus {self.key!r}: {e}") from e
+        self._rxq: queue.Queue[bytes] = queue.Queue(maxsize=rx_queue_size)
+        self._closing = threading.Event()
+        self._reader = threading.Thread(
+            target=_read_loop,
+            args=(self._sub, self._rxq, self._closing, self.channel_info),
+            name=f"zenoh-can-rx {self.key}",
+            daemon=True,
+        )
+        super().__init__(channel=channel, can_filters=can_filters)
+        _OPEN_BUSES.add(self)
+        self._reader.start()
+
+    # ---------------------------------------------------------------- send
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put ``msg`` on the bus. Blocks while Zenoh's queues are full (``timeout`` is not
+        enforced: Zenoh's BLOCK put has none). Raises ValueError for a frame no controller
+        could send, :class:`can.CanOperationError` once shut down."""
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        _check_message(msg, self._fd)
+        with self._send_lock:  # sequence numbers must follow put order
+            seq = self._seq
+            self._seq = (seq + 1) & 0xFFFFFFFF
+            payload = encode_frame(msg, self.sender_id, seq, time.time())
+            try:
+                self._pub.put(payload)
+            except zenoh.ZError as e:
+                raise can.CanOperationError(f"send on {self.channel_info} failed: {e}") from e
+            self.sent += 1
+
+    def peers(self) -> int:
+        """Number of other buses on this channel that this one currently reaches."""
+        own = f"{self._nodes_key}/{self.sender_id:08x}"
+        while (sample := self._nodes_sub.try_recv()) is not None:
+            key = str(sample.key_expr)
+            if key == own:
+                continue
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._peer_keys.add(key)
+            else:
+                self._peer_keys.discard(key)
+        return len(self._peer_keys)
+
+    def wait_for_peers(self, timeout: float = 5.0, count: int = 1) -> bool:
+        """Wait until ``count`` other buses on this channel are reachable; False on timeout.
+
+        Frames sent before then reach only the buses already known (as on a real bus, frames
+        are not stored for nodes that join later).
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            if self.peers() >= count and self._pub.matching_status.matching:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+
+    # ---------------------------------------------------------------- receive
+
+    def _parse(self, payload: bytes) -> can.Message | None:
+        n = len(payload)
+        if n < HEADER_SIZE:
+            self.rejected["short"] += 1
+            return None
+        magic, version, flags, dlc, arb, sender, seq, ts = _HEADER.unpack_from(payload)
+        if magic != MAGIC:
+            self.rejected["bad_magic"] += 1
+            return None
+        if version != VERSION:
+            self.rejected["bad_version"] += 1
+            return None
+        if flags & ~_KNOWN_FLAGS:
+            self.rejected["bad_flags"] += 1
+            return None
+        extended = bool(flags & F_EXTENDED)
+        if arb > (0x1FFFFFFF if extended else 0x7FF):
+            self.rejected["bad_id"] += 1
+            return None
+        data = payload[HEADER_SIZE:]
+        ndata = n - HEADER_SIZE
+        is_fd = bool(flags & F_FD)
+        remote = bool(flags & F_REMOTE)
+        if is_fd:
+            if not self._fd:
+                self.rejected["fd_on_classic_bus"] += 1
+                return None
+            ok = not remote and ndata in _FD_LENGTHS and dlc == ndata
+        elif remote:
+            ok = ndata == 0 and dlc <= 8
+        else:
+            ok = ndata <= 8 and dlc == ndata
+        if not ok:
+            self.rejected["bad_dlc"] += 1
+            return None
+        if not math.isfinite(ts):
+            self.rejected["bad_timestamp"] += 1
+            return None
+        expected = self._next_seq.get(sender)
+        if expected is not None and seq != expected:
+            gap = (seq - expected) & 0xFFFFFFFF
+            if gap < 0x80000000:  # forward jump: frames missing; otherwise a restarted sender
+                self.lost += gap
+        self._next_seq[sender] = (seq + 1) & 0xFFFFFFFF
+        return can.Message(
+            timestamp=ts,
+            arbitration_id=arb,
+            is_extended_id=extended,
+            is_remote_frame=remote,
+            is_error_frame=bool(flags & F_ERROR),
+            dlc=dlc,
+            data=data,
+            is_fd=is_fd,
+            bitrate_switch=bool(flags & F_BRS),
+            error_state_indicator=bool(flags & F_ESI),
+            channel=self.channel,
+            is_rx=True,
+        )
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        get = self._rxq.get
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                if timeout is not None and timeout <= 0:
+                    payload = self._rxq.get_nowait()
+                else:
+                    left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                    payload = get(timeout=left) if left is None or left > 0 else self._rxq.get_nowait()
+            except queue.Empty:
+                return None, False
+            msg = self._parse(payload)
+            if msg is not None:
+                self.received += 1
+                return msg, False
+            # Malformed (counted in _parse): keep waiting within the same deadline.
+
+    # ---------------------------------------------------------------- shutdown
+
+    def shutdown(self) -> None:
+        """Close the Zenoh session (undeclares everything) and stop the reader. Idempotent."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        _OPEN_BUSES.discard(self)
+        closing = getattr(self, "_closing", None)
+        if closing is not None:
+            closing.set()
+        session = getattr(self, "_session", None)
+        if session is not None:
+            try:
+                session.close()
+            except zenoh.ZError as e:  # already closed by Zenoh at exit: nothing left to do
+                log.debug("closing %s: %s", self.channel_info, e)
+        reader = getattr(self, "_reader", None)
+        if reader is not None and reader is not threading.current_thread():
+            reader.join(timeout=2.0)
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counts for a service's status report."""
+        out = {"sent": self.sent, "received": self.received, "lost": self.lost}
+        out.update({f"rejected.{k}": v for k, v in self.rejected.items()})
+        return out

@@ -1,0 +1,154 @@
+"""A trial across the live services, in real time: ``rig trial --distributed``.
+
+The same trial as the in-process one, but every node runs in its own service process and talks
+over Zenoh and the (virtual) CAN bus. Steps: start the rig's services (or attach to running
+ones), wait for their liveliness tokens, ask the recorder to open the trial's MCAP (with the
+same metadata as the in-process trial), publish TRIAL_START (the target's t = 0), wait the
+trial's duration, publish TRIAL_STOP, let in-flight data land, ask the recorder to finish, stop
+the services. The analysis reads the recorder's MCAP, from the TRIAL_START stamp.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from rig import messages as m
+from rig.analysis import Signals, TrialMetrics, concat_blocks, trial_metrics
+from rig.config import ConfigError, to_toml
+from rig.mcaplog import read_messages
+from rig.topics import EVENTS, RECORDER_CONTROL
+from rig.trial import PreparedTrial, trial_metadata
+from rig.zenoh_session import client_config, open_session
+
+SERVICE_ORDER = ("recorder", "bench", "servo", "target", "camera", "controller")
+
+
+@dataclass
+class DistributedResult:
+    metrics: TrialMetrics
+    out: Path
+    recorder: dict
+    wall_s: float
+    truth: Signals
+    origin_ns: int
+
+
+def services_for(cfg) -> list[str]:
+    return [s for s in SERVICE_ORDER if not (s == "camera" and cfg.bench.camera.backend == "ideal")]
+
+
+def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    missing = set(names)
+    while time.monotonic() < deadline:
+        live = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
+                session.liveliness().get(f"rig/{rig_id}/*", timeout=1.0) if r.ok}
+        missing = set(names) - live
+        if not missing:
+            return
+        time.sleep(0.2)
+    raise ConfigError(f"services not live after {timeout:g} s: {', '.join(sorted(missing))}")
+
+
+def recorder_call(session: zenoh.Session, rig_id: str, cmd: str, payload: dict | None = None,
+                  timeout: float = 10.0) -> dict:
+    replies = session.get(f"rig/{rig_id}/{RECORDER_CONTROL}?cmd={cmd}",
+                          payload=json.dumps(payload or {}).encode(), timeout=timeout)
+    for r in replies:
+        if r.ok is not None:
+            return json.loads(r.ok.payload.to_bytes())
+    raise ConfigError(f"the recorder of rig {rig_id!r} did not answer {cmd!r}")
+
+
+def _event(kind: m.EventKind, seq: int, text: str, extra: dict) -> tuple[int, bytes]:
+    t = time.time_ns()
+    msg = m.TrialEvent(header=m.header(t, seq, "trial"), kind=int(kind), text=text, json=json.dumps(extra))
+    return t, msg.SerializeToString()
+
+
+def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_config: str | None = None,
+                    log_dir: Path | None = None, progress: Callable[[float, float], None] | None = None,
+                    during: Callable[[float, object], None] | None = None) -> DistributedResult:
+    """Run ``prep`` across the services; ``during(t, supervisor)`` is called every 0.1 s (tests use it
+    to kill a service mid-trial)."""
+    from rig.supervisor import Supervisor
+
+    cfg = prep.cfg
+    rig_id = cfg.rig_id
+    out = Path(out).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    names = services_for(cfg)
+    sup = None
+    tmp = tempfile.TemporaryDirectory(prefix="rig-trial-")
+    t_wall = time.perf_counter()
+    session = None
+    try:
+        if not attach:
+            config = Path(tmp.name) / "rig.toml"
+            config.write_text(to_toml(cfg))
+            sup = Supervisor(names, config, rig_id, zenoh_config, out.parent, log_dir, echo=False)
+            sup.start()
+        session = open_session(client_config(zenoh_config, cfg.services.base_port))
+        wait_live(session, rig_id, names, timeout=30.0)
+        meta = trial_metadata(prep)
+        meta["trial"]["mode"] = "distributed"
+        started = recorder_call(session, rig_id, "start", {"file": out.name, "metadata": meta})
+        if not started.get("ok"):
+            raise ConfigError(f"recorder refused to start: {started}")
+        time.sleep(0.5)   # let every loop run before the target moves
+        pub = session.declare_publisher(f"rig/{rig_id}/{EVENTS.name}", congestion_control=zenoh.CongestionControl.BLOCK)
+        origin, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
+                                                                         "seed": cfg.seed})
+        pub.put(data)
+        end = origin + int(cfg.duration_s * 1e9)
+        next_report = time.monotonic()
+        while time.time_ns() < end:
+            time.sleep(0.1)
+            elapsed = (time.time_ns() - origin) * 1e-9
+            if during is not None:
+                during(elapsed, sup)
+            if progress is not None and time.monotonic() >= next_report:
+                progress(min(elapsed, cfg.duration_s), cfg.duration_s)
+                next_report += 1.0
+            if sup is not None:
+                failed = sup.poll()
+                if failed and during is None:
+                    raise ConfigError(f"service(s) failed during the trial: {', '.join(failed)}")
+        _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop", {})
+        pub.put(data)
+        time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
+        summary = recorder_call(session, rig_id, "stop")
+    finally:
+        if session is not None:
+            session.close()
+        if sup is not None:
+            sup.stop()
+        tmp.cleanup()
+    wall = time.perf_counter() - t_wall
+    log = read_messages(out, {"bench/truth"})
+    truth = concat_blocks(log.messages.get("bench/truth", []))
+    # Times from the target's t = 0, as in the in-process trial.
+    shifted = Signals(truth.t - origin * 1e-9, truth.values)
+    keep = shifted.t >= 0
+    shifted = Signals(shifted.t[keep], {k: v[keep] for k, v in shifted.values.items()})
+    freqs = prep.waveform.frequencies()
+    metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s)
+    return DistributedResult(metrics, out, summary, wall, shifted, origin)
+
+
+def distributed_defaults(cfg):
+    """The velocity loop closed across processes runs at 1 kHz unless configured otherwise."""
+    if cfg.servo.rate_hz == 5000.0:
+        print("rig: note: distributed run: servo.rate_hz = 1000 (the velocity loop closes across processes)",
+              file=sys.stderr)
+        return dataclasses.replace(cfg, servo=dataclasses.replace(cfg.servo, rate_hz=1000.0))
+    return cfg

@@ -1,0 +1,301 @@
+"""The Zenoh host: runs one node as a service process on the wall clock.
+
+Like ros2_control's loop, the host does read -> update -> write around a pure node:
+
+* read: decode what arrived on the node's Zenoh subscriptions (a bounded FIFO per key, never
+  work on Zenoh's receive thread) and poll its driver links (CAN, camera); a payload that does
+  not decode is counted and logged with its key, never fatal;
+* update: ``node.step(t_ns, inbox)`` at every scheduled time that is due (a 5 kHz physics node
+  on a 1 kHz host wake-up steps five times: its simulated time stays on its own grid), or, for
+  an event-driven node (period 0), whenever input arrived;
+* write: schema messages go out on ``rig/<rig-id>/<topic>`` with the node's exact bytes (held
+  until ``deliver_ns`` when the node asks), link outputs go to their driver.
+
+It keeps a liveliness token ``rig/<rig-id>/<service>``, measures its own tick lateness (jitter)
+and input latency, publishes a ServiceStatus heartbeat each second, sends ``READY=1`` and
+watchdog pings to systemd from the tick (when ``NOTIFY_SOCKET`` is set), and on SIGTERM/SIGINT
+stops cleanly: the node's ``finish`` outputs (motors commanded safe, blocks flushed) are sent,
+service shutdown hooks run (files finished), the session is closed.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+import signal
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import zenoh
+
+from rig import messages as m
+from rig.node import Node, Out
+from rig.topics import FAULTS, STATUS, WIRE
+
+log = logging.getLogger("rig.host")
+
+
+class Link(Protocol):
+    """A driver-side connection for one link topic (CAN bus, camera, ...)."""
+
+    def poll(self, now_ns: int) -> list[Any]: ...
+    def send(self, now_ns: int, msg: Any) -> None: ...
+    def close(self) -> None: ...
+
+
+def now_ns() -> int:
+    """The rig's clock: CLOCK_REALTIME in ns, comparable across processes (NTP/PTP across hosts)."""
+    return time.time_ns()
+
+
+@dataclass
+class HostStats:
+    lateness_us: deque = field(default_factory=lambda: deque(maxlen=5000))
+    latency_us: deque = field(default_factory=lambda: deque(maxlen=5000))
+    ticks: int = 0
+    on_time: int = 0
+    received: int = 0
+    sent: int = 0
+    undecodable: Counter = field(default_factory=Counter)
+    overruns: int = 0
+
+    def percentile(self, q: deque, p: float) -> float:
+        return float(np.percentile(np.fromiter(q, float), p)) if q else 0.0
+
+
+class ServiceHost:
+    """Runs ``node`` for ``service`` of rig ``rig_id`` on ``session``, waking ``tick_hz`` times a second."""
+
+    def __init__(self, service: str, node: Node, rig_id: str, session: zenoh.Session, tick_hz: float,
+                 links: dict[str, Link] | None = None, notifier=None,
+                 latency: Callable[[str, Any, int], int | None] | None = None,
+                 on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
+                 on_stop: Callable[[], None] | None = None, reliable_topics: frozenset[str] = frozenset()) -> None:
+        self.service = service
+        self.node = node
+        self.rig_id = rig_id
+        self.session = session
+        self.tick_ns = round(1e9 / tick_hz)
+        self.links = links or {}
+        self.notifier = notifier
+        self.latency = latency
+        self.on_time_fn = on_time
+        self.extra_status = extra_status
+        self.on_stop = on_stop
+        self.stats = HostStats()
+        self.stop_event = threading.Event()
+        self._pending: list[tuple[int, int, Out]] = []
+        self._order = 0
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: dict[str, Any] = {}
+        self._status_seq = 0
+        self._fault_seq = 0
+        self._reliable = reliable_topics
+        self.started_ns = 0
+
+    # -- wiring -----------------------------------------------------------------------
+    def key(self, topic: str) -> str:
+        return f"rig/{self.rig_id}/{topic}"
+
+    def _publisher(self, topic: str) -> zenoh.Publisher:
+        pub = self._pubs.get(topic)
+        if pub is None:
+            # Commands and recorded data must never be dropped silently: BLOCK instead of DROP.
+            pub = self.session.declare_publisher(self.key(topic), congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 reliability=zenoh.Reliability.RELIABLE)
+            self._pubs[topic] = pub
+        return pub
+
+    def _declare(self) -> None:
+        for topic in self.node.subscriptions:
+            if topic in self.links:
+                continue
+            if topic not in WIRE:
+                raise ValueError(f"{self.service}: no driver link and no wire topic for {topic!r}")
+            self._subs[topic] = self.session.declare_subscriber(self.key(topic), zenoh.handlers.FifoChannel(8192))
+        self._token = self.session.liveliness().declare_token(f"rig/{self.rig_id}/{self.service}")
+
+    # -- read / write -----------------------------------------------------------------
+    def _read(self, now: int) -> dict[str, list]:
+        inbox: dict[str, list] = {t: [] for t in self.node.subscriptions}
+        for topic, sub in self._subs.items():
+            cls = WIRE[topic].cls
+            while True:
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                try:
+                    msg = m.decode(cls, sample.payload.to_bytes())
+                except m.DecodeError as exc:
+                    self._undecodable(str(sample.key_expr), exc)
+                    continue
+                self.stats.received += 1
+                if self.latency is not None:
+                    lat = self.latency(topic, msg, now)
+                    if lat is not None:
+                        self.stats.latency_us.append(lat / 1e3)
+                inbox[topic].append(msg)
+        for topic, link in self.links.items():
+            got = link.poll(now)   # output links are polled too: they pace what they send
+            if topic in inbox:
+                inbox[topic].extend(got)
+        return inbox
+
+    def _undecodable(self, key: str, exc: Exception) -> None:
+        self.stats.undecodable[key] += 1
+        n = self.stats.undecodable[key]
+        if n == 1 or n % 1000 == 0:
+            log.warning("%s: undecodable payload on %s (%d so far): %s", self.service, key, n, exc)
+
+    def publish(self, now: int, outs: list[Out] | None) -> None:
+        for out in outs or ():
+            if out.deliver_ns is not None and out.deliver_ns > now:
+                self._order += 1
+                heapq.heappush(self._pending, (out.deliver_ns, self._order, out))
+                continue
+            self._write(now, out)
+
+    def _write(self, now: int, out: Out) -> None:
+        link = self.links.get(out.topic)
+        if link is not None:
+            link.send(now, out.msg)
+            return
+        if out.topic in WIRE:
+            self._publisher(out.topic).put(out.msg.SerializeToString())
+            self.stats.sent += 1
+
+    def _flush_pending(self, now: int) -> None:
+        while self._pending and self._pending[0][0] <= now:
+            _, _, out = heapq.heappop(self._pending)
+            self._write(now, out)
+
+    # -- status -----------------------------------------------------------------------
+    def status_message(self, now: int, state: str = "running") -> m.ServiceStatus:
+        st = self.stats
+        up = (now - self.started_ns) * 1e-9 if self.started_ns else 0.0
+        extra = self.extra_status() if self.extra_status else {}
+        extra["undecodable_by_key"] = dict(st.undecodable)
+        msg = m.ServiceStatus(
+            header=m.header(now, self._status_seq, self.service), service=self.service,
+            rate_hz=st.ticks / up if up > 0 else 0.0,
+            jitter_p50_us=st.percentile(st.lateness_us, 50), jitter_p99_us=st.percentile(st.lateness_us, 99),
+            latency_p50_us=st.percentile(st.latency_us, 50), latency_p99_us=st.percentile(st.latency_us, 99),
+            on_time=st.on_time / st.ticks if st.ticks else 0.0, received=st.received, sent=st.sent,
+            undecodable=sum(st.undecodable.values()), rejected=int(extra.get("rejected", 0)), uptime_s=up,
+            state=state, json=json.dumps(extra, sort_keys=True, default=str))
+        self._status_seq += 1
+        return msg
+
+    def _publish_status(self, now: int, state: str = "running") -> None:
+        self._publisher(STATUS.name).put(self.status_message(now, state).SerializeToString())
+
+    # -- loop -------------------------------------------------------------------------
+    def install_signal_handlers(self) -> None:
+        def stop(signum, frame):  # noqa: ARG001
+            self.stop_event.set()
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, stop)
+
+    def run(self, duration_s: float | None = None) -> None:
+        self._declare()
+        period = self.node.period_ns
+        start = now_ns()
+        self.started_ns = start
+        # Scheduled node times sit on the node's own grid, from a whole multiple of its period.
+        next_node = (start // period + 1) * period if period else None
+        next_wake = start
+        next_status = start + 1_000_000_000
+        wd = self.notifier.watchdog_period_s if self.notifier is not None else None
+        wd_ns = int(wd * 1e9 / 2) if wd else None
+        next_wd = start
+        end = start + int(duration_s * 1e9) if duration_s else None
+        if self.notifier is not None:
+            self.notifier.ready()
+            self.notifier.status(f"{self.service} running")
+        inbox: dict[str, list] = {t: [] for t in self.node.subscriptions}
+        try:
+            while not self.stop_event.is_set():
+                _sleep_until(next_wake)
+                now = now_ns()
+                self.stats.lateness_us.append((now - next_wake) / 1e3)
+                # What arrives between node steps waits in the inbox for the next step: nothing is lost.
+                for topic, msgs in self._read(now).items():
+                    inbox[topic].extend(msgs)
+                self._flush_pending(now)
+                ran = False
+                if period:
+                    steps = 0
+                    while next_node <= now:
+                        self.publish(now, self.node.step(next_node, inbox))
+                        inbox = {t: [] for t in inbox}
+                        next_node += period
+                        steps += 1
+                        ran = True
+                        if steps > 1000:  # more than 1000 periods behind: resynchronise, count it
+                            self.stats.overruns += 1
+                            next_node = (now // period + 1) * period
+                            break
+                elif any(inbox.values()):
+                    self.publish(now, self.node.step(now, inbox))
+                    inbox = {t: [] for t in inbox}
+                    ran = True
+                self.stats.ticks += 1
+                if ran and (self.on_time_fn is None or self.on_time_fn()) and now - next_wake < self.tick_ns // 2:
+                    self.stats.on_time += 1
+                if wd_ns and now >= next_wd:
+                    self.notifier.watchdog()
+                    next_wd = now + wd_ns
+                if now >= next_status:
+                    self._publish_status(now)
+                    next_status += 1_000_000_000
+                next_wake += self.tick_ns
+                if now - next_wake > 100 * self.tick_ns:  # stalled (VM hiccup): do not burst to catch up
+                    self.stats.overruns += 1
+                    next_wake = now + self.tick_ns
+                if end is not None and now >= end:
+                    break
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        now = now_ns()
+        if self.notifier is not None:
+            self.notifier.stopping()
+        try:
+            self.publish(now, self.node.finish(now))
+            while self._pending:
+                _, _, out = heapq.heappop(self._pending)
+                self._write(now, out)
+            self._publish_status(now, "stopped")
+        except Exception:  # noqa: BLE001 - shutdown must go on (files, motors) whatever failed here
+            log.exception("%s: error while stopping", self.service)
+        finally:
+            if self.on_stop is not None:
+                self.on_stop()
+            for link in self.links.values():
+                link.close()
+            try:
+                self._token.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def publish_fault(host: ServiceHost, code: str, text: str, severity: m.Severity = m.Severity.WARNING) -> None:
+    """A fault raised by the host itself (not by the node), e.g. a driver error."""
+    msg = m.Fault(header=m.header(now_ns(), host._fault_seq, host.service), code=code, severity=int(severity),
+                  text=text, count=1)
+    host._fault_seq += 1
+    host._publisher(FAULTS.name).put(msg.SerializeToString())
+
+
+def _sleep_until(t_ns: int) -> None:
+    """Sleep until ``t_ns``. No spinning: six services share two cores here, and a spinning host
+    steals the CPU that the others need (measured: tens-of-ms stalls when every host spun)."""
+    dt = t_ns - time.time_ns()
+    if dt > 0:
+        time.sleep(dt / 1e9)

@@ -1,0 +1,166 @@
+"""Building each service (node + drivers + host) from the rig's configuration."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from rig.config import ConfigError, TrialConfig
+from rig.host import ServiceHost
+from rig.topics import BORESIGHT, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
+from rig.zenoh_session import SERVICES, make_config, open_session, service_config
+from services.links import CanInput, CanOutput, CanPort, SetpointPlayer
+
+log = logging.getLogger("rig.services")
+
+CAN_PORT_OFFSET = 20   # the CAN-over-Zenoh bus of the default loopback rig: its own port plan
+CAN_MEMBERS = ("bench", "servo", "target")
+
+
+@dataclass
+class ServiceContext:
+    name: str
+    cfg: TrialConfig
+    rig_id: str
+    session: zenoh.Session
+    zenoh_config_path: str | None
+    notifier: object | None
+    out_dir: Path | None = None
+
+
+def can_port(ctx: ServiceContext) -> CanPort:
+    s = ctx.cfg.services
+    kwargs: dict = {}
+    if s.can_interface == "zenoh":
+        if ctx.zenoh_config_path:
+            kwargs["zenoh_config"] = make_config(ctx.zenoh_config_path)
+        else:
+            base = s.base_port + CAN_PORT_OFFSET
+            kwargs["zenoh_config"] = service_config(ctx.name, None, base, CAN_MEMBERS)
+    try:
+        return CanPort(s.can_interface, s.can_channel, **kwargs)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{ctx.name}: cannot open CAN bus {s.can_interface}:{s.can_channel}: {exc}") from None
+
+
+def build_host(ctx: ServiceContext) -> ServiceHost:
+    builder = {"bench": _bench, "servo": _servo, "target": _target, "camera": _camera,
+               "controller": _controller}.get(ctx.name)
+    if builder is None:
+        raise ConfigError(f"unknown service {ctx.name!r} (valid: {', '.join(SERVICES)})")
+    return builder(ctx)
+
+
+def _host(ctx: ServiceContext, node, links=None, **kw) -> ServiceHost:
+    return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, ctx.cfg.services.host_tick_hz, links or {},
+                       ctx.notifier, **kw)
+
+
+def _bench(ctx: ServiceContext) -> ServiceHost:
+    from drivers.camera.virtual import FramePublisher
+    from drivers.virtual.bench import Bench
+
+    cfg = ctx.cfg
+    node = Bench(cfg.bench, cfg.log, np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(2)[0]))
+    port = can_port(ctx)
+    every = round(cfg.bench.physics_rate_hz / cfg.servo.rate_hz)  # gyro frames at the servo's rate
+    links = {
+        LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y")),
+        LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
+        LINK_GYRO.name: CanOutput(port, "GyroRate", ("rate_x", "rate_y"), every=every, limit=8.0, extra={"status": 0}),
+        LINK_FRAME.name: FramePublisher(ctx.session, f"rig/{ctx.rig_id}/{RAW_FRAMES.name}"),
+    }
+    return _host(ctx, node, links, extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
+                                                          "can_rejected": dict(port.codec.rejected)})
+
+
+def _servo(ctx: ServiceContext) -> ServiceHost:
+    from rig.servo import Servo
+
+    cfg = ctx.cfg
+    node = Servo(cfg.servo, cfg.bench.frame_rate_hz, cfg.log)
+    port = can_port(ctx)
+    gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"))
+    links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: CanOutput(port, "MotorCommand", ("drive_x", "drive_y"),
+                                                             limit=cfg.servo.drive_limit, extra={"enable": 1})}
+    seen = {"n": 0}
+
+    def fresh_gyro() -> bool:
+        # A velocity-loop cycle is on time when a new gyro frame arrived for it.
+        fresh = gyro.received > seen["n"]
+        seen["n"] = gyro.received
+        return fresh
+
+    def latency(topic, msg, now):
+        # Frame-to-command: the frame reached the camera service -> its command reached the servo.
+        if topic == VELOCITY_CMD.name and msg.frame_available_ns:
+            return now - msg.frame_available_ns
+        return None
+
+    return _host(ctx, node, links, latency=latency, on_time=fresh_gyro,
+                 extra_status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
+                                       "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
+                                       "timed_out": node.timed_out, "estopped": node.estopped})
+
+
+def _target(ctx: ServiceContext) -> ServiceHost:
+    from rig.target import Target
+    from rig.waveforms import WaveformError, make_waveform
+
+    cfg = ctx.cfg
+    try:
+        wf = make_waveform(cfg.waveform.name, **dict(cfg.waveform.params))
+    except WaveformError as exc:
+        raise ConfigError(f"waveform: {exc}") from None
+    node = Target(wf, cfg.bench.physics_rate_hz, cfg.log.block_s, wait_for_start=True)
+    port = can_port(ctx)
+    player = SetpointPlayer(port, cfg.services.target_can_rate_hz)
+    return _host(ctx, node, {LINK_TARGET.name: player}, extra_status=lambda: {"armed": node.armed})
+
+
+def _camera(ctx: ServiceContext) -> ServiceHost:
+    from drivers.camera import open_camera
+    from rig.camera_node import Camera
+
+    cfg = ctx.cfg
+    s = cfg.services
+    if cfg.bench.camera.backend == "ideal":
+        raise ConfigError("camera: bench.camera.backend is 'ideal' (the bench publishes the boresight error); "
+                          "run the camera service with the synthetic camera or a real one")
+    if s.camera_driver == "virtual":
+        driver = open_camera("virtual", session=ctx.session, key=f"rig/{ctx.rig_id}/{RAW_FRAMES.name}")
+    else:
+        try:
+            driver = open_camera("opencv", device=s.camera_device, fps=s.camera_fps, exposure=s.camera_exposure)
+        except OSError as exc:
+            raise ConfigError(f"camera: {exc}") from None
+    node = Camera(cfg.bench.camera, cfg.log, period_ns=0)
+
+    def latency(topic, msg, now):
+        return None
+
+    return _host(ctx, node, {LINK_FRAME.name: driver},
+                 extra_status=lambda: {"rejected": getattr(driver, "rejected", 0),
+                                       "faults": dict(node.faults.counts)})
+
+
+def _controller(ctx: ServiceContext) -> ServiceHost:
+    from rig.control import Controller
+
+    cfg = ctx.cfg
+    node = Controller(cfg.controller, cfg.bench, cfg.log)
+
+    def latency(topic, msg, now):
+        return now - msg.available_ns if topic == BORESIGHT.name and msg.available_ns else None
+
+    return _host(ctx, node, latency=latency,
+                 extra_status=lambda: {"rejected": sum(node.faults.counts.values()), "faults": dict(node.faults.counts),
+                                       "cp": node.gains.cp})
+
+
+def open_service_session(name: str, cfg: TrialConfig, zenoh_config_path: str | None) -> zenoh.Session:
+    return open_session(service_config(name, zenoh_config_path, cfg.services.base_port))

@@ -1,0 +1,161 @@
+"""Driver links of the services: CAN frames and camera streams in place of the in-process links.
+
+In the in-process trial the bench and the servo/target exchange plain tuples on ``link/*``
+topics. As services they exchange CAN frames (``drivers/can/pts.dbc``, encoded by cantools) on a
+CAN bus chosen by name (``socketcan`` in the lab, ``zenoh`` across processes here, ``virtual`` in
+one process), and camera frames come from a camera driver. A frame that does not decode (unknown
+id, wrong length, out of range) is rejected and counted by the codec, never passed on.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers.can.bus import open_bus
+from drivers.can.codec import CanCodec, CanFrameError
+
+log = logging.getLogger("rig.links")
+
+
+class CanPort:
+    """One CAN bus + codec shared by the links of a service; receives once, dispatches by message."""
+
+    def __init__(self, interface: str, channel: str, **kwargs) -> None:
+        self.bus = open_bus(interface, channel, **kwargs)
+        self.codec = CanCodec()
+        self.queues: dict[str, deque] = {}
+        self.sent = 0
+        self.send_errors = 0
+        self._closed = False
+
+    def want(self, name: str) -> deque:
+        return self.queues.setdefault(name, deque(maxlen=10000))
+
+    def pump(self) -> None:
+        while True:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                return
+            try:
+                name, signals = self.codec.decode(msg)
+            except CanFrameError:
+                continue  # counted by the codec (codec.rejected)
+            q = self.queues.get(name)
+            if q is not None:
+                q.append(signals)
+
+    def send(self, name: str, **signals) -> None:
+        try:
+            frame = self.codec.encode(name, **signals)
+        except CanFrameError as exc:
+            self.send_errors += 1
+            if self.send_errors == 1 or self.send_errors % 1000 == 0:
+                log.warning("not sent: %s (%d so far)", exc, self.send_errors)
+            return
+        try:
+            self.bus.send(frame)
+            self.sent += 1
+        except can.CanError as exc:
+            self.send_errors += 1
+            log.warning("CAN send failed: %s", exc)
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.codec.rejected.values())
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.bus.shutdown()
+
+
+class CanInput:
+    """A link topic fed by one CAN message: each frame becomes an (x, y) tuple for the node."""
+
+    def __init__(self, port: CanPort, name: str, fields: tuple[str, str]) -> None:
+        self.port, self.name, self.fields = port, name, fields
+        self.queue = port.want(name)
+        self.received = 0
+
+    def poll(self, now_ns: int) -> list[Any]:
+        self.port.pump()
+        out = []
+        while self.queue:
+            sig = self.queue.popleft()
+            out.append((float(sig[self.fields[0]]), float(sig[self.fields[1]])))
+        self.received += len(out)
+        return out
+
+    def send(self, now_ns: int, msg: Any) -> None:
+        raise TypeError(f"{self.name} is an input link")
+
+    def close(self) -> None:
+        self.port.close()
+
+
+class CanOutput:
+    """A link topic sent as one CAN message; ``every`` decimates (e.g. a 5 kHz gyro to a 1 kHz bus)."""
+
+    def __init__(self, port: CanPort, name: str, fields: tuple[str, str], every: int = 1, limit: float = math.inf,
+                 extra: dict | None = None):
+        self.port, self.name, self.fields, self.every = port, name, fields, max(1, every)
+        self.limit = limit
+        self.extra = extra or {}   # the message's other signals (e.g. enable, status), fixed
+        self._n = 0
+
+    def poll(self, now_ns: int) -> list[Any]:
+        return []
+
+    def send(self, now_ns: int, msg: Any) -> None:
+        self._n += 1
+        if (self._n - 1) % self.every:
+            return
+        a, b = msg
+        lim = self.limit
+        self.port.send(self.name, **self.extra,
+                       **{self.fields[0]: min(max(a, -lim), lim), self.fields[1]: min(max(b, -lim), lim)})
+
+    def close(self) -> None:
+        self.port.close()
+
+
+class SetpointPlayer:
+    """Target service: streams a TargetSetpointBlock to the target-mirror driver as CAN frames,
+    one every ``1/rate_hz``, each when its time comes (the host polls it every tick)."""
+
+    def __init__(self, port: CanPort, rate_hz: float) -> None:
+        self.port = port
+        self.period_ns = round(1e9 / rate_hz)
+        self.queue: deque[tuple[int, float, float]] = deque()
+        self._next_ns = 0
+
+    def send(self, now_ns: int, block: Any) -> None:
+        if isinstance(block, tuple):       # a single setpoint (e.g. back to zero at the end): now
+            self.queue.clear()
+            self.queue.append((now_ns, *block))
+            return
+        t = block.t0_ns + np.arange(len(block.x), dtype=np.int64) * block.dt_ns
+        for ti, x, y in zip(t.tolist(), block.x, block.y):
+            if ti >= self._next_ns:
+                self.queue.append((ti, x, y))
+                self._next_ns = ti + self.period_ns
+
+    def poll(self, now_ns: int) -> list[Any]:
+        # Drain the bus even though the target reads nothing from it: frames left unread fill the
+        # receive FIFO, and with reliable BLOCK publishers that stalls every sender on the bus.
+        self.port.pump()
+        last = None
+        while self.queue and self.queue[0][0] <= now_ns:
+            last = self.queue.popleft()
+        if last is not None:  # late samples are skipped: only the newest setpoint is worth sending
+            self.port.send("TargetSetpoint", x=last[1], y=last[2])
+        return []
+
+    def close(self) -> None:
+        self.port.close()

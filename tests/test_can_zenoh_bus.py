@@ -1,0 +1,329 @@
+"""ZenohCanBus: a CAN bus shared over Zenoh on loopback, opened through python-can's entry point.
+
+Every session here has multicast scouting off and explicit tcp/127.0.0.1 endpoints on a port
+picked free by the OS. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from importlib.metadata import entry_points
+
+import can
+import pytest
+import zenoh
+
+from drivers.can.bus import open_bus
+from drivers.can.codec import CanCodec
+from drivers.can.zenoh_bus import (
+    HEADER_SIZE,
+    MAGIC,
+    ZenohCanBus,
+    default_zenoh_config,
+    encode_frame,
+)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def recv_n(bus: can.BusABC, n: int, timeout: float) -> list[can.Message]:
+    """Up to ``n`` frames, stopping at ``timeout`` seconds in total."""
+    out: list[can.Message] = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        msg = bus.recv(left)
+        if msg is not None:
+            out.append(msg)
+    return out
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def pair(endpoint: str) -> Iterator[tuple[can.BusABC, can.BusABC]]:
+    """Two buses on one channel, opened the way a service would: can.Bus(interface="zenoh")."""
+    channel = f"test{free_port()}"
+    a = can.Bus(interface="zenoh", channel=channel, listen=[endpoint], ignore_config=True)
+    b = can.Bus(interface="zenoh", channel=channel, connect=[endpoint], ignore_config=True)
+    try:
+        assert a.wait_for_peers(5.0) and b.wait_for_peers(5.0), "peers did not discover each other"
+        yield a, b
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_the_zenoh_interface_is_the_installed_entry_point(pair) -> None:
+    (ep,) = [e for e in entry_points(group="can.interface") if e.name == "zenoh"]
+    assert ep.value == "drivers.can.zenoh_bus:ZenohCanBus"
+    a, b = pair
+    assert type(a) is ZenohCanBus and type(b) is ZenohCanBus
+    assert a.channel_info.startswith("zenoh CAN bus")
+
+
+def test_frames_cross_both_ways_with_every_field_intact(pair) -> None:
+    a, b = pair
+    frames = [
+        can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False),
+        can.Message(arbitration_id=0x7FF, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDEF0, data=b"", is_extended_id=True),
+        can.Message(arbitration_id=0x42, is_extended_id=False, is_remote_frame=True, dlc=6),
+        can.Message(arbitration_id=0x0, is_extended_id=False, is_error_frame=True, data=bytes(8)),
+    ]
+    for src, dst in ((a, b), (b, a)):
+        t0 = time.time()
+        for f in frames:
+            src.send(f)
+        got = recv_n(dst, len(frames), 3.0)
+        assert len(got) == len(frames)
+        for sent, rx in zip(frames, got):
+            assert sent.equals(rx, timestamp_delta=None, check_channel=False, check_direction=False)
+            assert t0 <= rx.timestamp <= time.time()  # the sender's send time
+            assert rx.is_rx and rx.channel == src.channel
+
+
+def test_own_frames_are_not_echoed_back(pair) -> None:
+    a, b = pair
+    a.send(can.Message(arbitration_id=0x10, data=b"\xaa", is_extended_id=False))
+    assert b.recv(2.0) is not None
+    assert a.recv(0.1) is None
+
+
+def test_a_burst_of_5000_frames_arrives_complete_and_in_order(pair) -> None:
+    a, b = pair
+    n = 5000
+    t0 = time.perf_counter()
+    for i in range(n):
+        a.send(can.Message(arbitration_id=0x100 + (i % 7), data=i.to_bytes(4, "little") + bytes(4), is_extended_id=False))
+    got = recv_n(b, n, 5.0)
+    elapsed = time.perf_counter() - t0
+    assert [int.from_bytes(m.data[:4], "little") for m in got] == list(range(n))
+    assert [m.arbitration_id for m in got[:8]] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106, 0x100]
+    assert b.lost == 0 and not b.rejected
+    assert elapsed < 5.0, f"5000 frames took {elapsed:.2f} s"
+
+
+def test_garbage_on_the_bus_key_is_counted_and_skipped_not_raised(pair, endpoint: str) -> None:
+    b, _ = pair  # b is the bus listening on `endpoint`; the injector talks to it alone
+    good = can.Message(arbitration_id=0x321, data=b"\x05", is_extended_id=False)
+    valid = encode_frame(good, sender=1, seq=0, timestamp=time.time())
+    garbage = {
+        "short": [b"", b"\x00", valid[: HEADER_SIZE - 1]],
+        "bad_magic": [b"\x00" + valid[1:]],
+        "bad_version": [valid[:1] + b"\x09" + valid[2:]],
+        "bad_flags": [valid[:2] + b"\x80" + valid[3:]],
+        "bad_id": [encode_frame(can.Message(arbitration_id=0x800, data=b"", is_extended_id=False), 1, 0, 0.0)],
+        "bad_dlc": [valid + b"\x00", valid[:3] + b"\x09" + valid[4:]],
+        "fd_on_classic_bus": [encode_frame(can.Message(arbitration_id=1, data=bytes(12), is_fd=True, is_extended_id=False), 1, 0, 0.0)],
+        "bad_timestamp": [encode_frame(good, 1, 0, float("nan"))],
+    }
+    cfg = default_zenoh_config(connect=[endpoint], listen=())
+    with zenoh.open(cfg) as raw:
+        pub = raw.declare_publisher(b.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 5.0
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.002)
+        for payloads in garbage.values():
+            for p in payloads:
+                pub.put(p)
+        pub.put(encode_frame(good, sender=2, seq=0, timestamp=time.time()))
+        msg = b.recv(3.0)
+    assert msg is not None and msg.arbitration_id == 0x321 and bytes(msg.data) == b"\x05"
+    assert dict(b.rejected) == {reason: len(p) for reason, p in garbage.items()}
+    assert b.recv(0.05) is None
+
+
+def test_a_sequence_gap_from_a_sender_is_counted_as_lost(pair, endpoint: str) -> None:
+    b, _ = pair
+    frame = can.Message(arbitration_id=0x55, data=b"", is_extended_id=False)
+    with zenoh.open(default_zenoh_config(connect=[endpoint], listen=())) as raw:
+        pub = raw.declare_publisher(b.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 5.0
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.002)
+        for seq in (10, 11, 14, 15):  # 12 and 13 never sent
+            pub.put(encode_frame(frame, sender=77, seq=seq, timestamp=time.time()))
+        assert len(recv_n(b, 4, 3.0)) == 4
+    assert b.lost == 2
+
+
+def test_three_buses_that_connect_to_one_listener_all_hear_each_other(pair, endpoint: str) -> None:
+    a, b = pair
+    c = can.Bus(interface="zenoh", channel=a.channel, connect=[endpoint], ignore_config=True)
+    try:
+        assert all(bus.wait_for_peers(5.0, count=2) for bus in (a, b, c)), "mesh did not form"
+        for i, bus in enumerate((a, b, c)):
+            bus.send(can.Message(arbitration_id=0x10 + i, data=b"", is_extended_id=False))
+        heard = {name: sorted(m.arbitration_id for m in recv_n(bus, 2, 3.0)) for name, bus in zip("abc", (a, b, c))}
+    finally:
+        c.shutdown()
+    assert heard == {"a": [0x11, 0x12], "b": [0x10, 0x12], "c": [0x10, 0x11]}
+
+
+def test_recv_times_out_with_none_within_bounds(pair) -> None:
+    a, _ = pair
+    t0 = time.perf_counter()
+    assert a.recv(0.05) is None
+    assert 0.045 <= time.perf_counter() - t0 < 0.5
+    t0 = time.perf_counter()
+    assert a.recv(0) is None
+    assert time.perf_counter() - t0 < 0.05
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        can.Message(arbitration_id=0x800, data=b"", is_extended_id=False),
+        can.Message(arbitration_id=0x20000000, data=b"", is_extended_id=True),
+        can.Message(arbitration_id=0x1, data=bytes(8), dlc=4, is_extended_id=False),
+        can.Message(arbitration_id=0x1, data=bytes(12), is_fd=True, is_extended_id=False),
+    ],
+    ids=["std_id_too_big", "ext_id_too_big", "dlc_mismatch", "fd_on_classic"],
+)
+def test_send_refuses_frames_no_controller_could_send(pair, msg: can.Message) -> None:
+    a, _ = pair
+    with pytest.raises(ValueError):
+        a.send(msg)
+    assert a.sent == 0
+
+
+def test_codec_frames_travel_over_the_bus(pair) -> None:
+    a, b = pair
+    tx, rx = CanCodec(), CanCodec()
+    for i in range(50):
+        a.send(tx.encode("GyroRate", rate_x=i * 1e-3, rate_y=-i * 1e-3, status=0))
+    got = [rx.decode(m) for m in recv_n(b, 50, 3.0)]
+    assert [name for name, _ in got] == ["GyroRate"] * 50
+    assert got[-1][1]["rate_x"] == pytest.approx(0.049, abs=1e-6)
+    assert rx.lost_frames("GyroRate") == 0
+
+
+def test_shutdown_is_idempotent_and_the_bus_refuses_use_afterwards(endpoint: str) -> None:
+    bus = can.Bus(interface="zenoh", channel="solo", listen=[endpoint], ignore_config=True)
+    bus.shutdown()
+    bus.shutdown()
+    with pytest.raises(can.CanOperationError):
+        bus.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+    with pytest.raises(can.CanOperationError):
+        bus.recv(0)
+
+
+def test_unknown_arguments_are_refused_but_generic_python_can_ones_ignored(endpoint: str) -> None:
+    with pytest.raises(TypeError, match="conect"):
+        can.Bus(interface="zenoh", channel="x", conect=[endpoint], ignore_config=True)
+    bus = can.Bus(interface="zenoh", channel="x", listen=[endpoint], bitrate=1_000_000, ignore_config=True)
+    bus.shutdown()
+
+
+def test_default_config_disables_multicast_and_listens_on_loopback_only() -> None:
+    cfg = default_zenoh_config(connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("mode")) == "peer"
+    assert json.loads(default_zenoh_config(listen=()).get_json("listen/endpoints")) == []
+    assert json.loads(default_zenoh_config(mode="client").get_json("listen/endpoints")) == []
+    with pytest.raises(ValueError):
+        default_zenoh_config(connect=["127.0.0.1:7447"])
+
+
+def test_a_passed_config_has_multicast_scouting_forced_off(endpoint: str, tmp_path) -> None:
+    text = '{mode: "peer", scouting: {multicast: {enabled: true}}, listen: {endpoints: ["%s"]}}' % endpoint
+    cfg = zenoh.Config.from_json5(text)
+    bus = ZenohCanBus("cfgobj", zenoh_config=cfg)
+    bus.shutdown()
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    path = tmp_path / "z.json5"
+    path.write_text(text)
+    for given in (text, str(path), path):
+        ZenohCanBus("cfgtext", zenoh_config=given).shutdown()
+    with pytest.raises(ValueError):
+        ZenohCanBus("cfgtext", zenoh_config=str(tmp_path / "missing.json5"))
+
+
+def test_open_bus_zenoh_goes_through_python_can(endpoint: str) -> None:
+    bus = open_bus("zenoh", "viaopen", listen=[endpoint])
+    try:
+        assert isinstance(bus, ZenohCanBus) and bus.key == "can/viaopen"
+    finally:
+        bus.shutdown()
+
+
+CHILD = textwrap.dedent(
+    """
+    import sys, time, can
+    from drivers.can.codec import CanCodec
+    endpoint, channel, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    bus = can.Bus(interface="zenoh", channel=channel, connect=[endpoint], ignore_config=True)
+    rx, tx = CanCodec(), CanCodec()
+    try:
+        if not bus.wait_for_peers(10.0):
+            sys.exit("no peer")
+        bus.send(tx.encode("Status_MotorDriver", code=0, count=0, severity=0))  # ready
+        deadline = time.monotonic() + 15.0
+        done = 0
+        while done < n and time.monotonic() < deadline:
+            msg = bus.recv(0.5)
+            if msg is None:
+                continue
+            name, v = rx.decode(msg)
+            if name == "MotorCommand":
+                # Play a motor driver that reports back what it was told, as a mirror angle.
+                bus.send(tx.encode("MirrorAngle", angle_x=v["drive_x"] / 100, angle_y=v["drive_y"] / 100))
+                done += 1
+        print(done, rx.lost_frames("MotorCommand"), bus.lost, sum(bus.rejected.values()))
+    finally:
+        bus.shutdown()
+    """
+)
+
+
+def test_two_processes_share_the_bus(endpoint: str) -> None:
+    channel, n = f"xproc{free_port()}", 500
+    bus = can.Bus(interface="zenoh", channel=channel, listen=[endpoint], ignore_config=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, endpoint, channel, str(n)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    tx, rx = CanCodec(), CanCodec()
+    try:
+        ready = bus.recv(15.0)
+        assert ready is not None, "child never came up"
+        assert rx.decode(ready)[0] == "Status_MotorDriver"
+        replies: list[dict] = []
+        for i in range(n):
+            bus.send(tx.encode("MotorCommand", drive_x=(i % 200) * 0.05, drive_y=-(i % 100) * 0.1, enable=1))
+            if i % 50 == 49:  # keep a bounded window in flight
+                replies += [rx.decode(m)[1] for m in recv_n(bus, i + 1 - len(replies), 5.0)]
+        replies += [rx.decode(m)[1] for m in recv_n(bus, n - len(replies), 5.0)]
+        out, err = child.communicate(timeout=15.0)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate(timeout=5.0)
+        bus.shutdown()
+    assert child.returncode == 0, err
+    assert out.split() == [str(n), "0", "0", "0"]
+    assert len(replies) == n
+    for i, r in enumerate(replies):
+        assert r["angle_x"] == pytest.approx((i % 200) * 0.05 / 100, abs=1e-7)
+        assert r["angle_y"] == pytest.approx(-(i % 100) * 0.1 / 100, abs=1e-7)
+    assert rx.lost_frames("MirrorAngle") == 0

@@ -1,0 +1,233 @@
+"""The rig as separate service processes over Zenoh on loopback (multicast scouting off).
+
+Each test group uses its own port plan so that it never meets another rig on this machine.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from rig import messages as m
+from rig.analysis import concat_blocks, db
+from rig.config import to_toml
+from rig.distributed import recorder_call, run_distributed, wait_live
+from rig.mcaplog import read_messages
+from rig.supervisor import Supervisor
+from rig.trial import prepare, run_trial
+from rig.zenoh_session import client_config, open_session
+from tests.conftest import trial_cfg
+
+
+
+def free_base_port() -> int:
+    """A base port whose plan (base..base+5 and the CAN bus at base+20..base+25) is free now."""
+    for _ in range(50):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + 30 > 65000:
+            continue
+        ok = True
+        for p in list(range(base, base + 6)) + list(range(base + 20, base + 26)):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", p))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free port plan")
+
+
+def rig_cfg(base_port: int, **over):
+    over.setdefault("servo", {}).setdefault("rate_hz", 1000.0)
+    return trial_cfg(services={"base_port": base_port, "can_channel": f"t{base_port}"}, rig_id=f"t{base_port}", **over)
+
+
+# ----------------------------------------------------------------------------- full distributed trial
+
+@pytest.fixture(scope="module")
+def distributed_trial(tmp_path_factory):
+    base = free_base_port()
+    cfg = rig_cfg(base, duration_s=10.0, settle_s=2.0, controller={"kind": "dccc"},
+                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
+    out = tmp_path_factory.mktemp("dist") / "dist.mcap"
+    res = run_distributed(prepare(cfg), out, log_dir=out.parent / "logs")
+    return cfg, res
+
+
+def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distributed_trial):
+    cfg, res = distributed_trial
+    log = read_messages(res.out)
+    assert not log.truncated and log.undecodable == 0
+    sources = {s.service for s in log.messages["rig/status"]}
+    assert {"bench", "servo", "target", "camera", "controller", "recorder"} <= sources
+    frames = log.messages["camera/frame"]
+    assert len(frames) >= 9 * 50
+    seqs = [f.header.seq for f in frames]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "gap in the frame sequence"
+    for topic in ("controller/telemetry", "servo/gyro", "servo/motor", "target/setpoint", "bench/truth",
+                  "camera/boresight"):
+        assert log.count(topic) > 0, topic
+    assert res.recorder["missing"] == 0
+
+
+def test_distributed_tracking_error_is_within_3_db_of_the_in_process_trial(distributed_trial):
+    cfg, res = distributed_trial
+    local = run_trial(prepare(cfg))
+    for ax in ("x", "y"):
+        d, l = res.metrics.axes[ax], local.metrics.axes[ax]
+        assert abs(db(d.rms / l.rms)) < 3.0, f"{ax}: distributed {d.rms:.3g} vs in-process {l.rms:.3g} rad rms"
+        assert abs(d.etf_db - l.etf_db) < 3.0
+
+
+# ----------------------------------------------------------------------------- killing the controller
+
+def test_killing_the_controller_ramps_the_servo_to_zero_within_the_timeout(tmp_path):
+    base = free_base_port()
+    cfg = rig_cfg(base, duration_s=6.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
+                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
+    killed = {}
+
+    def during(t, sup):
+        if t > 3.0 and not killed:
+            sup.kill("controller")
+            killed["ns"] = time.time_ns()
+
+    res = run_distributed(prepare(cfg), tmp_path / "kill.mcap", during=during, log_dir=tmp_path / "logs")
+    motor = concat_blocks(read_messages(res.out).messages["servo/motor"])
+    timeout_s = cfg.servo.cmd_timeout_frames / cfg.bench.frame_rate_hz
+    after = motor.t * 1e9 > killed["ns"] + (timeout_s + cfg.servo.ramp_s + 0.02) * 1e9
+    before = motor.t * 1e9 < killed["ns"]
+    assert after.any() and np.abs(motor["vcmd_x"][before]).max() > 0
+    assert np.all(motor["vcmd_x"][after] == 0.0) and np.all(motor["vcmd_y"][after] == 0.0)
+    faults = [f.code for f in read_messages(res.out).messages.get("rig/faults", [])]
+    assert "velocity_cmd_timeout" in faults
+
+
+# ----------------------------------------------------------------------------- a rig without controller
+
+@pytest.fixture(scope="module")
+def open_rig(tmp_path_factory):
+    """bench, servo, target and recorder up (no controller: the tests play it)."""
+    base = free_base_port()
+    cfg = rig_cfg(base, bench={"camera": {"backend": "ideal"}})
+    d = tmp_path_factory.mktemp("rig")
+    config = d / "rig.toml"
+    config.write_text(to_toml(cfg))
+    sup = Supervisor(["recorder", "bench", "servo", "target"], config, cfg.rig_id, None, d / "rec", d / "logs",
+                     echo=False)
+    sup.start()
+    session = open_session(client_config(None, base))
+    try:
+        wait_live(session, cfg.rig_id, ["recorder", "bench", "servo", "target"], 30.0)
+        yield cfg, sup, session, d
+    finally:
+        session.close()
+        sup.stop()
+
+
+def statuses(session, rig_id, seconds=1.5):
+    sub = session.declare_subscriber(f"rig/{rig_id}/rig/status", zenoh.handlers.FifoChannel(256))
+    latest = {}
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.02)
+            continue
+        st = m.decode(m.ServiceStatus, s.payload.to_bytes())
+        latest[st.service] = st
+    sub.undeclare()
+    return latest
+
+
+def test_nan_and_out_of_limit_commands_never_reach_the_motor(open_rig):
+    cfg, sup, session, d = open_rig
+    rig = cfg.rig_id
+    started = recorder_call(session, rig, "start", {"file": "cmds.mcap"})
+    pub = session.declare_publisher(f"rig/{rig}/controller/velocity_cmd")
+    for i in range(200):
+        v = [math.nan, math.inf, 50.0, -50.0][i % 4]
+        pub.put(m.VelocityCommand(header=m.header(time.time_ns(), i, "intruder"), vx=v, vy=-v).SerializeToString())
+        time.sleep(0.002)
+    time.sleep(0.3)
+    recorder_call(session, rig, "stop")
+    log = read_messages(Path(started["file"]))
+    motor = concat_blocks(log.messages["servo/motor"])
+    assert np.all(np.isfinite(motor["drive_x"])) and np.all(np.isfinite(motor["vcmd_x"]))
+    assert np.abs(motor["drive_x"]).max() <= cfg.servo.drive_limit
+    codes = {f.code for f in log.messages["rig/faults"]}
+    assert "velocity_cmd_not_finite" in codes and "drive_limited" in codes
+
+
+def test_garbage_on_every_key_is_counted_and_nothing_crashes(open_rig):
+    from rig.topics import WIRE
+
+    cfg, sup, session, d = open_rig
+    rig = cfg.rig_id
+    for topic in WIRE:
+        for payload in (b"", b"\xff\xfe garbage", os.urandom(64)):
+            session.put(f"rig/{rig}/{topic}", payload)
+    session.put(f"can/{cfg.services.can_channel}", b"not a CAN frame")
+    time.sleep(1.5)
+    st = statuses(session, rig, 2.5)
+    assert {"bench", "servo", "target", "recorder"} <= set(st)
+    assert all(child.proc.poll() is None for child in sup.children.values())
+    assert st["servo"].undecodable > 0
+
+
+def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
+    cfg, sup, session, d = open_rig
+    started = recorder_call(session, cfg.rig_id, "start", {"file": "sigterm.mcap"})
+    time.sleep(1.5)
+    sup.children["recorder"].proc.send_signal(signal.SIGTERM)
+    assert sup.children["recorder"].proc.wait(15) == 0
+    sup.children["recorder"].restarts = sup.max_restarts
+    log = read_messages(Path(started["file"]))
+    assert not log.truncated and log.warning is None
+    assert log.count("servo/motor") > 10 and log.count("bench/truth") > 10
+    assert "recorder" in log.metadata
+
+
+# ----------------------------------------------------------------------------- systemd notify
+
+def test_a_service_sends_ready_and_watchdog_to_notify_socket(tmp_path):
+    base = free_base_port()
+    cfg = rig_cfg(base)
+    config = tmp_path / "rig.toml"
+    config.write_text(to_toml(cfg))
+    sock_path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(20)
+    env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), WATCHDOG_USEC="400000")
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "serve", "controller", "--config", str(config),
+                             "--rig", cfg.rig_id], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    got: list[str] = []
+    try:
+        deadline = time.monotonic() + 25
+        while time.monotonic() < deadline and not ("READY=1" in got and got.count("WATCHDOG=1") >= 2):
+            got += sock.recv(4096).decode().split("\n")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0
+        while "STOPPING=1" not in got:
+            got += sock.recv(4096).decode().split("\n")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sock.close()
+    assert "READY=1" in got and got.count("WATCHDOG=1") >= 2 and "STOPPING=1" in got
