@@ -17,6 +17,7 @@ scouting is off. Every loop is bounded in count and time.
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import statistics
 import subprocess
@@ -159,6 +160,8 @@ def main() -> None:
         return
     if not (0 < args.frames <= 1_000_000 and 0 < args.latency_frames <= 100_000 and 0 < args.rate <= 20_000):
         raise SystemExit("bench_can: --frames <= 1e6, --latency-frames <= 1e5, --rate <= 20 kHz")
+    load1, _, _ = os.getloadavg()
+    print(f"load average {load1:.1f} on {os.cpu_count()} CPUs (figures swing with load)")
     bench_codec()
     bench_bus(args.frames, args.latency_frames, args.rate)
 

@@ -23,7 +23,8 @@ Per trial (:func:`analyze_log` -> :class:`TrialAnalysis`):
 
 A damaged log is analysed as far as it goes: :func:`read_messages` keeps every complete chunk,
 and the warning here says how much of the trial is missing. If the metadata did not survive,
-the stimulus frequencies are estimated from the target itself (and the warning says so).
+the stimulus frequencies are estimated from the target itself (and the warning says so);
+metadata normally survives truncation, since it is written at the start of the file.
 
 Over several logs, :func:`sweep` collects one ETF curve per loop configuration (controller and
 the loop's settings, the waveform aside), with the exact analytic curve of
@@ -348,6 +349,8 @@ def _contiguous(sig: Signals, warnings: list[str], name: str) -> Signals:
 
 def _loss_note(log: LogContents, covered: float, duration: float | None, complete: bool) -> str:
     what = "damaged log" if log.truncated else "unfinished log"
+    if not any(log.messages.values()):
+        return f"{what}: not one complete chunk, nothing of the trial could be read"
     stop = "" if complete else ", no TRIAL_STOP event"
     if duration:
         lost = max(0.0, 1.0 - covered / float(duration))
@@ -381,7 +384,7 @@ def _axis_stimuli(waveform: dict | None, truth: Signals, settle_s: float, stimul
     if waveform is None and truth.t.size:
         # Metadata lost (damaged log): take the target's strongest spectral line per axis.
         for ax in AXES:
-            f = estimate_frequency(truth.t, truth[f"target_{ax}"], settle_s)
+            f = estimate_frequency(truth.t, truth[f"target_{ax}"])
             if f is not None:
                 out[ax] = ([f], None)
                 warnings.append(f"{ax}: stimulus frequency estimated from the target: {f:g} Hz (metadata lost)")
@@ -402,23 +405,34 @@ def chirp_band(desc: dict, start: float, end: float) -> tuple[float, float]:
     return (min(a, b), max(a, b))
 
 
-def estimate_frequency(t: np.ndarray, x: np.ndarray, settle_s: float) -> float | None:
-    """The strongest line of ``x`` after ``settle_s`` (FFT peak refined on a fine grid), rounded to 4 digits."""
-    sel = t >= settle_s
+def estimate_frequency(t: np.ndarray, x: np.ndarray, start_s: float = 0.05) -> float | None:
+    """The strongest line of ``x`` after ``start_s``: zero-padded FFT peak, refined by a least-squares
+    sine fit (exact for a pure sine, even over a period or two), rounded to 4 significant digits."""
+    from scipy.optimize import minimize_scalar
+
+    sel = t >= start_s
     if np.count_nonzero(sel) < 16:
         return None
     ts, xs = t[sel], x[sel] - np.mean(x[sel])
     if not np.any(xs):
         return None
     dt = ts[1] - ts[0]
-    spec = np.abs(np.fft.rfft(xs))
-    freqs = np.fft.rfftfreq(xs.size, dt)
-    k = int(np.argmax(spec[1:]) + 1)
-    df = freqs[1]
-    grid = np.linspace(max(freqs[k] - df, df / 4), freqs[k] + df, 401)
-    mags = [abs(dft_bin(ts, xs, f)) for f in grid]
-    f = float(grid[int(np.argmax(mags))])
-    return float(f"{f:.4g}")
+    pad = 16 * xs.size
+    spec = np.abs(np.fft.rfft(xs * np.hanning(xs.size), pad))
+    freqs = np.fft.rfftfreq(pad, dt)
+    f0 = float(freqs[int(np.argmax(spec[1:]) + 1)])
+    df = 1.0 / (ts[-1] - ts[0])
+
+    def residual(f: float) -> float:
+        w = 2 * np.pi * f * ts
+        basis = np.column_stack([np.sin(w), np.cos(w), np.ones_like(ts)])
+        coef, *_ = np.linalg.lstsq(basis, xs, rcond=None)
+        r = xs - basis @ coef
+        return float(r @ r)
+
+    best = minimize_scalar(residual, bounds=(max(f0 - df, df / 8), f0 + df), method="bounded",
+                           options={"xatol": 1e-7 * max(f0, 1e-3)})
+    return float(f"{best.x:.4g}")
 
 
 def _common_fundamental(freqs: list[float]) -> float | None:
@@ -733,10 +747,11 @@ def sweep(analyses: Iterable[TrialAnalysis]) -> list[SweepCurve]:
 # ----------------------------------------------------------------------------- text output
 
 def format_trial(a: TrialAnalysis) -> str:
-    lines = [f"{a.trial_id}: {a.controller or '?'}, "
-             + ", ".join(f"{ax} {d.get('type')}" for ax, d in (a.waveform or {}).items())
-             + (f", {a.duration_s:g} s" if a.duration_s else "") + f", analysed after {a.settle_s:g} s"
-             + ("" if a.ok else "  [INCOMPLETE]")]
+    head = [a.controller or "controller unknown"]
+    head += [f"{ax} {d.get('type')}" for ax, d in (a.waveform or {}).items()]
+    head += [f"{a.duration_s:g} s"] if a.duration_s else []
+    head.append(f"analysed after {a.settle_s:g} s")
+    lines = [f"{a.trial_id}: {', '.join(head)}" + ("" if a.ok else "  [INCOMPLETE]")]
     lines.append("  axis  f [Hz]    ETF [dB]  phase [deg]  rms [urad]  peak [urad]  pred rms [urad]")
     for ax, r in a.axes.items():
         if not r.driven:
@@ -780,11 +795,12 @@ def format_sweep(curves: list[SweepCurve]) -> str:
     if not freqs:
         return ""
     labels = [c.label for c in curves]
-    w = max(8, *(len(s) for s in labels))
-    out = ["ETF |E/R| [dB] per loop configuration (measured)", "  f [Hz]  " + "  ".join(f"{s:>{w}}" for s in labels)]
+    widths = [max(7, len(s)) for s in labels]
+    out = ["ETF |E/R| [dB] per loop configuration (measured)",
+           "  f [Hz]  " + "  ".join(f"{s:>{w}}" for s, w in zip(labels, widths))]
     for f in freqs:
         row = []
-        for c in curves:
+        for c, w in zip(curves, widths):
             v = [p.db for p in c.points if math.isclose(p.freq_hz, f)]
             row.append(f"{v[0]:>{w}.1f}" if v else f"{'-':>{w}}")
         out.append(f"  {f:6g}  " + "  ".join(row))

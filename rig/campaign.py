@@ -194,9 +194,6 @@ class Campaign:
     trials: list[TrialSpec]
     criteria: list[Criterion]
 
-    def trial(self, trial_id: str) -> TrialSpec:
-        return next(t for t in self.trials if t.id == trial_id)
-
 
 def _trial_metric(res: dict, metric: str) -> float | None:
     tm = res.get("timing", {})
@@ -424,11 +421,15 @@ def _assign_ids(trials: list[TrialSpec]) -> None:
         raise ConfigError(f"two trials have identical parameters: {dup}")
 
 
+# Loop configuration -> None (accepted) or the rig's reason to refuse it; prepare() costs ~0.2 s.
+_VERDICTS: dict[str, str | None] = {}
+
+
 def _validate_trials(trials: list[TrialSpec]) -> None:
     """Build every config and waveform; check gains and stability once per loop configuration."""
     from rig.trial import prepare
 
-    verdicts: dict[str, str | None] = {}
+    verdicts = _VERDICTS
     for t in trials:
         try:
             cfg = load_config(cli=t.fragment, environ={})
@@ -511,7 +512,8 @@ def _criterion(i: int, c: dict) -> Criterion:
 # ----------------------------------------------------------------------------- workers
 
 def _check_task(path: str, config_json: str) -> tuple[str, Any]:
-    """('complete', analysis dict) or (reason to redo, None) for an existing trial log."""
+    """('complete', analysis dict) or (the reason to redo it, None) for an existing trial log."""
+    from rig import messages as m
     from rig.analyze import analyze_log
     from rig.mcaplog import read_messages
     from rig.topics import EVENTS
@@ -521,8 +523,6 @@ def _check_task(path: str, config_json: str) -> tuple[str, Any]:
     log = read_messages(path)
     if log.warning:
         return "damaged log", None
-    from rig import messages as m
-
     if not any(e.kind == m.EventKind.TRIAL_STOP for e in log.messages.get(EVENTS.name, [])):
         return "no TRIAL_STOP event", None
     if log.metadata.get("trial", {}).get("config_json") != config_json:
@@ -823,7 +823,8 @@ def format_failures(result: CampaignResult) -> list[str]:
     return lines
 
 
-def print_summary(result: CampaignResult, stream: TextIO = sys.stdout) -> None:
+def print_summary(result: CampaignResult, stream: TextIO | None = None) -> None:
+    stream = stream or sys.stdout
     n_checks = sum(len(o.checks) for o in result.outcomes)
     n_bad = sum(not c["ok"] for o in result.outcomes for c in o.checks)
     rate = ""

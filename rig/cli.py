@@ -44,9 +44,9 @@ def _trial_overrides(args: argparse.Namespace) -> dict:
     put("bench.camera.backend", args.camera)
     put("duration_s", args.duration)
     put("seed", args.seed)
-    put("log.frames", args.frames)
-    put("log.frame_decimation", args.frame_decimation)
-    put("log.frame_crop", args.frame_crop)
+    put("log.frames", getattr(args, "frames", None))
+    put("log.frame_decimation", getattr(args, "frame_decimation", None))
+    put("log.frame_crop", getattr(args, "frame_crop", None))
     return merge(cli, parse_set(args.set or []))
 
 

@@ -150,7 +150,7 @@ class ServicesConfig:
     camera_device: str = "0"             # opencv: V4L2 index or a video file
     camera_fps: float | None = None
     camera_exposure: float | None = None
-    target_can_rate_hz: float = 1000.0   # target-mirror setpoint frames per second
+    target_can_rate_hz: float = 500.0    # target-mirror setpoint frames per second (the mirror smooths them)
     host_tick_hz: float = 1000.0         # how often service hosts wake up
     recorder_dir: str = "recordings"     # where the recorder writes one MCAP per trial
     base_port: int = 7447                # default loopback port plan (rig/zenoh_session.py)

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, make_reader
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -184,8 +185,8 @@ def read_messages(path: str | Path, topics: set[str] | None = None) -> LogConten
     out = LogContents(path, truncated=True)
     try:
         with open(path, "rb") as fh:
-            reader = NonSeekingReader(fh, validate_crcs=True)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
+            # Records one by one: metadata sits at the start of the file and survives truncation.
+            for schema, channel, message in _stream(StreamReader(fh, validate_crcs=True), out):
                 _collect(out, schema, channel, message, topics)
     except Exception as exc:  # noqa: BLE001 - any damage ends the stream; report it, keep what was read
         out.warning = (f"{path}: damaged log ({type(first_error).__name__}: {first_error}); "
@@ -193,6 +194,26 @@ def read_messages(path: str | Path, topics: set[str] | None = None) -> LogConten
     else:
         out.warning = f"{path}: log has no index ({first_error}); read sequentially"
     return out
+
+
+def _stream(reader: StreamReader, out: LogContents):
+    """Every complete record in file order: messages (with their schema and channel), and the
+    Metadata records the message iterators skip."""
+    from mcap.records import Channel, Message, Metadata, Schema
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    for record in reader.records:
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Metadata):
+            out.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Message):
+            ch = channels.get(record.channel_id)
+            if ch is not None:
+                yield schemas.get(ch.schema_id), ch, record
 
 
 def _collect(out: LogContents, schema, channel, message, topics: set[str] | None) -> None:

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,7 @@ class VelocityLoopDesign:
                 f"GM {self.gain_margin_db:.1f} dB, |V| -3 dB at {self.bandwidth_hz:.0f} Hz, peak {self.peak_db:.1f} dB")
 
 
+@functools.lru_cache(maxsize=64)
 def design_velocity_loop(rate_hz: float, crossover_hz: float | None = None, **plant) -> VelocityLoopDesign:
     """Design C_v = K (1 + w_i/s)^2 for the loop rate and report the sampled loop's margins."""
     dt = 1.0 / rate_hz

@@ -396,6 +396,9 @@ def _sweep_table(curves: list[SweepCurve]) -> str:
             + "".join(rows) + "</table>")
 
 
+_STATUS = {"skipped": "complete (earlier run)", "ran": "ran"}
+
+
 def _trial_table(analyses: list[TrialAnalysis], index: dict | None) -> str:
     by_id = {r["id"]: r for r in (index or {}).get("trials", [])}
     head = ("<tr><th>trial</th><th>controller</th><th>status</th><th>pass</th><th>axis</th><th>f [Hz]</th>"
@@ -413,7 +416,7 @@ def _trial_table(analyses: list[TrialAnalysis], index: dict | None) -> str:
         for ax in axes:
             for p in ax.points or [None]:
                 lead = (f"<td class='l'>{_e(a.trial_id)}</td><td class='l'>{_e(a.controller)}</td>"
-                        f"<td class='l'>{_e(r.get('status', ''))}</td><td>{'yes' if ok else 'NO'}</td>") if first else \
+                        f"<td class='l'>{_e(_STATUS.get(r.get('status', ''), r.get('status', '')))}</td><td>{'yes' if ok else 'NO'}</td>") if first else \
                     "<td></td><td></td><td></td><td></td>"
                 tm = a.timing
                 tail = (f"<td>{_num(tm.frame_latency.mean if tm.frame_latency else None, '.2f')}</td>"

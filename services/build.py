@@ -55,9 +55,9 @@ def build_host(ctx: ServiceContext) -> ServiceHost:
     return builder(ctx)
 
 
-def _host(ctx: ServiceContext, node, links=None, **kw) -> ServiceHost:
-    return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, ctx.cfg.services.host_tick_hz, links or {},
-                       ctx.notifier, **kw)
+def _host(ctx: ServiceContext, node, links=None, tick_hz: float | None = None, **kw) -> ServiceHost:
+    return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, tick_hz or ctx.cfg.services.host_tick_hz,
+                       links or {}, ctx.notifier, **kw)
 
 
 def _bench(ctx: ServiceContext) -> ServiceHost:
@@ -95,9 +95,13 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
         seen["n"] = gyro.received
         return fresh
 
+    last_frame = {"seq": None}
+
     def latency(topic, msg, now):
-        # Frame-to-command: the frame reached the camera service -> its command reached the servo.
-        if topic == VELOCITY_CMD.name and msg.frame_available_ns:
+        # Frame-to-command: the frame reached the camera service -> the first command computed from
+        # it reached the servo (later commands reuse the same frame and say nothing about latency).
+        if topic == VELOCITY_CMD.name and msg.frame_available_ns and msg.frame_seq != last_frame["seq"]:
+            last_frame["seq"] = msg.frame_seq
             return now - msg.frame_available_ns
         return None
 
@@ -119,7 +123,9 @@ def _target(ctx: ServiceContext) -> ServiceHost:
     node = Target(wf, cfg.bench.physics_rate_hz, cfg.log.block_s, wait_for_start=True)
     port = can_port(ctx)
     player = SetpointPlayer(port, cfg.services.target_can_rate_hz)
-    return _host(ctx, node, {LINK_TARGET.name: player}, extra_status=lambda: {"armed": node.armed})
+    # The target wakes as often as it sends setpoints, no more: CPU is shared with five other services.
+    return _host(ctx, node, {LINK_TARGET.name: player}, tick_hz=cfg.services.target_can_rate_hz,
+                 extra_status=lambda: {"armed": node.armed})
 
 
 def _camera(ctx: ServiceContext) -> ServiceHost:

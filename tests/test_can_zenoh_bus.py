@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator
 from importlib.metadata import entry_points
@@ -23,7 +24,6 @@ from drivers.can.bus import open_bus
 from drivers.can.codec import CanCodec
 from drivers.can.zenoh_bus import (
     HEADER_SIZE,
-    MAGIC,
     ZenohCanBus,
     default_zenoh_config,
     encode_frame,
@@ -105,6 +105,15 @@ def test_own_frames_are_not_echoed_back(pair) -> None:
     assert a.recv(0.1) is None
 
 
+def test_python_can_filters_apply(pair) -> None:
+    a, b = pair
+    b.set_filters([{"can_id": 0x110, "can_mask": 0x7F0, "extended": False}])
+    for arb in (0x100, 0x110, 0x11F, 0x120, 0x115):
+        a.send(can.Message(arbitration_id=arb, data=b"", is_extended_id=False))
+    assert [m.arbitration_id for m in recv_n(b, 3, 3.0)] == [0x110, 0x11F, 0x115]
+    assert b.recv(0.05) is None
+
+
 def test_a_burst_of_5000_frames_arrives_complete_and_in_order(pair) -> None:
     a, b = pair
     n = 5000
@@ -117,6 +126,70 @@ def test_a_burst_of_5000_frames_arrives_complete_and_in_order(pair) -> None:
     assert [m.arbitration_id for m in got[:8]] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106, 0x100]
     assert b.lost == 0 and not b.rejected
     assert elapsed < 5.0, f"5000 frames took {elapsed:.2f} s"
+
+
+def test_polling_with_timeout_zero_gets_every_frame_in_order_without_a_reader_thread(pair) -> None:
+    a, b = pair
+    n = 2000
+    for i in range(n):
+        a.send(can.Message(arbitration_id=0x300, data=i.to_bytes(2, "little"), is_extended_id=False))
+    got: list[int] = []
+    deadline = time.monotonic() + 5.0
+    while len(got) < n and time.monotonic() < deadline:  # a service's tick loop
+        while (msg := b.recv(timeout=0)) is not None:
+            got.append(int.from_bytes(msg.data, "little"))
+        time.sleep(0.001)
+    assert got == list(range(n))
+    assert not [t for t in threading.enumerate() if t.name == f"zenoh-can-rx {b.key}"]
+    # A first blocking recv switches to the reader thread; order and content carry on.
+    a.send(can.Message(arbitration_id=0x300, data=n.to_bytes(2, "little"), is_extended_id=False))
+    msg = b.recv(2.0)
+    assert msg is not None and int.from_bytes(msg.data, "little") == n
+    assert [t for t in threading.enumerate() if t.name == f"zenoh-can-rx {b.key}"]
+
+
+def test_a_slow_reader_with_a_tiny_queue_loses_nothing(endpoint: str) -> None:
+    channel, n = f"slow{free_port()}", 20000
+    fast = can.Bus(interface="zenoh", channel=channel, listen=[endpoint], ignore_config=True)
+    slow = can.Bus(interface="zenoh", channel=channel, connect=[endpoint], rx_queue_size=64, ignore_config=True)
+    try:
+        assert fast.wait_for_peers(5.0) and slow.wait_for_peers(5.0)
+
+        def blast() -> None:
+            for i in range(n):
+                fast.send(can.Message(arbitration_id=0x200, data=i.to_bytes(4, "little"), is_extended_id=False))
+
+        sender = threading.Thread(target=blast, daemon=True)
+        sender.start()
+        time.sleep(0.3)  # the reader sleeps while 300x its 64-frame queue is sent
+        got = recv_n(slow, n, 10.0)
+        sender.join(5.0)
+        assert not sender.is_alive()
+    finally:
+        fast.shutdown()
+        slow.shutdown()
+    assert [int.from_bytes(m.data, "little") for m in got] == list(range(n))
+    assert slow.lost == 0
+
+
+def test_shutdown_from_another_thread_ends_a_blocking_recv(endpoint: str) -> None:
+    bus = can.Bus(interface="zenoh", channel="blocking", listen=[endpoint], ignore_config=True)
+    outcome: list[BaseException | None] = []
+
+    def wait_forever() -> None:
+        try:
+            bus.recv()
+            outcome.append(None)
+        except can.CanOperationError as e:
+            outcome.append(e)
+
+    waiter = threading.Thread(target=wait_forever, daemon=True)
+    waiter.start()
+    time.sleep(0.05)
+    bus.shutdown()
+    waiter.join(2.0)
+    assert not waiter.is_alive()
+    assert outcome and isinstance(outcome[0], can.CanOperationError)
 
 
 def test_garbage_on_the_bus_key_is_counted_and_skipped_not_raised(pair, endpoint: str) -> None:
@@ -263,6 +336,40 @@ def test_open_bus_zenoh_goes_through_python_can(endpoint: str) -> None:
         assert isinstance(bus, ZenohCanBus) and bus.key == "can/viaopen"
     finally:
         bus.shutdown()
+
+
+def test_peers_counts_buses_joining_and_leaving(pair, endpoint: str) -> None:
+    a, b = pair
+    assert a.peers() == 1
+    c = can.Bus(interface="zenoh", channel=a.channel, connect=[endpoint], ignore_config=True)
+    try:
+        assert a.wait_for_peers(5.0, count=2)
+    finally:
+        c.shutdown()
+    deadline = time.monotonic() + 5.0
+    while a.peers() != 1 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert a.peers() == 1
+
+
+FORGETFUL = textwrap.dedent(
+    """
+    import sys, can
+    bus = can.Bus(interface="zenoh", channel="forgot", listen=[sys.argv[1]], ignore_config=True)
+    if sys.argv[2] == "blocking":
+        bus.recv(0.01)  # starts the reader thread
+    print("bye")  # no shutdown: the atexit hook must close the bus, and the process must end
+    """
+)
+
+
+@pytest.mark.parametrize("mode", ["polling", "blocking"])
+def test_a_process_that_never_shuts_its_bus_down_still_exits(endpoint: str, mode: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-c", FORGETFUL, endpoint, mode], capture_output=True, text=True, timeout=20
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "bye"
 
 
 CHILD = textwrap.dedent(

@@ -31,8 +31,9 @@ counted by reason (``rejected`` for received frames, ``encode_rejected`` for out
 counter gaps give ``lost_frames(name)``. A codec keeps per-message counter state, so use one
 codec per sending/receiving context (it is not thread-safe).
 
-Cost on this machine: encode ~3 us, decode ~2.5 us per frame (cantools does the bit packing; the
-range checks here replace cantools' slower strict mode).
+Cost on this machine: encode ~4.5 us (can.Message included), decode ~2.7 us per frame. cantools
+does the bit packing; the range checks here replace cantools' strict mode, which alone costs
+~3.5 us more per encode and misses NaN.
 """
 
 from __future__ import annotations

@@ -13,11 +13,11 @@ Semantics, and why:
 
 * Lossless and ordered per sender: the publisher is ``RELIABLE`` with congestion control
   ``BLOCK`` (Zenoh's default ``DROP`` loses frames silently when a queue fills). Receiving goes
-  through a bounded :class:`zenoh.handlers.FifoChannel` (no work on Zenoh's receive thread); when
-  a reader falls behind by ``rx_queue_size`` frames, back-pressure slows the senders down instead
-  of dropping. So every bus must be read (or shut down): an unread bus eventually stalls the
-  senders, as an unacknowledged frame would on a real bus. Every frame carries the sender's id
-  and a sequence number; gaps are counted in ``lost`` (0 unless Zenoh misbehaves).
+  through a bounded :class:`zenoh.handlers.FifoChannel` (no work on Zenoh's receive thread);
+  when a reader falls behind by ``rx_queue_size`` frames, back-pressure slows the senders down
+  instead of dropping. So every bus must be read (or shut down): an unread bus eventually
+  stalls the senders, as an unacknowledged frame would on a real bus. Every frame carries the
+  sender's id and a sequence number; gaps are counted in ``lost`` (0 unless Zenoh misbehaves).
 * A bus never receives its own frames (``Locality.REMOTE`` on both ends), like SocketCAN
   without ``receive_own_messages``.
 * ``Message.timestamp`` of a received frame is the sender's ``time.time()`` at ``send``: the
@@ -43,9 +43,17 @@ Wire format (little-endian, 24-byte header + data)::
 
 flags: bit0 extended id, bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI.
 
-Waiting in :meth:`recv` polls the FIFO with short sleeps (20 us, growing to 0.5 ms once idle
-for 5 ms): Zenoh's ``recv()`` has no timeout, and a helper thread blocked in it cannot be
-stopped safely. Measured cost: a few tens of us of latency, no busy loop.
+Receiving, two paths, chosen by how the bus is used:
+
+* ``recv(timeout=0)`` (a service polling once per tick) reads Zenoh's FIFO directly with
+  ``try_recv``: no thread, no wake-up per frame.
+* The first ``recv`` that may wait starts one reader thread for the bus. It blocks in the FIFO's
+  ``recv()`` (GIL released: an idle bus costs no CPU, a frame wakes it at once) and only moves
+  payloads into a bounded queue; parsing stays in the caller. From then on every ``recv`` reads
+  that queue, so frame order is kept. Zenoh's ``recv()`` has no timeout, hence the thread;
+  polling the FIFO with sleeps instead cost ~4 % of a core per idle waiting bus and ~30 % while
+  waiting between 1 kHz frames on this VM. A reader left inside Zenoh at interpreter exit would
+  abort the process, so buses not shut down are closed by an ``atexit`` hook.
 """
 
 from __future__ import annotations
@@ -62,7 +70,7 @@ import struct
 import threading
 import time
 import weakref
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -202,7 +210,7 @@ def encode_frame(msg: can.Message, sender: int, seq: int, timestamp: float) -> b
     return _HEADER.pack(MAGIC, VERSION, flags, msg.dlc, msg.arbitration_id, sender, seq, timestamp) + bytes(msg.data)
 
 
-def _read_loop(sub: zenoh.Subscriber, rxq: queue.Queue[bytes], closing: threading.Event, name: str) -> None:
+def _read_loop(sub: zenoh.Subscriber, rxq: queue.Queue[bytes | None], closing: threading.Event, name: str) -> None:
     """Reader thread of a bus: move payloads from Zenoh's FIFO to the bus's queue, nothing else.
 
     It blocks in ``recv()`` with the GIL released, so an idle bus costs no CPU and a frame
@@ -229,6 +237,22 @@ def _read_loop(sub: zenoh.Subscriber, rxq: queue.Queue[bytes], closing: threadin
         log.exception("reader of %s stopped", name)
 
 
+def _token_tracker(keys: set[str], lock: threading.Lock, own: str) -> Callable[[zenoh.Sample], None]:
+    """Liveliness callback keeping ``keys`` = the tokens of the other buses on a channel."""
+
+    def on_token(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key == own:
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                keys.add(key)
+            else:
+                keys.discard(key)
+
+    return on_token
+
+
 class ZenohCanBus(can.BusABC):
     """A python-can bus whose frames travel over Zenoh between processes.
 
@@ -241,7 +265,8 @@ class ZenohCanBus(can.BusABC):
         :func:`default_zenoh_config`); ``[]`` means none.
     :param mode: Zenoh mode, ``"peer"`` (default) or ``"client"`` (through a router).
     :param fd: accept CAN FD frames (the rig's DBC is classic; default False).
-    :param rx_queue_size: capacity of the receive FIFO, in frames.
+    :param rx_queue_size: capacity of the receive FIFO, in frames (the reader thread's queue,
+        once started, holds as many again).
     :param can_filters: python-can filters, applied in software.
     """
 
@@ -290,6 +315,7 @@ class ZenohCanBus(can.BusABC):
         self._send_lock = threading.Lock()
         self._next_seq: dict[int, int] = {}
         self._peer_keys: set[str] = set()
+        self._peer_lock = threading.Lock()
 
         #: Received payloads skipped, by reason (``short``, ``bad_magic``, ``bad_version``, ...).
         self.rejected: collections.Counter[str] = collections.Counter()
@@ -312,31 +338,39 @@ class ZenohCanBus(can.BusABC):
             )
             self._sub = self._session.declare_subscriber(
                 self.key,
-                zenoh.handlers.FifoChannel(min(rx_queue_size, 1024)),
+                zenoh.handlers.FifoChannel(rx_queue_size),
                 allowed_origin=zenoh.Locality.REMOTE,
             )
             # Declared after the subscriber, so a peer that sees the token also knows the
             # subscriber (declarations travel in order): wait_for_peers counts these.
-            self._token = self._session.liveliness().declare_token(f"{self._nodes_key}/{self.sender_id:08x}")
+            own_token = f"{self._nodes_key}/{self.sender_id:08x}"
+            self._token = self._session.liveliness().declare_token(own_token)
             # Tokens appear (PUT) and vanish (DELETE) as buses come and go; history=True also
-            # reports those already there. Drained by peers(), never worked on in Zenoh's thread.
+            # reports those already there. A callback, not a FIFO: nobody may ever drain a FIFO
+            # of these, and a full FifoChannel would block Zenoh's receive thread. The work is a
+            # set update, so it runs right on Zenoh's thread (indirect=False): an indirect
+            # callback gets a non-daemon Python thread that keeps the interpreter from exiting.
+            # The closure holds no reference to the bus.
             self._nodes_sub = self._session.liveliness().declare_subscriber(
-                f"{self._nodes_key}/*", zenoh.handlers.FifoChannel(1024), history=True
+                f"{self._nodes_key}/*",
+                zenoh.handlers.Callback(_token_tracker(self._peer_keys, self._peer_lock, own_token), indirect=False),
+                history=True,
             )
         except zenoh.ZError as e:
             self._session.close()
             raise can.CanInitializationError(f"cannot declare Zenoh CAN bus {self.key!r}: {e}") from e
-        self._rxq: queue.Queue[bytes] = queue.Queue(maxsize=rx_queue_size)
+        self._rx_queue_size = rx_queue_size
+        # Created by the first recv() that may wait (see _start_reader).
+        self._rxq: queue.Queue[bytes | None] | None = None
+        self._reader: threading.Thread | None = None
+        self._reader_lock = threading.Lock()
         self._closing = threading.Event()
-        self._reader = threading.Thread(
-            target=_read_loop,
-            args=(self._sub, self._rxq, self._closing, self.channel_info),
-            name=f"zenoh-can-rx {self.key}",
-            daemon=True,
-        )
-        super().__init__(channel=channel, can_filters=can_filters)
+        try:
+            super().__init__(channel=channel, can_filters=can_filters)
+        except Exception:
+            self._session.close()
+            raise
         _OPEN_BUSES.add(self)
-        self._reader.start()
 
     # ---------------------------------------------------------------- send
 
@@ -359,16 +393,8 @@ class ZenohCanBus(can.BusABC):
 
     def peers(self) -> int:
         """Number of other buses on this channel that this one currently reaches."""
-        own = f"{self._nodes_key}/{self.sender_id:08x}"
-        while (sample := self._nodes_sub.try_recv()) is not None:
-            key = str(sample.key_expr)
-            if key == own:
-                continue
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._peer_keys.add(key)
-            else:
-                self._peer_keys.discard(key)
-        return len(self._peer_keys)
+        with self._peer_lock:
+            return len(self._peer_keys)
 
     def wait_for_peers(self, timeout: float = 5.0, count: int = 1) -> bool:
         """Wait until ``count`` other buses on this channel are reachable; False on timeout.
@@ -445,25 +471,63 @@ class ZenohCanBus(can.BusABC):
             is_rx=True,
         )
 
+    def _start_reader(self) -> queue.Queue[bytes | None]:
+        with self._reader_lock:
+            if self._rxq is None:
+                rxq: queue.Queue[bytes | None] = queue.Queue(maxsize=self._rx_queue_size)
+                reader = threading.Thread(
+                    target=_read_loop,
+                    args=(self._sub, rxq, self._closing, self.channel_info),
+                    name=f"zenoh-can-rx {self.key}",
+                    daemon=True,
+                )
+                reader.start()
+                self._reader, self._rxq = reader, rxq
+            return self._rxq
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
-        get = self._rxq.get
+        rxq = self._rxq
+        if rxq is None:
+            if timeout is not None and timeout <= 0:
+                return self._recv_direct(), False
+            # From now on the reader thread is the only user of the FIFO, so order is kept.
+            rxq = self._start_reader()
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            if self._is_shutdown:
+                raise can.CanOperationError(f"{self.channel_info} is shut down")
             try:
-                if timeout is not None and timeout <= 0:
-                    payload = self._rxq.get_nowait()
+                if deadline is None:
+                    payload = rxq.get()
                 else:
-                    left = None if deadline is None else max(0.0, deadline - time.monotonic())
-                    payload = get(timeout=left) if left is None or left > 0 else self._rxq.get_nowait()
+                    left = deadline - time.monotonic()
+                    payload = rxq.get(timeout=left) if left > 0 else rxq.get_nowait()
             except queue.Empty:
                 return None, False
+            if payload is None:  # shutdown() woke us: the check at the top raises
+                continue
             msg = self._parse(payload)
             if msg is not None:
                 self.received += 1
                 return msg, False
             # Malformed (counted in _parse): keep waiting within the same deadline.
+
+    def _recv_direct(self) -> can.Message | None:
+        """Non-blocking read straight from Zenoh's FIFO, for callers that poll once per tick."""
+        try_recv = self._sub.try_recv
+        while True:
+            try:
+                sample = try_recv()
+            except zenoh.ZError as e:
+                raise can.CanOperationError(f"receive on {self.channel_info} failed: {e}") from e
+            if sample is None:
+                return None
+            msg = self._parse(sample.payload.to_bytes())
+            if msg is not None:
+                self.received += 1
+                return msg
 
     # ---------------------------------------------------------------- shutdown
 
@@ -485,6 +549,12 @@ class ZenohCanBus(can.BusABC):
         reader = getattr(self, "_reader", None)
         if reader is not None and reader is not threading.current_thread():
             reader.join(timeout=2.0)
+        rxq = getattr(self, "_rxq", None)
+        if rxq is not None:
+            try:
+                rxq.put_nowait(None)  # wake a recv() blocked in another thread
+            except queue.Full:
+                pass  # a waiter finds frames, then sees the shutdown
 
     @property
     def stats(self) -> dict[str, int]:

@@ -1,0 +1,67 @@
+"""The distributed rig on this machine: latency, on-time cycles and lost messages.
+
+    python bench/bench_distributed.py [--duration 10] [--camera synthetic|ideal]
+
+Runs a real-time two-axis DCCC trial across the services (separate processes, Zenoh on
+loopback, the velocity loop closed at 1 kHz over the CAN-over-Zenoh bus) and prints, from the
+recorded MCAP: frame-to-command latency (frame received by the camera service -> first velocity
+command computed from it received by the servo; measured by the servo from the command header's
+frame_available_ns) p50/p99, the fraction of on-time 1 kHz velocity-loop cycles, tick jitter per
+service, messages lost (publisher sequence gaps seen by the recorder, CAN frames lost, payloads
+undecodable), and the tracking error against the in-process trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from rig.analysis import db
+from rig.config import load_config
+from rig.distributed import distributed_defaults, run_distributed
+from rig.mcaplog import read_messages
+from rig.trial import prepare, run_trial
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--camera", default="synthetic", choices=("synthetic", "ideal"))
+    ap.add_argument("--freq", default="0.5")
+    args = ap.parse_args()
+    cfg = load_config(cli={"duration_s": args.duration, "bench": {"camera": {"backend": args.camera}},
+                           "waveform": {"name": "sine", "params": {"amplitude": "1mrad", "freq": args.freq}}},
+                      environ={})
+    cfg = distributed_defaults(cfg)
+    prep = prepare(cfg)
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_distributed(prep, Path(tmp) / "bench.mcap", log_dir=Path(tmp) / "logs")
+        log = read_messages(res.out)
+    last = {}
+    for st in log.messages.get("rig/status", []):
+        if st.state == "running":
+            last[st.service] = st
+    servo = last["servo"]
+    servo_extra = json.loads(servo.json or "{}")
+    print(f"{args.duration:g} s real-time distributed DCCC trial, camera {args.camera}, "
+          f"servo at {cfg.servo.rate_hz:g} Hz over CAN-over-Zenoh")
+    print(f"frame-to-command latency p50 {servo.latency_p50_us / 1e3:.2f} ms, p99 {servo.latency_p99_us / 1e3:.2f} ms "
+          f"(goal p99 < 1 ms)")
+    print(f"velocity-loop cycles on time: {100 * servo.on_time:.2f} % (goal >= 99 %)")
+    print("tick lateness p50/p99 [us]: " + ", ".join(f"{k} {v.jitter_p50_us:.0f}/{v.jitter_p99_us:.0f}"
+                                                   for k, v in sorted(last.items())))
+    rec = res.recorder
+    undecodable = sum(v.undecodable for v in last.values())
+    print(f"lost: {rec.get('missing', 0)} messages (sequence gaps at the recorder), {undecodable} undecodable; "
+          f"servo faults {servo_extra.get('faults', {})}")
+    local = run_trial(prep)
+    for ax in ("x", "y"):
+        d, l = res.metrics.axes[ax], local.metrics.axes[ax]
+        print(f"axis {ax}: rms error distributed {d.rms * 1e6:.2f} urad vs in-process {l.rms * 1e6:.2f} urad "
+              f"({db(d.rms / l.rms):+.2f} dB); ETF {d.etf_db:.2f} vs {l.etf_db:.2f} dB")
+
+
+if __name__ == "__main__":
+    main()
