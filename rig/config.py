@@ -62,7 +62,13 @@ class ControllerConfig:
     cp: float | None = None              # C_p (= k), 1/s
     ff_T_s: float | None = None          # T of F = 1/(1 + T s), s
     velocity_limit: float = 0.5          # rad/s, clamp on the velocity command
-    frame_timeout_frames: float = 3.0    # no usable frame for this long: stop correcting (e = 0, no prediction)
+    frame_timeout_frames: float = 10.0   # no usable frame for this long: stop correcting (e = 0, no prediction)
+    # Where the frame delay comes from: "model" = tau_m (the paper's Smith predictor, and what its
+    # mismatch study varies), "stamp" = measured per frame from the frame's exposure stamp (needs
+    # the camera's clock: same host, or PTP/NTP), robust to delivery jitter across processes.
+    delay_source: str = "model"
+    home_gain: float = 2.0               # 1/s: return to home (0) while the target is lost
+    max_delay_s: float = 0.5             # stamp mode: longest delay the model history covers
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
 
     @property
@@ -310,7 +316,10 @@ def _validate(obj: Any, where: str) -> None:
             raise ConfigError(f"unknown controller {obj.kind!r} (valid: {', '.join(CONTROLLERS)})")
         object.__setattr__(obj, "kind", kind)
         _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit", "frame_timeout_frames")
-        _positive(obj, where, "delay_uncertainty")
+        _positive(obj, where, "delay_uncertainty", "max_delay_s")
+        _positive(obj, where, "home_gain", allow_zero=True)
+        if obj.delay_source not in ("model", "stamp"):
+            raise ConfigError(f"{where}delay_source must be 'model' or 'stamp', got {obj.delay_source!r}")
     elif isinstance(obj, KalmanConfig):
         _positive(obj, where, "meas_std", "jerk_std")
         if obj.propagate not in ("tick", "frame"):

@@ -56,6 +56,12 @@ class DelayTaps:
     w1: float
 
     @staticmethod
+    def of_ns(tau_ns: int, dt_ns: int) -> "DelayTaps":
+        q, rem = divmod(tau_ns, dt_ns)
+        phi = rem / dt_ns
+        return DelayTaps(q, 1.0 - phi, phi)
+
+    @staticmethod
     def of(tau_s: float, dt_s: float) -> "DelayTaps":
         ticks = tau_s / dt_s
         q = math.floor(ticks + 1e-9)
@@ -85,7 +91,12 @@ class Controller:
         self.kalman = [TrajectoryPredictor(cfg.kalman, frame_T) for _ in range(AXES)]
         self.ff = ([FloatStepper(feedforward_filter(self.gains.ff_T_s, self.dt)) for _ in range(AXES)]
                    if cfg.uses_feedforward else None)
+        self.by_stamp = cfg.delay_source == "stamp"
+        self.delay_ns = self.tau_m_ns          # the delay in use: tau_m, or the last frame's measured one
+        self.max_delay_ns = round(cfg.max_delay_s * 1e9)
         depth = self.taps.q + 2
+        if self.by_stamp:
+            depth = max(depth, self.max_delay_ns // self.period_ns + 2)
         self.ym = [0.0] * AXES
         self.hist = [deque([0.0] * depth, maxlen=depth) for _ in range(AXES)]  # hist[0] = y_m now
         self.e_held = [0.0] * AXES
@@ -117,7 +128,19 @@ class Controller:
             if f:
                 outs.append(f)
             return
-        t_meas = t_ns - self.tau_m_ns
+        if self.by_stamp:
+            # The frame says when it was exposed: that is the measurement time, and the model output
+            # to add is the one of that instant, however late the frame came.
+            d = t_ns - msg.header.stamp_ns
+            if d < 0 or d > self.max_delay_ns:
+                f = self.faults.record(t_ns, "frame_delay_out_of_range", f"frame {msg.frame_seq}: delay {d / 1e6:.1f} ms",
+                                       m.Severity.WARNING)
+                if f:
+                    outs.append(f)
+                d = min(max(d, 0), self.max_delay_ns)
+            self.delay_ns = d
+            self.taps = DelayTaps.of_ns(d, self.period_ns)
+        t_meas = t_ns - self.delay_ns
         if self.stale:  # re-acquired after a loss: the filter starts afresh from this frame
             for kf in self.kalman:
                 kf.initialised = False
@@ -169,10 +192,16 @@ class Controller:
             if kind == "dual":
                 u = cp * e
             else:
-                t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.tau_m_ns
+                t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
                 if kind in ("sp_tp", "dccc") and kf.initialised and not stale:
                     rhat = kf.position_at(t_pred)
-                u = cp * (rhat - ym)
+                if stale:
+                    # Target lost: bring the mirror slowly back to its home (boresight 0), where the
+                    # spot is expected to reappear, instead of holding it wherever the loss left it.
+                    rhat = 0.0
+                    u = self.cfg.home_gain * (0.0 - ym)
+                else:
+                    u = cp * (rhat - ym)
                 if self.ff is not None:
                     if kf.initialised and not stale:
                         vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity

@@ -145,10 +145,17 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     return DistributedResult(metrics, out, summary, wall, shifted, origin)
 
 
-def distributed_defaults(cfg):
-    """The velocity loop closed across processes runs at 1 kHz unless configured otherwise."""
+def distributed_defaults(cfg, quiet: bool = False):
+    """Defaults for a rig across processes, where the in-process defaults were left unchanged:
+    the velocity loop closes at 1 kHz (across processes, over CAN), and the controller takes the
+    frame delay from the frames' exposure stamps (delivery across processes jitters)."""
+    notes = []
     if cfg.servo.rate_hz == 5000.0:
-        print("rig: note: distributed run: servo.rate_hz = 1000 (the velocity loop closes across processes)",
-              file=sys.stderr)
-        return dataclasses.replace(cfg, servo=dataclasses.replace(cfg.servo, rate_hz=1000.0))
+        cfg = dataclasses.replace(cfg, servo=dataclasses.replace(cfg.servo, rate_hz=1000.0))
+        notes.append("servo.rate_hz = 1000")
+    if cfg.controller.delay_source == "model":
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, delay_source="stamp"))
+        notes.append("controller.delay_source = stamp")
+    if notes and not quiet:
+        print(f"rig: note: distributed run: {', '.join(notes)} (set them to override)", file=sys.stderr)
     return cfg

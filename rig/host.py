@@ -7,7 +7,9 @@ Like ros2_control's loop, the host does read -> update -> write around a pure no
   not decode is counted and logged with its key, never fatal;
 * update: ``node.step(t_ns, inbox)`` at every scheduled time that is due (a 5 kHz physics node
   on a 1 kHz host wake-up steps five times: its simulated time stays on its own grid), or, for
-  an event-driven node (period 0), whenever input arrived;
+  an event-driven node (period 0), whenever input arrived, or, with ``trigger``, whenever input
+  arrived on that topic (the servo runs on each gyro frame, like a sensor-triggered drive).
+  Input wakes the loop at once (callbacks set an event), so reacting costs no tick of waiting;
 * write: schema messages go out on ``rig/<rig-id>/<topic>`` with the node's exact bytes (held
   until ``deliver_ns`` when the node asks), link outputs go to their driver.
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 import heapq
 import json
 import logging
+import queue
 import signal
 import threading
 import time
@@ -75,7 +78,8 @@ class ServiceHost:
                  links: dict[str, Link] | None = None, notifier=None,
                  latency: Callable[[str, Any, int], int | None] | None = None,
                  on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
-                 on_stop: Callable[[], None] | None = None, reliable_topics: frozenset[str] = frozenset()) -> None:
+                 on_stop: Callable[[], None] | None = None, reliable_topics: frozenset[str] = frozenset(),
+                 trigger: str | None = None) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -93,9 +97,13 @@ class ServiceHost:
         self._order = 0
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: dict[str, Any] = {}
+        self._queues: dict[str, deque] = {}
+        self.wake = threading.Event()      # set by input callbacks: the loop reacts at once
+        self.trigger = trigger
         self._status_seq = 0
         self._fault_seq = 0
         self._reliable = reliable_topics
+        self._bulk: BackgroundPublisher | None = None
         self.started_ns = 0
 
     # -- wiring -----------------------------------------------------------------------
@@ -105,9 +113,11 @@ class ServiceHost:
     def _publisher(self, topic: str) -> zenoh.Publisher:
         pub = self._pubs.get(topic)
         if pub is None:
-            # Commands and recorded data must never be dropped silently: BLOCK instead of DROP.
+            # Commands and recorded data must never be dropped silently: BLOCK instead of DROP; the
+            # control path goes first in Zenoh's queues, bulk data last.
             pub = self.session.declare_publisher(self.key(topic), congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 reliability=zenoh.Reliability.RELIABLE)
+                                                 reliability=zenoh.Reliability.RELIABLE,
+                                                 priority=priority_of(topic))
             self._pubs[topic] = pub
         return pub
 
@@ -117,22 +127,35 @@ class ServiceHost:
                 continue
             if topic not in WIRE:
                 raise ValueError(f"{self.service}: no driver link and no wire topic for {topic!r}")
-            self._subs[topic] = self.session.declare_subscriber(self.key(topic), zenoh.handlers.FifoChannel(8192))
+            self._subs[topic] = self.session.declare_subscriber(self.key(topic), self._on_sample(topic))
+        for link in self.links.values():
+            wake_on = getattr(link, "wake_on", None)
+            if wake_on is not None:
+                wake_on(self.wake)
         self._token = self.session.liveliness().declare_token(f"rig/{self.rig_id}/{self.service}")
+
+    def _on_sample(self, topic: str):
+        """A callback on Zenoh's thread: copy the payload into the topic's queue and wake the loop.
+        Decoding and all other work happen on the loop's thread."""
+        q = self._queues.setdefault(topic, deque())
+        wake = self.wake
+
+        def on_sample(sample) -> None:
+            q.append((str(sample.key_expr), sample.payload.to_bytes()))
+            wake.set()
+        return on_sample
 
     # -- read / write -----------------------------------------------------------------
     def _read(self, now: int) -> dict[str, list]:
         inbox: dict[str, list] = {t: [] for t in self.node.subscriptions}
-        for topic, sub in self._subs.items():
+        for topic, q in self._queues.items():
             cls = WIRE[topic].cls
-            while True:
-                sample = sub.try_recv()
-                if sample is None:
-                    break
+            while q:
+                key, payload = q.popleft()
                 try:
-                    msg = m.decode(cls, sample.payload.to_bytes())
+                    msg = m.decode(cls, payload)
                 except m.DecodeError as exc:
-                    self._undecodable(str(sample.key_expr), exc)
+                    self._undecodable(key, exc)
                     continue
                 self.stats.received += 1
                 if self.latency is not None:
@@ -166,8 +189,17 @@ class ServiceHost:
             link.send(now, out.msg)
             return
         if out.topic in WIRE:
-            self._publisher(out.topic).put(out.msg.SerializeToString())
+            data = out.msg.SerializeToString()
+            if out.topic in BULK:
+                self._bulk_publisher().put(out.topic, data)
+            else:
+                self._publisher(out.topic).put(data)
             self.stats.sent += 1
+
+    def _bulk_publisher(self) -> "BackgroundPublisher":
+        if self._bulk is None:
+            self._bulk = BackgroundPublisher(self._publisher)
+        return self._bulk
 
     def _flush_pending(self, now: int) -> None:
         while self._pending and self._pending[0][0] <= now:
@@ -180,6 +212,8 @@ class ServiceHost:
         up = (now - self.started_ns) * 1e-9 if self.started_ns else 0.0
         extra = self.extra_status() if self.extra_status else {}
         extra["undecodable_by_key"] = dict(st.undecodable)
+        if self._bulk is not None:
+            extra["bulk_dropped"] = self._bulk.dropped
         msg = m.ServiceStatus(
             header=m.header(now, self._status_seq, self.service), service=self.service,
             rate_hz=st.ticks / up if up > 0 else 0.0,
@@ -209,6 +243,7 @@ class ServiceHost:
         # Scheduled node times sit on the node's own grid, from a whole multiple of its period.
         next_node = (start // period + 1) * period if period else None
         next_wake = start
+        now = start
         next_status = start + 1_000_000_000
         wd = self.notifier.watchdog_period_s if self.notifier is not None else None
         wd_ns = int(wd * 1e9 / 2) if wd else None
@@ -220,15 +255,25 @@ class ServiceHost:
         inbox: dict[str, list] = {t: [] for t in self.node.subscriptions}
         try:
             while not self.stop_event.is_set():
-                _sleep_until(next_wake)
+                timeout = (next_wake - now_ns()) / 1e9
+                if timeout > 0:
+                    self.wake.wait(timeout)
+                self.wake.clear()
                 now = now_ns()
-                self.stats.lateness_us.append((now - next_wake) / 1e3)
+                woke_early = now < next_wake
+                if not woke_early:
+                    self.stats.lateness_us.append((now - next_wake) / 1e3)
                 # What arrives between node steps waits in the inbox for the next step: nothing is lost.
                 for topic, msgs in self._read(now).items():
                     inbox[topic].extend(msgs)
                 self._flush_pending(now)
                 ran = False
-                if period:
+                if self.trigger is not None:
+                    if inbox[self.trigger]:
+                        self.publish(now, self.node.step(now, inbox))
+                        inbox = {t: [] for t in inbox}
+                        ran = True
+                elif period:
                     steps = 0
                     while next_node <= now:
                         self.publish(now, self.node.step(next_node, inbox))
@@ -244,15 +289,19 @@ class ServiceHost:
                     self.publish(now, self.node.step(now, inbox))
                     inbox = {t: [] for t in inbox}
                     ran = True
-                self.stats.ticks += 1
-                if ran and (self.on_time_fn is None or self.on_time_fn()) and now - next_wake < self.tick_ns // 2:
-                    self.stats.on_time += 1
+                if ran:
+                    self.stats.ticks += 1
+                    late = (now - next_wake) if not woke_early else 0
+                    if (self.on_time_fn is None or self.on_time_fn()) and late < self.tick_ns // 2:
+                        self.stats.on_time += 1
                 if wd_ns and now >= next_wd:
                     self.notifier.watchdog()
                     next_wd = now + wd_ns
                 if now >= next_status:
                     self._publish_status(now)
                     next_status += 1_000_000_000
+                if woke_early:
+                    continue
                 next_wake += self.tick_ns
                 if now - next_wake > 100 * self.tick_ns:  # stalled (VM hiccup): do not burst to catch up
                     self.stats.overruns += 1
@@ -275,6 +324,8 @@ class ServiceHost:
         except Exception:  # noqa: BLE001 - shutdown must go on (files, motors) whatever failed here
             log.exception("%s: error while stopping", self.service)
         finally:
+            if self._bulk is not None:
+                self._bulk.close()
             if self.on_stop is not None:
                 self.on_stop()
             for link in self.links.values():
@@ -285,17 +336,64 @@ class ServiceHost:
                 pass
 
 
+# Control-path topics first in Zenoh's queues; camera frames (300 KB each) last.
+_REALTIME = {"camera/boresight", "controller/velocity_cmd", "servo/estop", "trial/events"}
+BULK = {"camera/frame", "bench/frames"}
+
+
+def priority_of(topic: str) -> zenoh.Priority:
+    if topic in _REALTIME:
+        return zenoh.Priority.REAL_TIME
+    if topic in BULK:
+        return zenoh.Priority.DATA_LOW
+    return zenoh.Priority.DATA
+
+
+class BackgroundPublisher:
+    """Puts bulk payloads (frames) from its own thread, so that a slow subscriber (the recorder
+    compressing frames) back-pressures this thread and never the control tick. The queue is
+    bounded: under sustained overload the oldest frame is dropped and counted (the recorder
+    sees the gap in the sequence numbers)."""
+
+    def __init__(self, publisher_for: Callable[[str], zenoh.Publisher], size: int = 16) -> None:
+        self._publisher_for = publisher_for
+        self._q: queue.Queue = queue.Queue(maxsize=size)
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="bulk-publisher", daemon=True)
+        self._thread.start()
+
+    def put(self, topic: str, data: bytes) -> None:
+        while True:
+            try:
+                self._q.put_nowait((topic, data))
+                return
+            except queue.Full:
+                try:
+                    self._q.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    pass
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            topic, data = item
+            try:
+                self._publisher_for(topic).put(data)
+            except Exception as exc:  # noqa: BLE001 - a failed put is logged, the thread carries on
+                log.warning("bulk put on %s failed: %s", topic, exc)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Publish what is queued (bounded wait), then stop."""
+        self._q.put(None)
+        self._thread.join(timeout)
+
+
 def publish_fault(host: ServiceHost, code: str, text: str, severity: m.Severity = m.Severity.WARNING) -> None:
     """A fault raised by the host itself (not by the node), e.g. a driver error."""
     msg = m.Fault(header=m.header(now_ns(), host._fault_seq, host.service), code=code, severity=int(severity),
                   text=text, count=1)
     host._fault_seq += 1
     host._publisher(FAULTS.name).put(msg.SerializeToString())
-
-
-def _sleep_until(t_ns: int) -> None:
-    """Sleep until ``t_ns``. No spinning: six services share two cores here, and a spinning host
-    steals the CPU that the others need (measured: tens-of-ms stalls when every host spun)."""
-    dt = t_ns - time.time_ns()
-    if dt > 0:
-        time.sleep(dt / 1e9)

@@ -136,7 +136,7 @@ def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
     Ap, Bp, Cy = plant.A, plant.B[:, 0], plant.C[0]
     Cr = c_rate[0]
     cv = design_velocity_loop(s.rate_hz, s.crossover_hz).controller
-    taps = DelayTaps.of(c.tau_m_s, dtc)
+    taps = None  # set below, once the camera timing is known (stamp mode measures the delay)
     use_model = kind != "dual"
     use_kf = c.uses_prediction or c.uses_feedforward
     F = feedforward_filter(gains.ff_T_s, dtc) if c.uses_feedforward else None
@@ -154,6 +154,11 @@ def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
     arrival = -(-D // nc) * nc             # first control tick at or after delivery
     lag_periods, a_tick = divmod(arrival, N)
     tau_m_ns = round(c.tau_m_s * 1e9)
+    if c.delay_source == "stamp":          # the controller measures arrival - exposure stamp
+        tau_m_ns = arrival * dt_ns - stamp_ns
+        taps = DelayTaps.of_ns(tau_m_ns, nc * dt_ns)
+    else:
+        taps = DelayTaps.of(c.tau_m_s, dtc)
 
     tr = _Tracer()
     tr.declare("xp", 3)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,10 +73,11 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
         LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y")),
         LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
         LINK_GYRO.name: CanOutput(port, "GyroRate", ("rate_x", "rate_y"), every=every, limit=8.0, extra={"status": 0}),
-        LINK_FRAME.name: FramePublisher(ctx.session, f"rig/{ctx.rig_id}/{RAW_FRAMES.name}"),
     }
-    return _host(ctx, node, links, extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
+    host = _host(ctx, node, links, extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
                                                           "can_rejected": dict(port.codec.rejected)})
+    host.links[LINK_FRAME.name] = FramePublisher(lambda data: host._bulk_publisher().put(RAW_FRAMES.name, data))
+    return host
 
 
 def _servo(ctx: ServiceContext) -> ServiceHost:
@@ -84,16 +86,16 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = Servo(cfg.servo, cfg.bench.frame_rate_hz, cfg.log)
     port = can_port(ctx)
-    gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"))
+    # The servo runs on each gyro frame (like a sensor-triggered drive): C_v's sample period is the
+    # gyro's, and no tick is spent waiting.
+    gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True)
     links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: CanOutput(port, "MotorCommand", ("drive_x", "drive_y"),
                                                              limit=cfg.servo.drive_limit, extra={"enable": 1})}
-    seen = {"n": 0}
+    half_period_s = 0.5 / cfg.servo.rate_hz
 
-    def fresh_gyro() -> bool:
-        # A velocity-loop cycle is on time when a new gyro frame arrived for it.
-        fresh = gyro.received > seen["n"]
-        seen["n"] = gyro.received
-        return fresh
+    def answered_in_time() -> bool:
+        # On time: this cycle's gyro frame was answered within half a period of being sent.
+        return time.time() - gyro.last_sent_s < half_period_s
 
     last_frame = {"seq": None}
 
@@ -105,7 +107,7 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
             return now - msg.frame_available_ns
         return None
 
-    return _host(ctx, node, links, latency=latency, on_time=fresh_gyro,
+    return _host(ctx, node, links, latency=latency, on_time=answered_in_time, trigger=LINK_GYRO.name,
                  extra_status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                        "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
                                        "timed_out": node.timed_out, "estopped": node.estopped})

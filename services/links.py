@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import deque
 from typing import Any
 
@@ -33,22 +34,51 @@ class CanPort:
         self.sent = 0
         self.send_errors = 0
         self._closed = False
+        self._reader: threading.Thread | None = None
+        self._wake: threading.Event | None = None
 
     def want(self, name: str) -> deque:
         return self.queues.setdefault(name, deque(maxlen=10000))
 
+    def _dispatch(self, msg: can.Message) -> None:
+        try:
+            name, signals = self.codec.decode(msg)
+        except CanFrameError:
+            return  # counted by the codec (codec.rejected)
+        q = self.queues.get(name)
+        if q is not None:
+            q.append((signals, msg.timestamp))
+
     def pump(self) -> None:
+        """Receive what is waiting (when no reader thread does it)."""
+        if self._reader is not None:
+            return
         while True:
             msg = self.bus.recv(timeout=0)
             if msg is None:
                 return
-            try:
-                name, signals = self.codec.decode(msg)
-            except CanFrameError:
-                continue  # counted by the codec (codec.rejected)
-            q = self.queues.get(name)
-            if q is not None:
-                q.append(signals)
+            self._dispatch(msg)
+
+    def start_reader(self, wake: threading.Event) -> None:
+        """Receive on a thread and wake the host at each frame (a sensor-triggered service)."""
+        if self._reader is not None:
+            return
+        self._wake = wake
+
+        def run() -> None:
+            while not self._closed:
+                try:
+                    msg = self.bus.recv(timeout=0.2)
+                except can.CanError:
+                    if self._closed:
+                        return
+                    continue
+                if msg is not None:
+                    self._dispatch(msg)
+                    wake.set()
+
+        self._reader = threading.Thread(target=run, name="can-reader", daemon=True)
+        self._reader.start()
 
     def send(self, name: str, **signals) -> None:
         try:
@@ -72,23 +102,32 @@ class CanPort:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            if self._reader is not None:
+                self._reader.join(timeout=1.0)
             self.bus.shutdown()
 
 
 class CanInput:
     """A link topic fed by one CAN message: each frame becomes an (x, y) tuple for the node."""
 
-    def __init__(self, port: CanPort, name: str, fields: tuple[str, str]) -> None:
+    def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False) -> None:
         self.port, self.name, self.fields = port, name, fields
         self.queue = port.want(name)
         self.received = 0
+        self.last_sent_s = 0.0          # the newest frame's send time (the sender's clock)
+        self.wake = wake
+
+    def wake_on(self, event: threading.Event) -> None:
+        if self.wake:
+            self.port.start_reader(event)
 
     def poll(self, now_ns: int) -> list[Any]:
         self.port.pump()
         out = []
         while self.queue:
-            sig = self.queue.popleft()
+            sig, ts = self.queue.popleft()
             out.append((float(sig[self.fields[0]]), float(sig[self.fields[1]])))
+            self.last_sent_s = ts
         self.received += len(out)
         return out
 

@@ -27,7 +27,9 @@ from rig import messages as m
 from rig.host import ServiceHost
 from rig.mcaplog import McapRecorder
 from rig.node import Out
-from rig.topics import ALL, EVENTS, RECORDER_CONTROL, topic_of_key
+from rig.topics import ALL, ESTOP, EVENTS, RECORDER_CONTROL, STATUS, topic_of_key
+
+RECORDED = ALL + (STATUS, ESTOP)
 
 log = logging.getLogger("rig.recorder")
 
@@ -155,24 +157,32 @@ class RecorderNode:
 # ----------------------------------------------------------------------------- links
 
 class RawTap:
-    """Every sample on ``rig/<rig-id>/**``, as (key, bytes, receive time), off Zenoh's thread."""
+    """Every sample on the rig's recorded topics, as (key, bytes, receive time), off Zenoh's thread.
+
+    One subscriber per topic key, not ``rig/<rig-id>/**``: the virtual camera's raw frame stream
+    (``bench/frames``, a driver link) is not recorded, and its 15 MB/s never reach the recorder.
+    """
 
     def __init__(self, session: zenoh.Session, rig_id: str) -> None:
-        self.sub = session.declare_subscriber(f"rig/{rig_id}/**", zenoh.handlers.FifoChannel(1 << 16))
+        self.subs = [session.declare_subscriber(f"rig/{rig_id}/{t.name}", zenoh.handlers.FifoChannel(1 << 14))
+                     for t in RECORDED]
 
     def poll(self, now_ns: int) -> list:
         out = []
-        while True:
-            s = self.sub.try_recv()
-            if s is None:
-                return out
-            out.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+        for sub in self.subs:
+            while True:
+                s = sub.try_recv()
+                if s is None:
+                    break
+                out.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+        return out
 
     def send(self, now_ns: int, msg) -> None:
         raise TypeError("input only")
 
     def close(self) -> None:
-        self.sub.undeclare()
+        for sub in self.subs:
+            sub.undeclare()
 
 
 class ControlLink:

@@ -73,3 +73,35 @@ def test_dccc_beats_sp_below_the_crossing_and_loses_above_it():
     f = crossing_frequency(sine_pair_cfg("dccc", 1, 1, 2), sine_pair_cfg("sp", 1, 1, 2))
     assert f is not None and 1.5 < f < 2.0
     assert simulated("dccc", 2.0, 5.0, 2.0)[1] > simulated("sp", 2.0, 5.0, 2.0)[1]
+
+
+def test_stamp_mode_matches_the_analytic_loop_and_ignores_a_wrong_tau_m():
+    from rig.sampled import lifted_loop
+
+    cfg = sine_pair_cfg("dccc", 0.5, 1.0, 3.0, controller={"delay_source": "stamp", "tau_m_s": 0.01,
+                                                           "delay_uncertainty": 1.0})
+    sim = simulated_cfg(cfg, 0.5, 1.0)
+    analytic = lifted_loop(cfg).etf_db([0.5, 1.0])
+    matched = lifted_loop(sine_pair_cfg("dccc", 0.5, 1.0, 3.0)).etf_db([0.5, 1.0])
+    assert sim == pytest.approx(tuple(analytic), abs=0.5)
+    assert tuple(analytic) == pytest.approx(tuple(matched), abs=0.01)
+
+
+def test_stamp_mode_tolerates_frame_delay_jitter_better_than_the_fixed_model_delay():
+    def rms(source):
+        cfg = sine_pair_cfg("dccc", 0.5, 0.5, 6.0, controller={"delay_source": source},
+                            bench={"frame_jitter_s": 0.030})
+        return run_trial(prepare(cfg)).metrics.axes["x"].rms
+
+    # 30 ms of delivery jitter: the stamped exposure time keeps the error at its jitter-free level.
+    assert rms("stamp") < 0.85 * rms("model")
+    assert rms("stamp") < 1.05 * rms_without_jitter()
+
+
+def rms_without_jitter():
+    return run_trial(prepare(sine_pair_cfg("dccc", 0.5, 0.5, 6.0))).metrics.axes["x"].rms
+
+
+def simulated_cfg(cfg, fx, fy):
+    res = run_trial(prepare(cfg))
+    return measured_etf_db(res, "x", fx), measured_etf_db(res, "y", fy)

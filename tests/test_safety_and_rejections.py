@@ -96,7 +96,7 @@ def test_estop_latches_the_drive_at_zero_until_reset():
     assert servo.faults.counts["estop"] == 1
 
 
-def test_controller_stops_correcting_when_frames_stop_instead_of_integrating_a_stale_error():
+def test_controller_returns_home_when_frames_stop_instead_of_integrating_a_stale_error():
     c = Controller(ControllerConfig(kind="dccc"), BenchConfig(), LogConfig())
     period = c.period_ns
     t = 0
@@ -106,10 +106,12 @@ def test_controller_stops_correcting_when_frames_stop_instead_of_integrating_a_s
             c.step(t, inbox)
             t += period
     outs = []
-    for _ in range(2000):                     # 2 s with no frame at all
+    ym_before = c.ym[0]
+    for _ in range(3000):                     # 3 s with no frame at all
         outs += c.step(t, {BORESIGHT.name: []})
         t += period
     cmds = outs_of(outs, VELOCITY_CMD.name)
-    assert abs(cmds[-1].vx) < 1e-6            # the command has decayed: the mirror is held
-    assert abs(c.ym[0]) < 1e-2                # and the model did not run away
+    assert abs(ym_before) > 1e-5
+    assert abs(c.ym[0]) < 0.03 * abs(ym_before)   # back home, no run-away on the stale error
+    assert abs(cmds[-1].vx) < 0.1 * abs(cmds[0].vx)
     assert c.faults.counts["frames_stale"] == 1

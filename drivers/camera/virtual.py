@@ -52,10 +52,11 @@ class VirtualCamera:
 
 
 class FramePublisher:
-    """Bench side of the virtual camera: publishes each RawFrame as a full CameraFrame."""
+    """Bench side of the virtual camera: publishes each RawFrame as a full CameraFrame, through
+    ``put(data)`` (the host's background publisher, so a slow camera never stalls the physics)."""
 
-    def __init__(self, session: zenoh.Session, key: str, source: str = "bench.camera") -> None:
-        self.pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    def __init__(self, put, source: str = "bench.camera") -> None:
+        self.put = put
         self.source = source
 
     def poll(self, now_ns: int) -> list:
@@ -67,7 +68,7 @@ class FramePublisher:
                             sensor_width=w, sensor_height=h, exposure_ns=raw.exposure_ns)
         msg.timestamp.FromNanoseconds(raw.stamp_ns)
         msg.header.stamp_ns, msg.header.seq, msg.header.source = raw.stamp_ns, raw.seq, self.source
-        self.pub.put(msg.SerializeToString())
+        self.put(msg.SerializeToString())
 
     def close(self) -> None:
-        self.pub.undeclare()
+        pass
