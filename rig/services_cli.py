@@ -177,6 +177,29 @@ def cmd_estop(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from rig.replay import replay
+    from rig.zenoh_session import client_config, open_session
+
+    cfg = _cfg(args)
+    rig_id = args.rig or cfg.rig_id
+    speed = None if args.speed in ("max", "0") else float(args.speed.rstrip("x"))
+    if speed is not None and speed <= 0:
+        raise ConfigError(f"--speed must be > 0 or 'max', got {args.speed!r}")
+    topics = set(args.topics.split(",")) if args.topics else None
+    session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
+    try:
+        time.sleep(0.5)   # let the links to the live services come up before the first put
+        show = None if args.quiet else (lambda n, total: print(f"  {n}/{total} messages", end="\r", file=sys.stderr))
+        res = replay(args.file, session, rig_id, speed, topics, show)
+        time.sleep(0.2)
+    finally:
+        session.close()
+    print(f"replayed {res.messages} messages ({res.log_span_s:.1f} s of log) in {res.wall_s:.1f} s on rig {rig_id!r}"
+          + (f"; {res.skipped} skipped" if res.skipped else ""))
+    return 0
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="rig TOML config (defaults < file < RIG_* env < --set)")
     p.add_argument("--rig", metavar="ID", help="rig id (default: the config's rig_id, 'sim')")
@@ -210,6 +233,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="how long to listen (default 2)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("replay", help="republish a trial's log over Zenoh on its original keys",
+                       description="Put every message of FILE.mcap, with its original bytes, on its original key "
+                                   "rig/<rig-id>/<topic>, in log-time order, at 1x, Nx or as fast as possible.")
+    p.add_argument("file", metavar="FILE.mcap")
+    _common(p)
+    p.add_argument("--speed", default="1", metavar="N|max", help="1 = real time (default), 10 = ten times, max")
+    p.add_argument("--topics", metavar="LIST", help="only these topics (comma-separated, e.g. camera/boresight)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("estop", help="latch the servo's emergency stop (or --reset it)")
     _common(p)

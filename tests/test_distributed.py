@@ -211,19 +211,6 @@ def test_garbage_on_every_key_is_counted_and_nothing_crashes(open_rig):
     assert st["servo"].undecodable > 0
 
 
-def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
-    cfg, sup, session, d = open_rig
-    started = recorder_call(session, cfg.rig_id, "start", {"file": "sigterm.mcap"})
-    time.sleep(1.5)
-    sup.children["recorder"].proc.send_signal(signal.SIGTERM)
-    assert sup.children["recorder"].proc.wait(15) == 0
-    sup.children["recorder"].restarts = sup.max_restarts
-    log = read_messages(Path(started["file"]))
-    assert not log.truncated and log.warning is None
-    assert log.count("servo/motor") > 10 and log.count("bench/truth") > 10
-    assert "recorder" in log.metadata
-
-
 # ----------------------------------------------------------------------------- systemd notify
 
 def test_a_service_sends_ready_and_watchdog_to_notify_socket(tmp_path):
@@ -252,3 +239,39 @@ def test_a_service_sends_ready_and_watchdog_to_notify_socket(tmp_path):
             proc.kill()
         sock.close()
     assert "READY=1" in got and got.count("WATCHDOG=1") >= 2 and "STOPPING=1" in got
+
+
+def test_replay_into_a_live_recorder_gives_the_same_messages(open_rig, tmp_path):
+    from rig.cli import main
+
+    cfg, sup, session, d = open_rig
+    if sup.children["recorder"].proc.poll() is not None:
+        pytest.skip("the recorder was stopped by an earlier test")
+    src = tmp_path / "src.mcap"
+    run_trial(prepare(trial_cfg(duration_s=1.0, log={"frames": "none"}, bench={"camera": {"backend": "ideal"}})), src)
+    # Topics that no live service of this rig publishes (no controller; the target is not armed).
+    topics = ["controller/telemetry", "controller/velocity_cmd", "target/setpoint"]
+    started = recorder_call(session, cfg.rig_id, "start", {"file": "replayed.mcap"})
+    rc = main(["replay", str(src), "--rig", cfg.rig_id, "--speed", "max", "--topics", ",".join(topics), "--quiet",
+               "--set", f"services.base_port={cfg.services.base_port}"])
+    time.sleep(0.5)
+    recorder_call(session, cfg.rig_id, "stop")
+    assert rc == 0
+    original, replayed = read_messages(src), read_messages(Path(started["file"]))
+    for topic in topics:
+        a = [x.SerializeToString() for x in original.messages[topic]]
+        b = [x.SerializeToString() for x in replayed.messages[topic]]
+        assert a == b, topic
+
+
+def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
+    cfg, sup, session, d = open_rig
+    started = recorder_call(session, cfg.rig_id, "start", {"file": "sigterm.mcap"})
+    time.sleep(1.5)
+    sup.children["recorder"].proc.send_signal(signal.SIGTERM)
+    assert sup.children["recorder"].proc.wait(15) == 0
+    sup.children["recorder"].restarts = sup.max_restarts
+    log = read_messages(Path(started["file"]))
+    assert not log.truncated and log.warning is None
+    assert log.count("servo/motor") > 10 and log.count("bench/truth") > 10
+    assert "recorder" in log.metadata
