@@ -48,6 +48,7 @@ checks.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import itertools
@@ -67,7 +68,7 @@ from rig.config import CONTROLLERS, ConfigError, TrialConfig, as_dict, load_conf
 from rig.waveforms import WaveformError, make_waveform
 
 BUILTIN_DIR = Path(__file__).resolve().parent / "campaigns"
-TRIAL_KEYS = ("duration_s", "settle_s", "seed", "rig_id", "controller", "bench", "servo", "waveform", "log")
+TRIAL_KEYS = tuple(f.name for f in dataclasses.fields(TrialConfig))  # every TrialConfig section
 WAVEFORM_RESERVED = ("name", "label", "duration_s", "settle_s")
 VARIANT_RESERVED = ("label", "controllers", "expect")
 GROUP_KEYS = ("name", "controllers", "controller", "waveforms", "waveform", "variants", "vary", "seeds", "config",
@@ -243,15 +244,18 @@ def resolve_source(name_or_path: str) -> Path:
     raise ConfigError(f"campaign file not found: {name_or_path} (built-in campaigns: {', '.join(builtin_campaigns())})")
 
 
-def load_campaign(name_or_path: str) -> Campaign:
-    """Parse, expand and validate a campaign; any mistake raises ConfigError (one line)."""
+def load_campaign(name_or_path: str, distributed: bool = False) -> Campaign:
+    """Parse, expand and validate a campaign; any mistake raises ConfigError (one line).
+
+    ``distributed``: the trials are for the live services, with the distributed defaults
+    (:func:`rig.distributed.distributed_defaults`) applied to each trial's config."""
     path = resolve_source(name_or_path)
     text = path.read_text()
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"campaign {path}: {exc}") from None
-    return build_campaign(data, str(path), text)
+    return build_campaign(data, str(path), text, distributed)
 
 
 def _unknown(where: str, data: dict, valid: tuple[str, ...]) -> None:
@@ -289,7 +293,7 @@ def _fragment(x: Any, where: str, top: bool = True) -> dict:
     return out
 
 
-def build_campaign(data: dict, source: str = "<campaign>", text: str = "") -> Campaign:
+def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distributed: bool = False) -> Campaign:
     _unknown("campaign file", data, ("campaign", "base", "group", "criteria"))
     head = _table(data.get("campaign", {}), "[campaign]")
     _unknown("[campaign]", head, ("name", "description"))
@@ -307,7 +311,7 @@ def build_campaign(data: dict, source: str = "<campaign>", text: str = "") -> Ca
     for gi, g in enumerate(groups):
         trials += _expand_group(_table(g, f"group[{gi}]"), gi, base, seen_groups)
     _assign_ids(trials)
-    _validate_trials(trials)
+    _validate_trials(trials, distributed)
     criteria = _parse_criteria(data.get("criteria"))
     for c in criteria:
         if not any(c.matches(t) for t in trials):
@@ -425,14 +429,23 @@ def _assign_ids(trials: list[TrialSpec]) -> None:
 _VERDICTS: dict[str, str | None] = {}
 
 
-def _validate_trials(trials: list[TrialSpec]) -> None:
+def _trial_config(fragment: dict, distributed: bool):
+    cfg = load_config(cli=fragment, environ={})
+    if distributed:
+        from rig.distributed import distributed_defaults
+
+        cfg = distributed_defaults(cfg, quiet=True)
+    return cfg
+
+
+def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None:
     """Build every config and waveform; check gains and stability once per loop configuration."""
     from rig.trial import prepare
 
     verdicts = _VERDICTS
     for t in trials:
         try:
-            cfg = load_config(cli=t.fragment, environ={})
+            cfg = _trial_config(t.fragment, distributed)
             wf = make_waveform(cfg.waveform.name, **dict(cfg.waveform.params))
         except ConfigError as exc:
             raise ConfigError(f"trial {t.id}: {exc}") from None
@@ -530,19 +543,27 @@ def _check_task(path: str, config_json: str) -> tuple[str, Any]:
     return "complete", analyze_log(log).to_dict()
 
 
-def _run_task(trial_id: str, fragment: dict, config_json: str, path: str) -> dict:
-    """Run one trial in a worker; the MCAP appears under its final name only when finished."""
+def _run_task(trial_id: str, fragment: dict, config_json: str, path: str, distributed: bool = False) -> dict:
+    """Run one trial in a worker; the MCAP appears under its final name only when finished.
+
+    ``distributed``: across the live services, in real time (the recorder service writes the
+    log; an interrupted one is incomplete and is redone on the next run)."""
     from rig.analyze import analyze_path
     from rig.trial import prepare, run_trial
 
     t0 = time.perf_counter()
     try:
-        cfg = load_config(cli=fragment, environ={})
+        cfg = _trial_config(fragment, distributed)
         if json.dumps(as_dict(cfg), sort_keys=True, default=str) != config_json:
             raise RuntimeError("config differs between the campaign and the worker")
-        part = path + ".part"
-        res = run_trial(prepare(cfg), part)
-        os.replace(part, path)
+        if distributed:
+            from rig.distributed import run_distributed
+
+            res = run_distributed(prepare(cfg), Path(path))
+        else:
+            part = path + ".part"
+            res = run_trial(prepare(cfg), part)
+            os.replace(part, path)
         analysis = analyze_path(path).to_dict()
         return {"id": trial_id, "ok": True, "analysis": analysis, "sim_s": cfg.duration_s,
                 "trial_wall_s": res.wall_s, "wall_s": time.perf_counter() - t0}
@@ -626,12 +647,15 @@ class CampaignResult:
 
 
 def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = None, force: bool = False,
-                 progress: TextIO | None = None, log: Callable[[str], None] | None = None) -> CampaignResult:
-    """Run (or resume) ``campaign`` into ``out_dir``; write the index; evaluate the criteria."""
+                 progress: TextIO | None = None, log: Callable[[str], None] | None = None,
+                 distributed: bool = False) -> CampaignResult:
+    """Run (or resume) ``campaign`` into ``out_dir``; write the index; evaluate the criteria.
+
+    ``distributed``: one trial at a time across the live services (they share the machine)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     say = log or (lambda s: None)
-    workers = max(1, workers or os.cpu_count() or 1)
+    workers = 1 if distributed else max(1, workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
     outcomes: dict[str, TrialOutcome] = {}
     runnable = []
@@ -689,7 +713,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
                     finished(f.result())
         else:
             for t, _ in todo:
-                finished(_run_task(t.id, t.fragment, t.config_json, str(out / t.file)))
+                finished(_run_task(t.id, t.fragment, t.config_json, str(out / t.file), distributed))
     except BaseException:
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)

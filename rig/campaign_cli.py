@@ -24,10 +24,7 @@ from rig.config import CONTROLLERS, ConfigError
 def cmd_campaign(args: argparse.Namespace) -> int:
     from rig.campaign import load_campaign, print_summary, run_campaign
 
-    if args.distributed:
-        raise ConfigError("--distributed: campaigns on the distributed rig are not available yet "
-                          "(the live services are being built); run without it on the virtual rig")
-    campaign = load_campaign(args.file)
+    campaign = load_campaign(args.file, distributed=args.distributed)
     if args.list:
         for t in campaign.trials:
             extra = " (expected refused)" if t.expect == "refused" else ""
@@ -44,7 +41,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             print(line, file=sys.stderr, flush=True)
 
     result = run_campaign(campaign, out, workers=args.workers, force=args.force,
-                          progress=None if args.quiet else sys.stderr, log=say)
+                          progress=None if args.quiet else sys.stderr, log=say, distributed=args.distributed)
     print_summary(result)
     if result.failures:
         names = ", ".join(o.spec.id for o in result.failures)
@@ -148,7 +145,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="redo every trial, complete or not")
     p.add_argument("--list", action="store_true", help="list the trials and exit")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--distributed", action="store_true", help="run on the distributed rig (not available yet)")
+    p.add_argument("--distributed", action="store_true", help="run each trial across the live services in real time (one at a time; "
+                        "the services are started for each trial)")
     p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser(

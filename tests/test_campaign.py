@@ -12,6 +12,7 @@ import pytest
 from rig.campaign import load_campaign
 from rig.cli import main
 from rig.config import ConfigError
+from rig.mcaplog import read_messages
 
 SMALL = """
 [campaign]
@@ -188,9 +189,40 @@ def test_a_missing_campaign_file_names_the_built_in_ones(tmp_path, capsys):
     assert code == 2 and "paper" in err
 
 
-def test_distributed_campaigns_are_refused_as_not_available_yet(tmp_path, capsys):
-    code, _, err = run([write(tmp_path, SMALL), "--distributed"], capsys)
-    assert code == 2 and "not available yet" in err
+def test_a_distributed_campaign_runs_on_the_live_services_and_resumes(tmp_path, capsys):
+    from tests.test_distributed import free_base_port
+
+    base = free_base_port()
+    src = write(tmp_path, f"""
+        [campaign]
+        name = "live"
+
+        [base]
+        settle_s = 1.0
+        rig_id = "c{base}"
+        bench.camera.backend = "ideal"
+        services.base_port = {base}
+        services.can_channel = "c{base}"
+
+        [[group]]
+        name = "etf"
+        controllers = ["dccc"]
+        waveforms = [{{name = "sine", amplitude = "1mrad", freq = 0.5, axes = "x", duration_s = 4}}]
+
+        [[criteria]]
+        metric = "rms_urad"
+        axis = "x"
+        max = 1000.0
+        """, "live.toml")
+    out = tmp_path / "live"
+    code, _, err = run([src, "-o", out, "--distributed", "--quiet"], capsys)
+    assert code == 0, err
+    (trial,) = index(out).values()
+    assert trial["status"] == "ran" and trial["pass"]
+    log = read_messages(out / trial["file"])
+    assert log.metadata["trial"]["mode"] == "distributed" and log.count("controller/velocity_cmd") > 3000
+    code, _, err = run([src, "-o", out, "--distributed", "--quiet"], capsys)
+    assert code == 0 and index(out)[trial["id"]]["status"] == "skipped"
 
 
 def test_trial_ids_are_deterministic_from_the_parameters(tmp_path):
