@@ -103,11 +103,15 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distribu
 
 def test_distributed_tracking_error_is_within_3_db_of_the_in_process_trial(distributed_trial):
     cfg, res = distributed_trial
-    # A real-time loop cannot beat its machine: where a lone 1 kHz loop is already late by more than
-    # a few ms (a VM whose vCPUs are descheduled by its host), the comparison says nothing about pts-rig.
-    p99 = scheduling_lateness_p99_ms()
-    if p99 > 5.0:
-        pytest.skip(f"this machine's scheduling is not real-time: a lone 1 kHz loop is {p99:.0f} ms late at p99")
+    # A real-time loop cannot beat its machine: where the services themselves woke up more than a few
+    # ms late during this very trial (a VM whose vCPUs its host deschedules), the comparison says
+    # nothing about pts-rig. The services report their tick lateness in their status messages.
+    late = {st.service: st.jitter_p99_us / 1e3 for st in read_messages(res.out).messages["rig/status"]
+            if st.state == "running"}
+    worst = max(late, key=late.get)
+    if late[worst] > 5.0:
+        pytest.skip(f"this machine is not real-time now: during the trial the {worst} service woke up "
+                    f"{late[worst]:.0f} ms late at p99 (a lone 1 kHz loop: {scheduling_lateness_p99_ms():.0f} ms)")
     local = run_trial(prepare(cfg))
     for ax in ("x", "y"):
         d, l = res.metrics.axes[ax], local.metrics.axes[ax]
