@@ -83,9 +83,12 @@ def test_open_loop_replay_with_other_kalman_noise_values_predicts_differently(re
 
 
 def test_resim_refuses_a_log_without_a_trial_config_and_an_existing_output(recorded, tmp_path, capsys):
-    bare = tmp_path / "bare.mcap"
-    data = recorded.read_bytes()
-    bare.write_bytes(data[: len(data) // 2])          # the summary (and with it the metadata) is lost
+    from rig import messages as m
+    from rig.mcaplog import McapRecorder
+
+    bare = tmp_path / "bare.mcap"                    # a valid log, but not a trial's: no trial metadata
+    with McapRecorder(bare) as rec:
+        rec.put("trial/events", m.TrialEvent(header=m.header(0, 0, "test"), text="hello"), 0)
     assert main(["resim", str(bare), "--controller", "sp", "-o", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("rig: error:") and "no trial config" in err
