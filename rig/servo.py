@@ -60,9 +60,6 @@ class Servo:
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
-        gyro = inbox[_GYRO]
-        if gyro:
-            self.rate = gyro[-1]
         for ev in inbox.get(_ESTOP, ()):
             if ev.text == "stop" and not self.estopped:
                 self.estopped = True
@@ -80,6 +77,21 @@ class Servo:
             self._take_command(t_ns, cmds, outs)
         if self.estopped:
             self.vcmd = [0.0, 0.0]
+        gyro = inbox[_GYRO]
+        if len(gyro) <= 1:
+            if gyro:
+                self.rate = gyro[0]
+            self._cycle(t_ns, outs)
+        else:
+            # Several gyro samples at once (the bus delivered a burst after a stall): one C_v step
+            # per sample, in order, so the controller keeps the sample period it was designed for.
+            n = len(gyro)
+            for i, rate in enumerate(gyro):
+                self.rate = rate
+                self._cycle(t_ns - (n - 1 - i) * self.period_ns, outs)
+        return outs
+
+    def _cycle(self, t_ns: int, outs: list[Out]) -> None:
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
@@ -117,7 +129,6 @@ class Servo:
         mo = self.motor_block.add(t_ns, dx, dy, vx, vy)
         if mo is not None:
             outs.append(Out(MOTOR.name, mo))
-        return outs
 
     def finish(self, t_ns: int) -> list[Out]:
         outs = [Out(LINK_DRIVE.name, (0.0, 0.0))]  # motors commanded safe
