@@ -38,7 +38,7 @@ import zenoh
 
 from rig import messages as m
 from rig.node import Node, Out
-from rig.topics import FAULTS, STATUS, WIRE
+from rig.topics import STATUS, WIRE
 
 log = logging.getLogger("rig.host")
 
@@ -78,8 +78,7 @@ class ServiceHost:
                  links: dict[str, Link] | None = None, notifier=None,
                  latency: Callable[[str, Any, int], int | None] | None = None,
                  on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
-                 on_stop: Callable[[], None] | None = None, reliable_topics: frozenset[str] = frozenset(),
-                 trigger: str | None = None) -> None:
+                 on_stop: Callable[[], None] | None = None, trigger: str | None = None) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -102,7 +101,6 @@ class ServiceHost:
         self.trigger = trigger
         self._status_seq = 0
         self._fault_seq = 0
-        self._reliable = reliable_topics
         self._bulk: BackgroundPublisher | None = None
         self.started_ns = 0
 
@@ -212,6 +210,7 @@ class ServiceHost:
         up = (now - self.started_ns) * 1e-9 if self.started_ns else 0.0
         extra = self.extra_status() if self.extra_status else {}
         extra["undecodable_by_key"] = dict(st.undecodable)
+        extra["overruns"] = st.overruns
         if self._bulk is not None:
             extra["bulk_dropped"] = self._bulk.dropped
         msg = m.ServiceStatus(
@@ -389,11 +388,3 @@ class BackgroundPublisher:
         """Publish what is queued (bounded wait), then stop."""
         self._q.put(None)
         self._thread.join(timeout)
-
-
-def publish_fault(host: ServiceHost, code: str, text: str, severity: m.Severity = m.Severity.WARNING) -> None:
-    """A fault raised by the host itself (not by the node), e.g. a driver error."""
-    msg = m.Fault(header=m.header(now_ns(), host._fault_seq, host.service), code=code, severity=int(severity),
-                  text=text, count=1)
-    host._fault_seq += 1
-    host._publisher(FAULTS.name).put(msg.SerializeToString())

@@ -48,7 +48,6 @@ class TrajectoryPredictor:
 
     def __init__(self, cfg: KalmanConfig, frame_period_s: float) -> None:
         self.cfg = cfg
-        self.T_nominal = frame_period_s
         prior, K = steady_state(cfg, frame_period_s)
         self.P0 = (np.eye(3) - K @ H) @ prior  # steady-state posterior: predict() turns it into the prior
         self.kf = KalmanFilter(dim_x=3, dim_z=1)

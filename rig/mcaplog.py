@@ -14,7 +14,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -23,7 +23,6 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from rig import messages as m
-from rig.topics import BY_NAME
 
 PROFILE = "pts-rig"
 _STOP = object()
@@ -230,6 +229,3 @@ def _collect(out: LogContents, schema, channel, message, topics: set[str] | None
     out.messages.setdefault(topic, []).append(msg)
     out.log_times.setdefault(topic, []).append(message.log_time)
 
-
-def known_topic(topic: str) -> bool:
-    return topic in BY_NAME

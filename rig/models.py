@@ -21,9 +21,6 @@ import numpy as np
 
 from rig.lti import DiscreteSS
 
-PAPER_GV = dict(gain=2.3, a2=0.00072, a1=0.0202, lag=0.0005)
-
-
 def tracking_mirror_ss(gain: float = 2.3, a2: float = 0.00072, a1: float = 0.0202, lag: float = 0.0005):
     """Continuous state space of G_v with outputs [angle, rate] rows in C (use C[0] / C[1])."""
     A = np.array([[-1.0 / lag, 0.0, 0.0],

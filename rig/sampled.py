@@ -26,7 +26,6 @@ import numpy as np
 
 from rig.config import TrialConfig, resolve_gains
 from rig.control import DelayTaps, feedforward_filter
-from rig.kalman import H as KH
 from rig.kalman import steady_state, transition
 from rig.models import design_velocity_loop, discretize_plant
 

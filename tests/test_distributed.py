@@ -268,6 +268,17 @@ def test_replay_into_a_live_recorder_gives_the_same_messages(open_rig, tmp_path)
         assert a == b, topic
 
 
+def test_rig_status_lists_the_live_services_with_their_figures(open_rig, capsys):
+    from rig.cli import main
+
+    cfg, sup, session, d = open_rig
+    rc = main(["status", "--rig", cfg.rig_id, "--json", "--timeout", "3",
+               "--set", f"services.base_port={cfg.services.base_port}"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and {"bench", "servo", "target", "recorder"} <= set(out)
+    assert out["servo"]["rate_hz"] > 0 and "latency_p99_us" in out["servo"]
+
+
 def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
     cfg, sup, session, d = open_rig
     started = recorder_call(session, cfg.rig_id, "start", {"file": "sigterm.mcap"})
