@@ -78,7 +78,8 @@ class ServiceHost:
                  links: dict[str, Link] | None = None, notifier=None,
                  latency: Callable[[str, Any, int], int | None] | None = None,
                  on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
-                 on_stop: Callable[[], None] | None = None, trigger: str | None = None) -> None:
+                 on_stop: Callable[[], None] | None = None, trigger: str | None = None,
+                 max_catchup_s: float = 1.0) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -99,6 +100,7 @@ class ServiceHost:
         self._queues: dict[str, deque] = {}
         self.wake = threading.Event()      # set by input callbacks: the loop reacts at once
         self.trigger = trigger
+        self.max_catchup_ns = int(max_catchup_s * 1e9)
         self._status_seq = 0
         self._fault_seq = 0
         self._bulk: BackgroundPublisher | None = None
@@ -274,6 +276,12 @@ class ServiceHost:
                         ran = True
                 elif period:
                     steps = 0
+                    if now - next_node > self.max_catchup_ns:
+                        # Stalled for longer than the node may catch up on (the virtual bench: its
+                        # plant pauses with the process instead of running open-loop through the
+                        # stall in one burst). Skip ahead and count it.
+                        self.stats.overruns += 1
+                        next_node = (now // period) * period
                     while next_node <= now:
                         self.publish(now, self.node.step(next_node, inbox))
                         inbox = {t: [] for t in inbox}

@@ -74,8 +74,9 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
         LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
         LINK_GYRO.name: CanOutput(port, "GyroRate", ("rate_x", "rate_y"), every=every, limit=8.0, extra={"status": 0}),
     }
-    host = _host(ctx, node, links, extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
-                                                          "can_rejected": dict(port.codec.rejected)})
+    host = _host(ctx, node, links, max_catchup_s=0.005,
+                 extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
+                                       "can_rejected": dict(port.codec.rejected)})
     host.links[LINK_FRAME.name] = FramePublisher(lambda data: host._bulk_publisher().put(RAW_FRAMES.name, data))
     return host
 
