@@ -107,7 +107,7 @@ def test_distributed_tracking_error_is_within_3_db_of_the_in_process_trial(distr
     # ms late during this very trial (a VM whose vCPUs its host deschedules), the comparison says
     # nothing about pts-rig. The services report their tick lateness in their status messages.
     late = {st.service: st.jitter_p99_us / 1e3 for st in read_messages(res.out).messages["rig/status"]
-            if st.state == "running"}
+            if st.state == "running" and st.service in ("bench", "camera", "controller", "servo")}
     worst = max(late, key=late.get)
     if late[worst] > 5.0:
         pytest.skip(f"this machine is not real-time now: during the trial the {worst} service woke up "
