@@ -312,25 +312,25 @@ class BlockBuilder:
 
     def __post_init__(self) -> None:
         self.signals = BLOCK_SIGNALS[schema_name(self.cls)]
-        self._buf: list[list[float]] = [[] for _ in self.signals]
+        self._rows: list[tuple[float, ...]] = []   # one tuple per sample: one append per add()
         self._t0 = 0
 
     def add(self, t_ns: int, *values: float) -> Message | None:
-        if not self._buf[0]:
+        rows = self._rows
+        if not rows:
             self._t0 = t_ns
-        for buf, v in zip(self._buf, values):
-            buf.append(v)
-        if len(self._buf[0]) >= self.length:
+        rows.append(values)
+        if len(rows) >= self.length:
             return self.flush()
         return None
 
     def flush(self) -> Message | None:
-        if not self._buf[0]:
+        if not self._rows:
             return None
         msg = self.cls(header=Header(stamp_ns=self._t0, seq=self.seq, source=self.source),
                        t0_ns=self._t0, dt_ns=self.dt_ns)
-        for name, buf in zip(self.signals, self._buf):
-            getattr(msg, name).extend(buf)
+        for name, column in zip(self.signals, zip(*self._rows)):
+            getattr(msg, name).extend(column)
         self.seq += 1
-        self._buf = [[] for _ in self.signals]
+        self._rows = []
         return msg
