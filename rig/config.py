@@ -126,7 +126,9 @@ class ServoConfig:
 
     rate_hz: float = 5000.0
     crossover_hz: float | None = None    # None: min(150 Hz, rate/25)
-    drive_limit: float = 10.0            # drive units (clamp)
+    drive_limit: float = 10.0            # drive units (clamp; the current limit of the motor driver)
+    rate_limit: float = 0.5              # rad/s: velocity commands are clamped to this
+    angle_limit: float = 0.03            # rad: no command further out once the mirror is past this
     cmd_timeout_frames: float = 3.0      # a command older than this ramps the motor to zero
     ramp_s: float = 0.05                 # time to ramp the velocity command to zero
 
@@ -336,7 +338,8 @@ def _validate(obj: Any, where: str) -> None:
         if obj.exposure_s >= 1.0 / obj.frame_rate_hz:
             raise ConfigError(f"{where}exposure_s ({obj.exposure_s:g}) must be shorter than a frame")
     elif isinstance(obj, ServoConfig):
-        _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s")
+        _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s",
+                  "rate_limit", "angle_limit")
     elif isinstance(obj, ServicesConfig):
         if obj.can_interface not in ("socketcan", "zenoh", "virtual"):
             raise ConfigError(f"unknown CAN interface {obj.can_interface!r} (valid: socketcan, zenoh, virtual)")

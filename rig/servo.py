@@ -40,6 +40,10 @@ class Servo:
         self.timed_out = False
         self.clamped = False
         self.estopped = False
+        # The mirror angle as the servo knows it: the gyro rate integrated (a soft limit; the gyro's
+        # bias makes it drift slowly, which errs on the safe side of a limit that only blocks).
+        self.angle = [0.0, 0.0]
+        self.limited = False
         block = max(1, round(log.block_s * cfg.rate_hz))
         self.gyro_block = m.BlockBuilder(m.GyroRateBlock, source, self.period_ns, block)
         self.motor_block = m.BlockBuilder(m.MotorCommandBlock, source, self.period_ns, block)
@@ -99,11 +103,22 @@ class Servo:
                 if f:
                     outs.append(f)
             self.ramp = max(0.0, self.ramp - self.ramp_per_tick)
-        lim = self.cfg.drive_limit
+        cfg = self.cfg
+        lim = cfg.drive_limit
         ramp = self.ramp
         rx, ry = self.rate
+        dt = self.period_ns * 1e-9
+        self.angle[0] += rx * dt
+        self.angle[1] += ry * dt
         vx = self.vcmd[0] * ramp
         vy = self.vcmd[1] * ramp
+        vx, vy, limited = self._limit(vx, vy)
+        if limited and not self.limited:
+            f = self.faults.record(t_ns, "motion_limited", f"velocity command limited (rate {cfg.rate_limit:g} rad/s, "
+                                   f"angle {cfg.angle_limit:g} rad; angle now {self.angle[0]:.4f}, {self.angle[1]:.4f})")
+            if f:
+                outs.append(f)
+        self.limited = limited
         cvx, cvy = self.cv
         if self.estopped:    # latched: no drive at all, the loop state is frozen until reset
             dx = dy = 0.0
@@ -129,6 +144,21 @@ class Servo:
         mo = self.motor_block.add(t_ns, dx, dy, vx, vy)
         if mo is not None:
             outs.append(Out(MOTOR.name, mo))
+
+    def _limit(self, vx: float, vy: float) -> tuple[float, float, bool]:
+        """Rate limit on the command; past the angle limit, no command further outwards."""
+        rl, al = self.cfg.rate_limit, self.cfg.angle_limit
+        out = []
+        limited = False
+        for v, ang in ((vx, self.angle[0]), (vy, self.angle[1])):
+            if v > rl or v < -rl:
+                v = rl if v > 0 else -rl
+                limited = True
+            if (ang >= al and v > 0) or (ang <= -al and v < 0):
+                v = 0.0
+                limited = True
+            out.append(v)
+        return out[0], out[1], limited
 
     def finish(self, t_ns: int) -> list[Out]:
         outs = [Out(LINK_DRIVE.name, (0.0, 0.0))]  # motors commanded safe

@@ -115,3 +115,20 @@ def test_controller_returns_home_when_frames_stop_instead_of_integrating_a_stale
     assert abs(c.ym[0]) < 0.03 * abs(ym_before)   # back home, no run-away on the stale error
     assert abs(cmds[-1].vx) < 0.1 * abs(cmds[0].vx)
     assert c.faults.counts["frames_stale"] == 1
+
+
+def test_servo_limits_rate_and_stops_at_the_angle_limit():
+    from rig.analysis import concat_blocks
+    from rig.topics import MOTOR
+
+    servo = Servo(ServoConfig(rate_limit=0.1, angle_limit=0.001), 50.0, LogConfig())
+    outs, t = [], 0
+    for k in range(400):                       # 80 ms at 5 kHz, the mirror turning at 0.05 rad/s
+        cmd = [m.VelocityCommand(header=m.header(t, k, "ctl"), vx=1.0, vy=-0.05)]
+        outs += servo.step(t, {LINK_GYRO.name: [(0.05, -0.05)], VELOCITY_CMD.name: cmd})
+        t += servo.period_ns
+    outs += servo.finish(t)
+    motor = concat_blocks(outs_of(outs, MOTOR.name))
+    assert (motor["vcmd_x"][0], motor["vcmd_y"][0]) == (0.1, -0.05)   # 1 rad/s asked, 0.1 allowed
+    assert servo.angle[0] > 0.001 and (motor["vcmd_x"][-1], motor["vcmd_y"][-1]) == (0.0, 0.0)
+    assert servo.faults.counts["motion_limited"] >= 1

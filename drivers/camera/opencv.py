@@ -36,6 +36,11 @@ class OpenCvCamera:
             if self.cap.set(cv2.CAP_PROP_EXPOSURE, float(exposure)):
                 self.exposure_s = float(exposure)
         self.loop = loop
+        # A file is played at its frame rate, like the camera it stands in for (not as fast as it decodes).
+        self.file_period_s = None
+        if not isinstance(src, int):
+            file_fps = fps or self.cap.get(cv2.CAP_PROP_FPS) or 50.0
+            self.file_period_s = 1.0 / file_fps
         self.frames: queue.Queue[RawFrame] = queue.Queue(maxsize=8)
         self.dropped = 0
         self.seq = 0
@@ -44,7 +49,13 @@ class OpenCvCamera:
         self._thread.start()
 
     def _grab(self) -> None:
+        next_t = time.monotonic()
         while not self._stop.is_set():
+            if self.file_period_s is not None:
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                next_t += self.file_period_s
             ok, img = self.cap.read()
             t = time.time_ns()
             if not ok:
