@@ -188,8 +188,10 @@ def _parse_scalar(text: str) -> Any:
 
 
 def env_layer(environ: Mapping[str, str] | None = None) -> dict:
+    """``RIG_<SECTION>_<KEY>`` variables that name a config key; others are ignored with a warning
+    (a shell may carry unrelated RIG_* variables, and they must not break every command)."""
     environ = os.environ if environ is None else environ
-    sections = {f.name for f in dataclasses.fields(TrialConfig)}
+    sections = {f.name: f for f in dataclasses.fields(TrialConfig)}
     out: dict = {}
     for key, value in environ.items():
         if not key.startswith("RIG_"):
@@ -199,9 +201,31 @@ def env_layer(environ: Mapping[str, str] | None = None) -> dict:
         if section is None:
             if rest in sections:
                 out[rest] = _parse_scalar(value)
+            else:
+                _warn_env(key)
             continue
-        _set_path(out, [section] + rest[len(section) + 1:].split("__"), _parse_scalar(value))
+        path = [section] + rest[len(section) + 1:].split("__")
+        if not _known_path(TrialConfig, path):
+            _warn_env(key)
+            continue
+        _set_path(out, path, _parse_scalar(value))
     return out
+
+
+def _known_path(cls: type, path: list[str]) -> bool:
+    hints = typing.get_type_hints(cls)
+    if path[0] not in hints:
+        return False
+    hint = hints[path[0]]
+    if len(path) == 1:
+        return True
+    return dataclasses.is_dataclass(hint) and _known_path(hint, path[1:])
+
+
+def _warn_env(key: str) -> None:
+    import sys
+
+    print(f"rig: warning: ignoring environment variable {key} (not a config key)", file=sys.stderr)
 
 
 def _set_path(d: dict, path: list[str], value: Any) -> None:
@@ -292,6 +316,8 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
             raise ConfigError(f"{key} must be true or false, got {value!r}")
         return value
     if hint is str:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)   # RIG_SERVICES_CAMERA_DEVICE=0 is a device index, meant as text
         if not isinstance(value, str):
             raise ConfigError(f"{key} must be a string, got {value!r}")
         return value
@@ -318,6 +344,10 @@ def _validate(obj: Any, where: str) -> None:
             raise ConfigError(f"unknown controller {obj.kind!r} (valid: {', '.join(CONTROLLERS)})")
         object.__setattr__(obj, "kind", kind)
         _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit", "frame_timeout_frames")
+        _at_most(obj, where, tau_m_s=1.0, max_delay_s=2.0)
+        if obj.frame_timeout_frames <= 1.0:
+            raise ConfigError(f"{where}frame_timeout_frames must be > 1 (a frame is expected every frame), "
+                              f"got {obj.frame_timeout_frames:g}")
         _positive(obj, where, "delay_uncertainty", "max_delay_s")
         _positive(obj, where, "home_gain", allow_zero=True)
         if obj.delay_source not in ("model", "stamp"):
@@ -335,6 +365,7 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "physics_rate_hz", "frame_rate_hz", "target_bandwidth_hz")
         _positive(obj, where, "frame_delay_s", "frame_jitter_s", "exposure_s", "gyro_noise", "gyro_lsb",
                   allow_zero=True)
+        _at_most(obj, where, frame_delay_s=1.0, frame_jitter_s=0.1)
         if obj.exposure_s >= 1.0 / obj.frame_rate_hz:
             raise ConfigError(f"{where}exposure_s ({obj.exposure_s:g}) must be shorter than a frame")
     elif isinstance(obj, ServoConfig):
@@ -355,7 +386,9 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "frame_crop", allow_zero=True)
     elif isinstance(obj, TrialConfig):
         _positive(obj, where, "duration_s")
-        _positive(obj, where, "settle_s", allow_zero=True)
+        _positive(obj, where, "settle_s", "seed", allow_zero=True)
+        if not obj.rig_id or any(c in obj.rig_id for c in "/*?#$ ") or obj.rig_id.startswith("@"):
+            raise ConfigError(f"rig_id must be one Zenoh key segment (no / * ? # $ or spaces), got {obj.rig_id!r}")
         if obj.settle_s is None:
             object.__setattr__(obj, "settle_s", min(2.0, obj.duration_s / 4.0))
         if obj.settle_s >= obj.duration_s:
@@ -371,8 +404,21 @@ def _ratio(a: float, b: float, what: str) -> int:
     return n
 
 
+def _at_most(obj: Any, where: str, **bounds: float) -> None:
+    for name, hi in bounds.items():
+        v = getattr(obj, name)
+        if v is not None and v > hi:
+            raise ConfigError(f"{where}{name} must be <= {hi:g}, got {v:g}")
+
+
 def _check_rates(cfg: TrialConfig) -> None:
     b, c, s = cfg.bench, cfg.controller, cfg.servo
+    if c.delay_source == "stamp" and b.frame_delay_s + b.exposure_s / 2 + 4 * b.frame_jitter_s > c.max_delay_s:
+        raise ConfigError(f"controller.max_delay_s ({c.max_delay_s:g}) must cover the frame delay "
+                          f"({b.frame_delay_s:g} s + exposure/2 + 4 x jitter) with delay_source = stamp")
+    if s.cmd_timeout_frames / b.frame_rate_hz <= 2.0 / c.rate_hz:
+        raise ConfigError(f"servo.cmd_timeout_frames ({s.cmd_timeout_frames:g} frames) must be longer than two "
+                          f"controller periods")
     _ratio(b.physics_rate_hz, s.rate_hz, "bench.physics_rate_hz / servo.rate_hz")
     _ratio(s.rate_hz, b.frame_rate_hz, "servo.rate_hz / bench.frame_rate_hz")
     _ratio(b.physics_rate_hz, c.rate_hz, "bench.physics_rate_hz / controller.rate_hz")

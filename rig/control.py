@@ -104,6 +104,7 @@ class Controller:
         self.frame_available_ns = 0
         self.have_frame = False
         self.last_frame_ns = 0
+        self.last_stamp_ns = -1
         self.stale = False
         self.stale_ns = round(cfg.frame_timeout_frames / bench.frame_rate_hz * 1e9)
         self.seq = 0
@@ -117,8 +118,17 @@ class Controller:
         return tp.w0 * h[tp.q] + (tp.w1 * h[tp.q + 1] if tp.w1 else 0.0)
 
     def _accept(self, t_ns: int, msg, outs: list[Out]) -> None:
+        if self.have_frame and msg.header.stamp_ns <= self.last_stamp_ns:
+            f = self.faults.record(t_ns, "frame_out_of_order", f"frame {msg.frame_seq} is not newer than the last one")
+            if f:
+                outs.append(f)
+            return
         if msg.status != m.SpotStatus.OK:
-            f = self.faults.record(t_ns, "target_lost", f"frame {msg.frame_seq}: {m.SpotStatus(msg.status).name}")
+            try:
+                what = m.SpotStatus(msg.status).name
+            except ValueError:
+                what = f"status {msg.status}"
+            f = self.faults.record(t_ns, "target_lost", f"frame {msg.frame_seq}: {what}")
             if f:
                 outs.append(f)
             return
@@ -152,6 +162,7 @@ class Controller:
         self.frame_available_ns = msg.available_ns
         self.have_frame = True
         self.last_frame_ns = t_ns
+        self.last_stamp_ns = msg.header.stamp_ns
         if self.stale:
             self.stale = False
             f = self.faults.record(t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)

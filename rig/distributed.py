@@ -88,6 +88,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     out.parent.mkdir(parents=True, exist_ok=True)
     names = services_for(cfg)
     sup = None
+    recording = False
     tmp = tempfile.TemporaryDirectory(prefix="rig-trial-")
     t_wall = time.perf_counter()
     session = None
@@ -104,6 +105,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         started = recorder_call(session, rig_id, "start", {"file": out.name, "metadata": meta})
         if not started.get("ok"):
             raise ConfigError(f"recorder refused to start: {started}")
+        recording = True
+        if attach:   # the recorder writes into its own folder; read it from there (same machine or share)
+            out = Path(started["file"])
         time.sleep(0.5)   # let every loop run before the target moves
         pub = session.declare_publisher(f"rig/{rig_id}/{EVENTS.name}", congestion_control=zenoh.CongestionControl.BLOCK)
         origin, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
@@ -127,18 +131,28 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         pub.put(data)
         time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
         summary = recorder_call(session, rig_id, "stop")
+        recording = False
     finally:
         if session is not None:
+            if recording:  # interrupted: stop the target and finish the file anyway, best effort
+                try:
+                    session.put(f"rig/{rig_id}/{EVENTS.name}", _event(m.EventKind.TRIAL_STOP, 1, "trial aborted", {})[1])
+                    recorder_call(session, rig_id, "stop", timeout=3.0)
+                except Exception:  # noqa: BLE001 - already failing; the original error is what counts
+                    pass
             session.close()
         if sup is not None:
             sup.stop()
         tmp.cleanup()
     wall = time.perf_counter() - t_wall
     log = read_messages(out, {"bench/truth"})
-    truth = concat_blocks(log.messages.get("bench/truth", []))
+    if not log.messages.get("bench/truth"):
+        raise ConfigError(f"{out}: the recorder's log has no bench/truth (is the bench service running, and "
+                          f"is this the recorder's file?)")
+    truth = concat_blocks(log.messages["bench/truth"])
     # Times from the target's t = 0, as in the in-process trial.
     shifted = Signals(truth.t - origin * 1e-9, truth.values)
-    keep = shifted.t >= 0
+    keep = (shifted.t >= 0) & (shifted.t < cfg.duration_s)   # not the return to zero after TRIAL_STOP
     shifted = Signals(shifted.t[keep], {k: v[keep] for k, v in shifted.values.items()})
     freqs = prep.waveform.frequencies()
     metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s)

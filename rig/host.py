@@ -79,7 +79,8 @@ class ServiceHost:
                  latency: Callable[[str, Any, int], int | None] | None = None,
                  on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
                  on_stop: Callable[[], None] | None = None, trigger: str | None = None,
-                 max_catchup_s: float = 1.0) -> None:
+                 max_catchup_s: float = 1.0, also_on: tuple[str, ...] = (),
+                 trigger_timeout_s: float = 0.01) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -100,6 +101,10 @@ class ServiceHost:
         self._queues: dict[str, deque] = {}
         self.wake = threading.Event()      # set by input callbacks: the loop reacts at once
         self.trigger = trigger
+        self.also_on = tuple(also_on)
+        self.trigger_timeout_ns = int(trigger_timeout_s * 1e9)
+        self._last_trigger_ns = 0
+        self.step_errors = 0
         self.max_catchup_ns = int(max_catchup_s * 1e9)
         self._status_seq = 0
         self._fault_seq = 0
@@ -206,6 +211,16 @@ class ServiceHost:
             _, _, out = heapq.heappop(self._pending)
             self._write(now, out)
 
+    def _step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
+        """One node step; an exception is logged and counted, and the service goes on."""
+        try:
+            return self.node.step(t_ns, inbox)
+        except Exception:  # noqa: BLE001 - a service must outlive one bad step (counted, logged)
+            self.step_errors += 1
+            if self.step_errors == 1 or self.step_errors % 1000 == 0:
+                log.exception("%s: node step failed (%d so far)", self.service, self.step_errors)
+            return []
+
     # -- status -----------------------------------------------------------------------
     def status_message(self, now: int, state: str = "running") -> m.ServiceStatus:
         st = self.stats
@@ -213,6 +228,7 @@ class ServiceHost:
         extra = self.extra_status() if self.extra_status else {}
         extra["undecodable_by_key"] = dict(st.undecodable)
         extra["overruns"] = st.overruns
+        extra["step_errors"] = self.step_errors
         if self._bulk is not None:
             extra["bulk_dropped"] = self._bulk.dropped
         msg = m.ServiceStatus(
@@ -270,8 +286,12 @@ class ServiceHost:
                 self._flush_pending(now)
                 ran = False
                 if self.trigger is not None:
-                    if inbox[self.trigger]:
-                        self.publish(now, self.node.step(now, inbox))
+                    # On the trigger (a gyro frame), and also on anything urgent (an e-stop) or when
+                    # the trigger has been silent for too long (the node then sees no new sample).
+                    if (inbox[self.trigger] or any(inbox[t] for t in self.also_on if t in inbox)
+                            or now - self._last_trigger_ns > self.trigger_timeout_ns):
+                        self._last_trigger_ns = now
+                        self.publish(now, self._step(now, inbox))
                         inbox = {t: [] for t in inbox}
                         ran = True
                 elif period:
@@ -283,7 +303,7 @@ class ServiceHost:
                         self.stats.overruns += 1
                         next_node = (now // period) * period
                     while next_node <= now:
-                        self.publish(now, self.node.step(next_node, inbox))
+                        self.publish(now, self._step(next_node, inbox))
                         inbox = {t: [] for t in inbox}
                         next_node += period
                         steps += 1
@@ -293,7 +313,7 @@ class ServiceHost:
                             next_node = (now // period + 1) * period
                             break
                 elif any(inbox.values()):
-                    self.publish(now, self.node.step(now, inbox))
+                    self.publish(now, self._step(now, inbox))
                     inbox = {t: [] for t in inbox}
                     ran = True
                 if ran:
@@ -323,6 +343,10 @@ class ServiceHost:
         if self.notifier is not None:
             self.notifier.stopping()
         try:
+            # What arrived since the last step is still handled (the recorder writes it).
+            last = self._read(now)
+            if any(last.values()):
+                self.publish(now, self._step(now, last))
             self.publish(now, self.node.finish(now))
             while self._pending:
                 _, _, out = heapq.heappop(self._pending)
@@ -393,6 +417,9 @@ class BackgroundPublisher:
                 log.warning("bulk put on %s failed: %s", topic, exc)
 
     def close(self, timeout: float = 5.0) -> None:
-        """Publish what is queued (bounded wait), then stop."""
-        self._q.put(None)
+        """Publish what is queued (bounded wait), then stop; never blocks shutdown for long."""
+        try:
+            self._q.put(None, timeout=timeout)
+        except queue.Full:
+            return  # the worker is stuck in a blocked put: give up on the rest, shutdown goes on
         self._thread.join(timeout)

@@ -316,7 +316,15 @@ class BlockBuilder:
         self._t0 = 0
 
     def add(self, t_ns: int, *values: float) -> Message | None:
+        """Add one sample; returns a block when one is complete. A sample off the block's time grid
+        (the producer skipped ahead after a stall) closes the block first, so that its sample times
+        stay true; that block is returned and the sample starts the next one."""
         rows = self._rows
+        if rows and t_ns != self._t0 + len(rows) * self.dt_ns:
+            done = self.flush()
+            self._t0 = t_ns
+            self._rows.append(values)
+            return done   # (length 1 never gets here: rows is empty after each add)
         if not rows:
             self._t0 = t_ns
         rows.append(values)

@@ -86,7 +86,7 @@ def design_velocity_loop(rate_hz: float, crossover_hz: float | None = None, **pl
     V = L / (1 + L)
     mag = np.abs(L)
     cross = np.where(np.diff(np.sign(mag - 1.0)) != 0)[0]
-    pm = min((180.0 + np.degrees(np.angle(L[i]))) % 360.0 for i in cross) if len(cross) else float("nan")
+    pm = (min(_wrap180(180.0 + np.degrees(np.angle(L[i]))) for i in cross) if len(cross) else float("nan"))
     above = f > fc
     ph = np.angle(L)
     gm_idx = [i for i in np.where((np.diff(np.sign(ph)) != 0) & (np.abs(ph[:-1]) > np.pi / 2))[0] if above[i]]
@@ -97,6 +97,10 @@ def design_velocity_loop(rate_hz: float, crossover_hz: float | None = None, **pl
     stable = _closed_loop_stable(ctrl, plant_rate)
     return VelocityLoopDesign(ctrl, rate_hz, fc, k, wi / (2 * np.pi), float(pm), float(gm), bw,
                               float(20 * np.log10(np.abs(V).max())), stable)
+
+
+def _wrap180(deg: float) -> float:
+    return (deg + 180.0) % 360.0 - 180.0
 
 
 def _closed_loop_stable(ctrl: DiscreteSS, plant: DiscreteSS) -> bool:

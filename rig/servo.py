@@ -44,6 +44,9 @@ class Servo:
         # bias makes it drift slowly, which errs on the safe side of a limit that only blocks).
         self.angle = [0.0, 0.0]
         self.limited = False
+        self.last_gyro_ns: int | None = None
+        self.gyro_lost = False
+        self.gyro_timeout_ns = 10 * self.period_ns
         block = max(1, round(log.block_s * cfg.rate_hz))
         self.gyro_block = m.BlockBuilder(m.GyroRateBlock, source, self.period_ns, block)
         self.motor_block = m.BlockBuilder(m.MotorCommandBlock, source, self.period_ns, block)
@@ -82,6 +85,18 @@ class Servo:
         if self.estopped:
             self.vcmd = [0.0, 0.0]
         gyro = inbox[_GYRO]
+        if gyro:
+            self.last_gyro_ns = t_ns
+        elif self.last_gyro_ns is not None and t_ns - self.last_gyro_ns > self.gyro_timeout_ns:
+            # No rate measurement: the loop is open. Drive zero rather than the last value.
+            if not self.gyro_lost:
+                self.gyro_lost = True
+                f = self.faults.record(t_ns, "gyro_timeout", "no gyro frame: drive set to zero", m.Severity.ERROR)
+                if f:
+                    outs.append(f)
+            outs.append(Out(_DRIVE, (0.0, 0.0)))
+            return outs
+        self.gyro_lost = False
         if len(gyro) <= 1:
             if gyro:
                 self.rate = gyro[0]

@@ -63,6 +63,8 @@ class Supervisor:
 
     def _spawn(self, child: Child) -> None:
         stdout = None
+        if child.log is not None:
+            child.log.close()
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             child.log = open(self.log_dir / f"{child.name}.log", "ab")
@@ -88,7 +90,8 @@ class Supervisor:
             rc = child.proc.poll() if child.proc else None
             if rc is None:
                 continue
-            if child.restarts >= self.max_restarts:
+            # 0: it stopped on purpose; 2: its configuration is wrong (restarting cannot help).
+            if rc in (0, 2) or child.restarts >= self.max_restarts:
                 failed.append(child.name)
                 continue
             delay = min(5.0, 0.5 * 2 ** child.restarts)
@@ -105,6 +108,14 @@ class Supervisor:
         # Producers stop first (the servo then commands its motors safe), the recorder last so that
         # it records the final messages and finishes its file.
         names = sorted(only or list(self.children), key=lambda n: STOP_ORDER.index(n) if n in STOP_ORDER else 0)
+        codes: dict[str, int | None] = {}
+        # In two stages: every producer first, then (once they have sent their last messages) the recorder.
+        stages = [[n for n in names if n != "recorder"], [n for n in names if n == "recorder"]]
+        for stage in stages:
+            codes.update(self._stop_stage(stage, timeout))
+        return codes
+
+    def _stop_stage(self, names: list[str], timeout: float) -> dict[str, int | None]:
         for name in names:
             p = self.children[name].proc
             if p and p.poll() is None:

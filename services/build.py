@@ -7,12 +7,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import numpy as np
 import zenoh
 
 from rig.config import ConfigError, TrialConfig
 from rig.host import ServiceHost
-from rig.topics import BORESIGHT, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
+from rig.topics import BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
 from rig.zenoh_session import SERVICES, make_config, open_session, service_config
 from services.links import CanInput, CanOutput, CanPort, SetpointPlayer
 
@@ -44,7 +45,7 @@ def can_port(ctx: ServiceContext) -> CanPort:
             kwargs["zenoh_config"] = service_config(ctx.name, None, base, CAN_MEMBERS)
     try:
         return CanPort(s.can_interface, s.can_channel, **kwargs)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, can.CanError) as exc:
         raise ConfigError(f"{ctx.name}: cannot open CAN bus {s.can_interface}:{s.can_channel}: {exc}") from None
 
 
@@ -87,6 +88,11 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = Servo(cfg.servo, cfg.bench.frame_rate_hz, cfg.log)
     port = can_port(ctx)
+    lo, hi = port.codec.signal_range("MotorCommand", "drive_x")
+    if cfg.servo.drive_limit > min(-lo, hi):
+        port.close()
+        raise ConfigError(f"servo.drive_limit {cfg.servo.drive_limit:g} exceeds the MotorCommand frame's range "
+                          f"+-{min(-lo, hi):g} (drivers/can/pts.dbc)")
     # The servo runs on each gyro frame (like a sensor-triggered drive): C_v's sample period is the
     # gyro's, and no tick is spent waiting.
     gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True)
@@ -109,6 +115,7 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
         return None
 
     return _host(ctx, node, links, latency=latency, on_time=answered_in_time, trigger=LINK_GYRO.name,
+                 also_on=(ESTOP.name,), trigger_timeout_s=5.0 / cfg.servo.rate_hz,
                  extra_status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                        "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
                                        "timed_out": node.timed_out, "estopped": node.estopped})

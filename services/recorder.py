@@ -121,8 +121,13 @@ class RecorderNode:
         outs: list[Out] = []
         if topic is EVENTS:
             if msg.kind == m.EventKind.TRIAL_START and self.path is None:
-                meta = json.loads(msg.json) if msg.json else {}
-                outs += self._start(t_ns, meta.get("file"), meta.get("metadata", {}))
+                meta = _json_object(msg.json)
+                if meta is None:
+                    self.undecodable[key] += 1   # a start event whose JSON is not an object
+                    return []
+                name = meta.get("file")
+                outs += self._start(t_ns, name if isinstance(name, str) else None,
+                                    meta.get("metadata") if isinstance(meta.get("metadata"), dict) else {})
         if self.path is None:
             return outs
         self.streams.setdefault((topic.name, msg.header.source), StreamStats()).see(msg.header.seq)
@@ -134,9 +139,16 @@ class RecorderNode:
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
+        # Samples first: a stop query must not cut off what arrived with it.
+        for key, data, t_rx in inbox[RAW]:
+            outs += self._sample(key, data, t_rx)
         for cmd, args, token in inbox[CONTROL]:
             if cmd == "start":
-                outs += self._start(t_ns, args.get("file"), args.get("metadata", {}))
+                name, meta = args.get("file"), args.get("metadata", {})
+                if (name is not None and not isinstance(name, str)) or not isinstance(meta, dict):
+                    outs.append(Out(CONTROL, (token, {"ok": False, "error": "file must be a string, metadata an object"})))
+                    continue
+                outs += self._start(t_ns, name, meta)
                 outs.append(Out(CONTROL, (token, {"ok": True, "file": str(self.path)})))
             elif cmd == "stop":
                 info = self.summary()
@@ -146,8 +158,6 @@ class RecorderNode:
                 outs.append(Out(CONTROL, (token, {"ok": True, "recording": self.path is not None, **self.summary()})))
             else:
                 outs.append(Out(CONTROL, (token, {"ok": False, "error": f"unknown command {cmd!r}"})))
-        for key, data, t_rx in inbox[RAW]:
-            outs += self._sample(key, data, t_rx)
         return outs
 
     def finish(self, t_ns: int) -> list[Out]:
@@ -201,11 +211,11 @@ class ControlLink:
             params = dict(query.parameters) if query.parameters else {}
             args: dict = {}
             if query.payload is not None:
-                try:
-                    args = json.loads(query.payload.to_bytes() or b"{}")
-                except ValueError:
-                    query.reply(self.key, json.dumps({"ok": False, "error": "payload is not JSON"}))
+                parsed = _json_object(query.payload.to_bytes() or b"{}")
+                if parsed is None:
+                    query.reply(self.key, json.dumps({"ok": False, "error": "payload is not a JSON object"}))
                     continue
+                args = parsed
             args.update({k: v for k, v in params.items() if k != "cmd"})
             out.append((params.get("cmd", "info"), args, query))
 
@@ -218,17 +228,38 @@ class ControlLink:
         self.q.undeclare()
 
 
+def _json_object(text) -> dict | None:
+    """``text`` parsed as a JSON object, {} for nothing, None for anything else."""
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except ValueError:
+        return None
+    return value if isinstance(value, dict) else None
+
+
 class McapLink:
-    """Performs the recorder node's file actions with a threaded McapRecorder."""
+    """Performs the recorder node's file actions with a threaded McapRecorder. A file error
+    (permissions, full disk) is logged and counted; the service stays up."""
 
     def __init__(self) -> None:
         self.rec: McapRecorder | None = None
-        self.declared: set[str] = set()
+        self.errors = 0
 
     def poll(self, now_ns: int) -> list:
         return []
 
     def send(self, now_ns: int, action) -> None:
+        try:
+            self._act(action)
+        except Exception as exc:  # noqa: BLE001 - keep recording what can be recorded
+            self.errors += 1
+            log.error("recorder: %s failed: %s", action[0], exc)
+            if action[0] == "open":
+                self.rec = None
+
+    def _act(self, action) -> None:
         kind = action[0]
         if kind == "open":
             _, path, compression, metadata = action
@@ -248,10 +279,8 @@ class McapLink:
 
     def close(self) -> None:
         if self.rec is not None:
-            try:
-                self.rec.close()
-            finally:
-                self.rec = None
+            rec, self.rec = self.rec, None
+            rec.close()
 
 
 def build_recorder(ctx) -> ServiceHost:
@@ -262,6 +291,6 @@ def build_recorder(ctx) -> ServiceHost:
     links = {RAW: RawTap(ctx.session, ctx.rig_id), CONTROL: ControlLink(ctx.session, ctx.rig_id), MCAP: McapLink()}
     return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, tick_hz, links, ctx.notifier,
                        extra_status=lambda: {"recording": str(node.path) if node.path else None,
-                                             "written": node.written,
+                                             "written": node.written, "file_errors": links[MCAP].errors,
                                              "rejected": sum(node.undecodable.values())})
 

@@ -195,8 +195,9 @@ def test_nan_and_out_of_limit_commands_never_reach_the_motor(open_rig):
     motor = concat_blocks(log.messages["servo/motor"])
     assert np.all(np.isfinite(motor["drive_x"])) and np.all(np.isfinite(motor["vcmd_x"]))
     assert np.abs(motor["drive_x"]).max() <= cfg.servo.drive_limit
+    assert np.abs(motor["vcmd_x"]).max() <= cfg.servo.rate_limit     # 50 rad/s asked, clamped
     codes = {f.code for f in log.messages["rig/faults"]}
-    assert "velocity_cmd_not_finite" in codes and "drive_limited" in codes
+    assert "velocity_cmd_not_finite" in codes and "motion_limited" in codes
 
 
 def test_garbage_on_every_key_is_counted_and_nothing_crashes(open_rig):

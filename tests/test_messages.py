@@ -70,3 +70,13 @@ def test_block_builder_emits_full_blocks_and_flushes_the_rest():
     assert len(full) == 2 and list(full[1].x) == [3.0, 4.0, 5.0] and full[1].t0_ns == 3000
     rest = b.flush()
     assert list(rest.y) == [-6.0] and rest.header.seq == 2
+
+
+def test_block_builder_closes_a_block_at_a_gap_so_sample_times_stay_true():
+    b = m.BlockBuilder(m.TargetSetpointBlock, "t", 1000, 4)
+    assert b.add(0, 0.0, 0.0) is None and b.add(1000, 1.0, 1.0) is None
+    before_gap = b.add(9000, 9.0, 9.0)             # the producer skipped 7 samples
+    assert before_gap.t0_ns == 0 and list(before_gap.x) == [0.0, 1.0]
+    assert b.add(10000, 10.0, 10.0) is None
+    rest = b.flush()
+    assert rest.t0_ns == 9000 and list(rest.x) == [9.0, 10.0]

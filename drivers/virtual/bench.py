@@ -107,12 +107,14 @@ class Bench:
 
     # -- node ---------------------------------------------------------------------------
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
-        if self._started:
-            self._advance()          # from t - dt to t with the inputs held over that tick
-        self._started = True
+        # The drive the servo computed at t - dt acts over [t - dt, t] (ZOH, no extra delay); the
+        # target setpoint of t - dt is held over the same tick, and the new one read afterwards.
         drive = inbox[_DRIVE]
         if drive:
             self.drive = drive[-1]
+        if self._started:
+            self._advance()
+        self._started = True
         for sp in inbox[_TARGET]:
             if isinstance(sp, tuple):      # a single setpoint (a CAN frame): held until the next one
                 self._setpoints = None
