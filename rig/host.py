@@ -386,7 +386,8 @@ class BackgroundPublisher:
     bounded: under sustained overload the oldest frame is dropped and counted (the recorder
     sees the gap in the sequence numbers)."""
 
-    def __init__(self, publisher_for: Callable[[str], zenoh.Publisher], size: int = 16) -> None:
+    def __init__(self, publisher_for: Callable[[str], zenoh.Publisher], size: int = 128) -> None:
+        # 128 frames = 2.5 s at 50 Hz (~40 MB of 640x480): rides out the recorder's stalls on a busy VM.
         self._publisher_for = publisher_for
         self._q: queue.Queue = queue.Queue(maxsize=size)
         self.dropped = 0

@@ -94,7 +94,8 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distribu
     frames = log.messages["camera/frame"]
     assert len(frames) >= 9 * 50
     seqs = [f.header.seq for f in frames]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "gap in the frame sequence"
+    camera = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "camera"][-1]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"gap in the frame sequence ({camera})"
     for topic in ("controller/telemetry", "servo/gyro", "servo/motor", "target/setpoint", "bench/truth",
                   "camera/boresight"):
         assert log.count(topic) > 0, topic
