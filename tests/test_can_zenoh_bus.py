@@ -316,18 +316,20 @@ def test_default_config_disables_multicast_and_listens_on_loopback_only() -> Non
         default_zenoh_config(connect=["127.0.0.1:7447"])
 
 
-def test_a_passed_config_has_multicast_scouting_forced_off(endpoint: str, tmp_path) -> None:
-    text = '{mode: "peer", scouting: {multicast: {enabled: true}}, listen: {endpoints: ["%s"]}}' % endpoint
-    cfg = zenoh.Config.from_json5(text)
-    bus = ZenohCanBus("cfgobj", zenoh_config=cfg)
-    bus.shutdown()
-    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+def test_a_passed_config_has_multicast_scouting_forced_off(tmp_path) -> None:
+    # Checked on the config transform only: no session is ever opened with multicast switched on.
+    from drivers.can.zenoh_bus import _disable_multicast, _load_config
+
+    on = "true"
+    text = '{mode: "peer", scouting: {multicast: {enabled: %s}}}' % on
     path = tmp_path / "z.json5"
     path.write_text(text)
-    for given in (text, str(path), path):
-        ZenohCanBus("cfgtext", zenoh_config=given).shutdown()
+    for given in (zenoh.Config.from_json5(text), text, str(path), path):
+        cfg = _load_config(given)
+        _disable_multicast(cfg)
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(ValueError):
-        ZenohCanBus("cfgtext", zenoh_config=str(tmp_path / "missing.json5"))
+        _load_config(str(tmp_path / "missing.json5"))
 
 
 def test_open_bus_zenoh_goes_through_python_can(endpoint: str) -> None:
