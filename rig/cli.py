@@ -126,15 +126,19 @@ def cmd_trial(args: argparse.Namespace) -> int:
     print(f"trial: {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s simulated in "
           f"{res.wall_s:.2f} s ({res.realtime_factor:.1f}x real time), {res.messages} messages"
           + (f" -> {out}" if out else ""))
-    f = res.metrics.freq_hz
-    print(f"  true error R - Y after {cfg.settle_s:g} s" + (f", ETF at {f:g} Hz" if f else ""))
-    print("  axis   rms [urad]  peak [urad]  ETF [dB]  phase [deg]")
-    for ax, am in res.metrics.axes.items():
-        print(f"  {ax:4} {_fmt(am.rms, 1e6)}    {_fmt(am.peak, 1e6)} {_fmt(am.etf_db, 1, '9.2f')} "
-              f"{_fmt(am.etf_phase_deg, 1, '9.1f')}")
+    _print_metrics(res.metrics, cfg.settle_s)
     if res.faults:
         print("  faults: " + ", ".join(f"{k}={v}" for k, v in sorted(res.faults.items())))
     return 0
+
+
+def _print_metrics(metrics, settle_s: float) -> None:
+    f = metrics.freq_hz
+    print(f"  true error R - Y after {settle_s:g} s" + (f", ETF at {f:g} Hz" if f else ""))
+    print("  axis   rms [urad]  peak [urad]  ETF [dB]  phase [deg]")
+    for ax, am in metrics.axes.items():
+        print(f"  {ax:4} {_fmt(am.rms, 1e6)}    {_fmt(am.peak, 1e6)} {_fmt(am.etf_db, 1, '9.2f')} "
+              f"{_fmt(am.etf_phase_deg, 1, '9.1f')}")
 
 
 def _distributed_trial(args, prep, out, show) -> int:
@@ -150,12 +154,7 @@ def _distributed_trial(args, prep, out, show) -> int:
     rec = res.recorder
     print(f"trial (distributed): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s in real time, "
           f"{rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {out}")
-    f = res.metrics.freq_hz
-    print(f"  true error R - Y after {cfg.settle_s:g} s" + (f", ETF at {f:g} Hz" if f else ""))
-    print("  axis   rms [urad]  peak [urad]  ETF [dB]  phase [deg]")
-    for ax, am in res.metrics.axes.items():
-        print(f"  {ax:4} {_fmt(am.rms, 1e6)}    {_fmt(am.peak, 1e6)} {_fmt(am.etf_db, 1, '9.2f')} "
-              f"{_fmt(am.etf_phase_deg, 1, '9.1f')}")
+    _print_metrics(res.metrics, cfg.settle_s)
     return 0
 
 
