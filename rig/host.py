@@ -137,6 +137,8 @@ class ServiceHost:
             wake_on = getattr(link, "wake_on", None)
             if wake_on is not None:
                 wake_on(self.wake)
+        # Links that send once per wake-up, after the node's steps (the newest sample only).
+        self._after_steps = [link for link in self.links.values() if hasattr(link, "after_steps")]
         self._token = self.session.liveliness().declare_token(f"rig/{self.rig_id}/{self.service}")
 
     def _on_sample(self, topic: str):
@@ -317,6 +319,8 @@ class ServiceHost:
                     inbox = {t: [] for t in inbox}
                     ran = True
                 if ran:
+                    for link in self._after_steps:
+                        link.after_steps(now)
                     self.stats.ticks += 1
                     late = (now - next_wake) if not woke_early else 0
                     if (self.on_time_fn is None or self.on_time_fn()) and late < self.tick_ns // 2:

@@ -46,7 +46,9 @@ class Servo:
         self.limited = False
         self.last_gyro_ns: int | None = None
         self.gyro_lost = False
-        self.gyro_timeout_ns = 10 * self.period_ns
+        # Short gyro gaps (a busy bus, a stalled process) hold the drive; only a real loss of the sensor
+        # (50 ms: many cycles) drops it to zero, the motor's safe state.
+        self.gyro_timeout_ns = 50_000_000
         block = max(1, round(log.block_s * cfg.rate_hz))
         self.gyro_block = m.BlockBuilder(m.GyroRateBlock, source, self.period_ns, block)
         self.motor_block = m.BlockBuilder(m.MotorCommandBlock, source, self.period_ns, block)

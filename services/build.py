@@ -15,7 +15,7 @@ from rig.config import ConfigError, TrialConfig
 from rig.host import ServiceHost
 from rig.topics import BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
 from rig.zenoh_session import SERVICES, make_config, open_session, service_config
-from services.links import CanInput, CanOutput, CanPort, SetpointPlayer
+from services.links import CanInput, CanOutput, CanPort, LatestCanOutput, SetpointPlayer
 
 log = logging.getLogger("rig.services")
 
@@ -69,11 +69,11 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = Bench(cfg.bench, cfg.log, np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(2)[0]))
     port = can_port(ctx)
-    every = round(cfg.bench.physics_rate_hz / cfg.servo.rate_hz)  # gyro frames at the servo's rate
     links = {
         LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y")),
         LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
-        LINK_GYRO.name: CanOutput(port, "GyroRate", ("rate_x", "rate_y"), every=every, limit=8.0, extra={"status": 0}),
+        # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
+        LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0}),
     }
     host = _host(ctx, node, links, max_catchup_s=0.005,
                  extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,

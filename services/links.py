@@ -164,6 +164,23 @@ class CanOutput:
         self.port.close()
 
 
+class LatestCanOutput(CanOutput):
+    """Sends only the newest value of each wake-up, after the node's steps: a 5 kHz physics node
+    stepped in batches hands the servo its freshest gyro sample, not the oldest of the batch."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._latest = None
+
+    def send(self, now_ns: int, msg: Any) -> None:
+        self._latest = msg
+
+    def after_steps(self, now_ns: int) -> None:
+        if self._latest is not None:
+            msg, self._latest = self._latest, None
+            CanOutput.send(self, now_ns, msg)
+
+
 class SetpointPlayer:
     """Target service: streams a TargetSetpointBlock to the target-mirror driver as CAN frames,
     one every ``1/rate_hz``, each when its time comes (the host polls it every tick)."""

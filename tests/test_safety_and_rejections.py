@@ -132,3 +132,14 @@ def test_servo_limits_rate_and_stops_at_the_angle_limit():
     assert (motor["vcmd_x"][0], motor["vcmd_y"][0]) == (0.1, -0.05)   # 1 rad/s asked, 0.1 allowed
     assert servo.angle[0] > 0.001 and (motor["vcmd_x"][-1], motor["vcmd_y"][-1]) == (0.0, 0.0)
     assert servo.faults.counts["motion_limited"] >= 1
+
+
+def test_servo_holds_through_a_short_gyro_gap_and_drops_the_drive_when_the_gyro_is_lost():
+    servo = Servo(ServoConfig(rate_hz=1000.0), 50.0, LogConfig())
+    cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
+    drive = outs_of(servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [cmd]}), LINK_DRIVE.name)[0]
+    assert drive != (0.0, 0.0)
+    short = servo.step(20_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})   # 20 ms without gyro
+    assert outs_of(short, LINK_DRIVE.name)[0] != (0.0, 0.0) and "gyro_timeout" not in servo.faults.counts
+    lost = servo.step(60_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})    # 60 ms without gyro
+    assert outs_of(lost, LINK_DRIVE.name) == [(0.0, 0.0)] and servo.faults.counts["gyro_timeout"] == 1
