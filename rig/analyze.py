@@ -57,8 +57,22 @@ NON_LOOP_KEYS = ("waveform", "duration_s", "settle_s", "seed", "log", "rig_id")
 
 # ----------------------------------------------------------------------------- result objects
 
+class _ComplexGain:
+    """A complex ratio ``h`` (E/R) with its magnitude in dB and phase in degrees."""
+
+    h: complex
+
+    @property
+    def db(self) -> float:
+        return db(self.h)
+
+    @property
+    def phase_deg(self) -> float:
+        return math.degrees(np.angle(self.h))
+
+
 @dataclass
-class EtfPoint:
+class EtfPoint(_ComplexGain):
     """E/R at one stimulus frequency on one axis, plus the prediction's r/R and rhat/R there."""
 
     freq_hz: float
@@ -68,13 +82,6 @@ class EtfPoint:
     past: complex | None = None          # r / R (telemetry)
     pred: complex | None = None          # rhat / R
 
-    @property
-    def db(self) -> float:
-        return db(self.h)
-
-    @property
-    def phase_deg(self) -> float:
-        return math.degrees(np.angle(self.h))
 
     def to_dict(self) -> dict:
         d = {"freq_hz": self.freq_hz, "axis": self.axis, "etf_db": self.db, "etf_phase_deg": self.phase_deg,
@@ -630,19 +637,12 @@ def loop_config(config: dict | None) -> dict:
 
 
 @dataclass
-class SweepPoint:
+class SweepPoint(_ComplexGain):
     freq_hz: float
     h: complex
     trial_id: str
     axis: str
 
-    @property
-    def db(self) -> float:
-        return db(self.h)
-
-    @property
-    def phase_deg(self) -> float:
-        return math.degrees(np.angle(self.h))
 
 
 @dataclass

@@ -49,9 +49,7 @@ class Camera:
             ex, ey = self.optics.to_rad(res.cx, res.cy)
         else:
             ex = ey = math.nan
-            f = self.faults.record(t_ns, f"spot_{res.status.name.lower()}", f"frame {raw.seq}: {res.status.name}")
-            if f:
-                outs.append(f)
+            self.faults.report(outs, t_ns, f"spot_{res.status.name.lower()}", f"frame {raw.seq}: {res.status.name}")
         msg = m.BoresightError(header=m.header(raw.stamp_ns, self.seq, self.source), ex=ex, ey=ey,
                                cx=res.cx, cy=res.cy, status=int(res.status),
                                peak_dn=0.0 if math.isnan(res.peak_dn) else res.peak_dn,

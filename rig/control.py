@@ -119,34 +119,26 @@ class Controller:
 
     def _accept(self, t_ns: int, msg, outs: list[Out]) -> None:
         if self.have_frame and msg.header.stamp_ns <= self.last_stamp_ns:
-            f = self.faults.record(t_ns, "frame_out_of_order", f"frame {msg.frame_seq} is not newer than the last one")
-            if f:
-                outs.append(f)
+            self.faults.report(outs, t_ns, "frame_out_of_order", f"frame {msg.frame_seq} is not newer than the last one")
             return
         if msg.status != m.SpotStatus.OK:
             try:
                 what = m.SpotStatus(msg.status).name
             except ValueError:
                 what = f"status {msg.status}"
-            f = self.faults.record(t_ns, "target_lost", f"frame {msg.frame_seq}: {what}")
-            if f:
-                outs.append(f)
+            self.faults.report(outs, t_ns, "target_lost", f"frame {msg.frame_seq}: {what}")
             return
         if not m.all_finite(msg.ex, msg.ey):
-            f = self.faults.record(t_ns, "boresight_not_finite", f"frame {msg.frame_seq}: ex={msg.ex} ey={msg.ey}",
+            self.faults.report(outs, t_ns, "boresight_not_finite", f"frame {msg.frame_seq}: ex={msg.ex} ey={msg.ey}",
                                    m.Severity.ERROR)
-            if f:
-                outs.append(f)
             return
         if self.by_stamp:
             # The frame says when it was exposed: that is the measurement time, and the model output
             # to add is the one of that instant, however late the frame came.
             d = t_ns - msg.header.stamp_ns
             if d < 0 or d > self.max_delay_ns:
-                f = self.faults.record(t_ns, "frame_delay_out_of_range", f"frame {msg.frame_seq}: delay {d / 1e6:.1f} ms",
+                self.faults.report(outs, t_ns, "frame_delay_out_of_range", f"frame {msg.frame_seq}: delay {d / 1e6:.1f} ms",
                                        m.Severity.WARNING)
-                if f:
-                    outs.append(f)
                 d = min(max(d, 0), self.max_delay_ns)
             self.delay_ns = d
             self.taps = DelayTaps.of_ns(d, self.period_ns)
@@ -165,9 +157,7 @@ class Controller:
         self.last_stamp_ns = msg.header.stamp_ns
         if self.stale:
             self.stale = False
-            f = self.faults.record(t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)
-            if f:
-                outs.append(f)
+            self.faults.report(outs, t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
@@ -181,10 +171,8 @@ class Controller:
             if self.ff is not None:
                 for st in self.ff:
                     st.reset()
-            f = self.faults.record(t_ns, "frames_stale", f"no usable frame for {self.stale_ns / 1e6:.0f} ms: "
+            self.faults.report(outs, t_ns, "frames_stale", f"no usable frame for {self.stale_ns / 1e6:.0f} ms: "
                                    "holding the mirror", m.Severity.ERROR)
-            if f:
-                outs.append(f)
         stale = self.stale
         cp = self.gains.cp
         limit = self.cfg.velocity_limit
@@ -227,9 +215,7 @@ class Controller:
             self.hist[a].appendleft(self.ym[a])
             sample += (u, ym, ymd, e, r, rhat, vhat, ff)
         if clipped and not self.saturated:
-            f = self.faults.record(t_ns, "velocity_limited", f"velocity command clamped to +-{limit:g} rad/s")
-            if f:
-                outs.append(f)
+            self.faults.report(outs, t_ns, "velocity_limited", f"velocity command clamped to +-{limit:g} rad/s")
         self.saturated = clipped
         cmd = m.VelocityCommand(header=m.Header(stamp_ns=t_ns, seq=self.seq, source=self.source),
                                 vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq,

@@ -33,6 +33,13 @@ class FaultCounter:
             return self._msg(t_ns, code, text, severity)
         return None
 
+    def report(self, outs: list[Out], t_ns: int, code: str, text: str,
+               severity: m.Severity = m.Severity.WARNING) -> None:
+        """Count ``code`` and append its Fault message to ``outs`` when one is due."""
+        f = self.record(t_ns, code, text, severity)
+        if f is not None:
+            outs.append(f)
+
     def summary(self, t_ns: int) -> list[Out]:
         return [self._msg(t_ns, code, f"{n} in total", m.Severity.INFO) for code, n in sorted(self.counts.items())]
 

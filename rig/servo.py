@@ -56,10 +56,8 @@ class Servo:
     def _take_command(self, t_ns: int, msgs: list, outs: list[Out]) -> None:
         for msg in msgs:
             if not m.all_finite(msg.vx, msg.vy):
-                f = self.faults.record(t_ns, "velocity_cmd_not_finite", f"rejected vx={msg.vx} vy={msg.vy}",
+                self.faults.report(outs, t_ns, "velocity_cmd_not_finite", f"rejected vx={msg.vx} vy={msg.vy}",
                                        m.Severity.ERROR)
-                if f:
-                    outs.append(f)
                 continue
             self.vcmd = [msg.vx, msg.vy]
             self.cmd_ns = t_ns
@@ -72,9 +70,7 @@ class Servo:
         for ev in inbox.get(_ESTOP, ()):
             if ev.text == "stop" and not self.estopped:
                 self.estopped = True
-                f = self.faults.record(t_ns, "estop", f"e-stop from {ev.header.source}: latched", m.Severity.FATAL)
-                if f:
-                    outs.append(f)
+                self.faults.report(outs, t_ns, "estop", f"e-stop from {ev.header.source}: latched", m.Severity.FATAL)
             elif ev.text == "reset" and self.estopped:
                 self.estopped = False
                 self.cmd_ns = None          # a command is needed again before anything moves
@@ -93,9 +89,7 @@ class Servo:
             # No rate measurement: the loop is open. Drive zero rather than the last value.
             if not self.gyro_lost:
                 self.gyro_lost = True
-                f = self.faults.record(t_ns, "gyro_timeout", "no gyro frame: drive set to zero", m.Severity.ERROR)
-                if f:
-                    outs.append(f)
+                self.faults.report(outs, t_ns, "gyro_timeout", "no gyro frame: drive set to zero", m.Severity.ERROR)
             outs.append(Out(_DRIVE, (0.0, 0.0)))
             return outs
         self.gyro_lost = False
@@ -116,9 +110,7 @@ class Servo:
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
-                f = self.faults.record(t_ns, "velocity_cmd_timeout", "no fresh velocity command: ramping to zero")
-                if f:
-                    outs.append(f)
+                self.faults.report(outs, t_ns, "velocity_cmd_timeout", "no fresh velocity command: ramping to zero")
             self.ramp = max(0.0, self.ramp - self.ramp_per_tick)
         cfg = self.cfg
         lim = cfg.drive_limit
@@ -131,10 +123,8 @@ class Servo:
         vy = self.vcmd[1] * ramp
         vx, vy, limited = self._limit(vx, vy)
         if limited and not self.limited:
-            f = self.faults.record(t_ns, "motion_limited", f"velocity command limited (rate {cfg.rate_limit:g} rad/s, "
+            self.faults.report(outs, t_ns, "motion_limited", f"velocity command limited (rate {cfg.rate_limit:g} rad/s, "
                                    f"angle {cfg.angle_limit:g} rad; angle now {self.angle[0]:.4f}, {self.angle[1]:.4f})")
-            if f:
-                outs.append(f)
         self.limited = limited
         cvx, cvy = self.cv
         if self.estopped:    # latched: no drive at all, the loop state is frozen until reset
@@ -150,9 +140,7 @@ class Servo:
             dy = lim if dy > 0 else -lim
             clamped = True
         if clamped and not self.clamped:
-            f = self.faults.record(t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
-            if f:
-                outs.append(f)
+            self.faults.report(outs, t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
         self.clamped = clamped
         outs.append(Out(_DRIVE, (dx, dy)))
         g = self.gyro_block.add(t_ns, rx, ry)
