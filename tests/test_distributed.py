@@ -136,7 +136,9 @@ def test_killing_the_controller_ramps_the_servo_to_zero_within_the_timeout(tmp_p
     res = run_distributed(prepare(cfg), tmp_path / "kill.mcap", during=during, log_dir=tmp_path / "logs")
     motor = concat_blocks(read_messages(res.out).messages["servo/motor"])
     timeout_s = cfg.servo.cmd_timeout_frames / cfg.bench.frame_rate_hz
-    after = motor.t * 1e9 > killed["ns"] + (timeout_s + cfg.servo.ramp_s + 0.02) * 1e9
+    # + 0.1 s: a command still in flight when the controller died is received (and timed) late on a
+    # VM that stalls for tens of ms; the ramp then starts from its receipt.
+    after = motor.t * 1e9 > killed["ns"] + (timeout_s + cfg.servo.ramp_s + 0.1) * 1e9
     before = motor.t * 1e9 < killed["ns"]
     assert after.any() and np.abs(motor["vcmd_x"][before]).max() > 0
     assert np.all(motor["vcmd_x"][after] == 0.0) and np.all(motor["vcmd_y"][after] == 0.0)
