@@ -52,6 +52,13 @@ def main() -> None:
     print(f"velocity-loop cycles on time: {100 * servo.on_time:.2f} % (goal >= 99 %)")
     print("tick lateness p50/p99 [us]: " + ", ".join(f"{k} {v.jitter_p50_us:.0f}/{v.jitter_p99_us:.0f}"
                                                    for k, v in sorted(last.items())))
+    bench_clock = json.loads(last["bench"].json or "{}")
+    if "stalls" in bench_clock:
+        print(f"bench clock: paused {bench_clock['paused_ms']:.0f} ms in total: {bench_clock['stalls']} stalls of the bench "
+              f"process ({bench_clock['stall_ms']:.0f} ms), {bench_clock['servo_holds']} wake-ups waiting for the servo "
+              f"({bench_clock['servo_hold_ms']:.0f} ms); wall {res.wall_s:.1f} s for the whole run")
+        print(f"frame-to-command latency on the bench clock p50 {servo_extra.get('latency_clock_p50_us', 0) / 1e3:.2f} ms, "
+              f"p99 {servo_extra.get('latency_clock_p99_us', 0) / 1e3:.2f} ms")
     rec = res.recorder
     undecodable = sum(v.undecodable for v in last.values())
     print(f"lost: {rec.get('missing', 0)} messages (sequence gaps at the recorder), {undecodable} undecodable; "

@@ -162,6 +162,9 @@ class ServicesConfig:
     host_tick_hz: float = 1000.0         # how often service hosts wake up
     recorder_dir: str = "recordings"     # where the recorder writes one MCAP per trial
     base_port: int = 7447                # default loopback port plan (rig/zenoh_session.py)
+    # Whose time the services run on (rig/clock.py): "bench" = the virtual bench's clock, which
+    # pauses through VM stalls and waits for the servo (virtual hardware); "wall" = real hardware.
+    clock: str = "bench"
 
 
 @dataclass(frozen=True)
@@ -376,6 +379,9 @@ def _validate(obj: Any, where: str) -> None:
             raise ConfigError(f"unknown CAN interface {obj.can_interface!r} (valid: socketcan, zenoh, virtual)")
         if obj.camera_driver not in ("virtual", "opencv"):
             raise ConfigError(f"unknown camera driver {obj.camera_driver!r} (valid: virtual, opencv)")
+        if obj.clock not in ("bench", "wall"):
+            raise ConfigError(f"unknown services.clock {obj.clock!r} (valid: bench = the virtual bench's time, "
+                              "wall = real hardware)")
         _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure")
     elif isinstance(obj, LogConfig):
         if obj.frames not in ("all", "none"):

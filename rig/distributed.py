@@ -25,7 +25,8 @@ from rig import messages as m
 from rig.analysis import Signals, TrialMetrics, concat_blocks, trial_metrics
 from rig.config import ConfigError, to_toml
 from rig.mcaplog import read_messages
-from rig.topics import EVENTS, RECORDER_CONTROL
+from rig.clock import follower_clock, tick_handler
+from rig.topics import CLOCK, EVENTS, RECORDER_CONTROL
 from rig.trial import PreparedTrial, trial_metadata
 from rig.zenoh_session import client_config, open_session
 
@@ -59,6 +60,15 @@ def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: fl
     raise ConfigError(f"services not live after {timeout:g} s: {', '.join(sorted(missing))}")
 
 
+def wait_clock(clock, rig_id: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while clock.now() is None:
+        if time.monotonic() > deadline:
+            raise ConfigError(f"no bench clock on rig/{rig_id}/{CLOCK.name} after {timeout:g} s (services.clock = "
+                              "'bench' needs the bench service; on real hardware set services.clock = 'wall')")
+        time.sleep(0.05)
+
+
 def recorder_call(session: zenoh.Session, rig_id: str, cmd: str, payload: dict | None = None,
                   timeout: float = 10.0) -> dict:
     replies = session.get(f"rig/{rig_id}/{RECORDER_CONTROL}?cmd={cmd}",
@@ -69,8 +79,7 @@ def recorder_call(session: zenoh.Session, rig_id: str, cmd: str, payload: dict |
     raise ConfigError(f"the recorder of rig {rig_id!r} did not answer {cmd!r}")
 
 
-def _event(kind: m.EventKind, seq: int, text: str, extra: dict) -> tuple[int, bytes]:
-    t = time.time_ns()
+def _event(kind: m.EventKind, seq: int, text: str, extra: dict, t: int) -> tuple[int, bytes]:
     msg = m.TrialEvent(header=m.header(t, seq, "trial"), kind=int(kind), text=text, json=json.dumps(extra))
     return t, msg.SerializeToString()
 
@@ -92,6 +101,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     tmp = tempfile.TemporaryDirectory(prefix="rig-trial-")
     t_wall = time.perf_counter()
     session = None
+    clock = None
     try:
         if not attach:
             config = Path(tmp.name) / "rig.toml"
@@ -99,7 +109,11 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup = Supervisor(names, config, rig_id, zenoh_config, out.parent, log_dir, echo=False)
             sup.start()
         session = open_session(client_config(zenoh_config, cfg.services.base_port))
+        clock = follower_clock(cfg)
+        if clock.kind == "bench":   # the trial's times are the virtual bench's (rig/clock.py)
+            session.declare_subscriber(f"rig/{rig_id}/{CLOCK.name}", tick_handler(clock))
         wait_live(session, rig_id, names, timeout=30.0)
+        wait_clock(clock, rig_id, timeout=10.0)
         meta = trial_metadata(prep)
         meta["trial"]["mode"] = "distributed"
         started = recorder_call(session, rig_id, "start", {"file": out.name, "metadata": meta})
@@ -111,13 +125,18 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         time.sleep(0.5)   # let every loop run before the target moves
         pub = session.declare_publisher(f"rig/{rig_id}/{EVENTS.name}", congestion_control=zenoh.CongestionControl.BLOCK)
         origin, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
-                                                                         "seed": cfg.seed})
+                                                                         "seed": cfg.seed}, clock.now())
         pub.put(data)
         end = origin + int(cfg.duration_s * 1e9)
         next_report = time.monotonic()
-        while time.time_ns() < end:
+        last_t, last_moved = origin, time.monotonic()
+        while (t_now := clock.now()) < end:
             time.sleep(0.1)
-            elapsed = (time.time_ns() - origin) * 1e-9
+            if t_now > last_t:
+                last_t, last_moved = t_now, time.monotonic()
+            elif time.monotonic() - last_moved > 10.0:
+                raise ConfigError(f"the bench clock of rig {rig_id!r} stopped for 10 s (is the bench service up?)")
+            elapsed = (clock.now() - origin) * 1e-9
             if during is not None:
                 during(elapsed, sup)
             if progress is not None and time.monotonic() >= next_report:
@@ -127,7 +146,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
                 failed = sup.poll()
                 if failed and during is None:
                     raise ConfigError(f"service(s) failed during the trial: {', '.join(failed)}")
-        _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop", {})
+        _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop", {}, clock.now())
         pub.put(data)
         time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
         summary = recorder_call(session, rig_id, "stop")
@@ -136,7 +155,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         if session is not None:
             if recording:  # interrupted: stop the target and finish the file anyway, best effort
                 try:
-                    session.put(f"rig/{rig_id}/{EVENTS.name}", _event(m.EventKind.TRIAL_STOP, 1, "trial aborted", {})[1])
+                    session.put(f"rig/{rig_id}/{EVENTS.name}",
+                                _event(m.EventKind.TRIAL_STOP, 1, "trial aborted", {}, (clock and clock.now()) or time.time_ns())[1])
                     recorder_call(session, rig_id, "stop", timeout=3.0)
                 except Exception:  # noqa: BLE001 - already failing; the original error is what counts
                     pass

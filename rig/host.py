@@ -13,6 +13,11 @@ Like ros2_control's loop, the host does read -> update -> write around a pure no
 * write: schema messages go out on ``rig/<rig-id>/<topic>`` with the node's exact bytes (held
   until ``deliver_ns`` when the node asks), link outputs go to their driver.
 
+Time: the node's time comes from the rig's clock (``rig/clock.py``): the wall clock on real
+hardware, the virtual bench's clock on virtual hardware (the bench host is its master and
+publishes ``bench/clock``; every other host follows it). Tick lateness, latency and on-time
+figures are measured on the wall clock either way.
+
 It keeps a liveliness token ``rig/<rig-id>/<service>``, measures its own tick lateness (jitter)
 and input latency, publishes a ServiceStatus heartbeat each second, sends ``READY=1`` and
 watchdog pings to systemd from the tick (when ``NOTIFY_SOCKET`` is set), and on SIGTERM/SIGINT
@@ -37,8 +42,9 @@ import numpy as np
 import zenoh
 
 from rig import messages as m
+from rig.clock import WallClock, tick_handler
 from rig.node import Node, Out
-from rig.topics import STATUS, WIRE
+from rig.topics import CLOCK, STATUS, WIRE
 
 log = logging.getLogger("rig.host")
 
@@ -59,7 +65,8 @@ def now_ns() -> int:
 @dataclass
 class HostStats:
     lateness_us: deque = field(default_factory=lambda: deque(maxlen=5000))
-    latency_us: deque = field(default_factory=lambda: deque(maxlen=5000))
+    latency_us: deque = field(default_factory=lambda: deque(maxlen=5000))        # wall clock
+    clock_latency_us: deque = field(default_factory=lambda: deque(maxlen=5000))  # the rig's clock
     ticks: int = 0
     on_time: int = 0
     received: int = 0
@@ -72,15 +79,18 @@ class HostStats:
 
 
 class ServiceHost:
-    """Runs ``node`` for ``service`` of rig ``rig_id`` on ``session``, waking ``tick_hz`` times a second."""
+    """Runs ``node`` for ``service`` of rig ``rig_id`` on ``session``, waking ``tick_hz`` times a second.
+
+    ``latency(topic, msg)`` returns the rig-clock stamp at which an input originated (or None):
+    the host measures its latency on both clocks."""
 
     def __init__(self, service: str, node: Node, rig_id: str, session: zenoh.Session, tick_hz: float,
                  links: dict[str, Link] | None = None, notifier=None,
-                 latency: Callable[[str, Any, int], int | None] | None = None,
+                 latency: Callable[[str, Any], int | None] | None = None,
                  on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
                  on_stop: Callable[[], None] | None = None, trigger: str | None = None,
                  max_catchup_s: float = 1.0, also_on: tuple[str, ...] = (),
-                 trigger_timeout_s: float = 0.01) -> None:
+                 trigger_timeout_s: float = 0.01, clock=None) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -110,6 +120,9 @@ class ServiceHost:
         self._fault_seq = 0
         self._bulk: BackgroundPublisher | None = None
         self.started_ns = 0
+        self.clock = clock if clock is not None else WallClock()
+        self._clock_seq = 0
+        self._node_now = 0
 
     # -- wiring -----------------------------------------------------------------------
     def key(self, topic: str) -> str:
@@ -120,7 +133,9 @@ class ServiceHost:
         if pub is None:
             # Commands and recorded data must never be dropped silently: BLOCK instead of DROP; the
             # control path goes first in Zenoh's queues, bulk data last.
-            pub = self.session.declare_publisher(self.key(topic), congestion_control=zenoh.CongestionControl.BLOCK,
+            # A clock tick is the exception: the next one replaces it, and it must never back-pressure the bench.
+            cc = zenoh.CongestionControl.DROP if topic == CLOCK.name else zenoh.CongestionControl.BLOCK
+            pub = self.session.declare_publisher(self.key(topic), congestion_control=cc,
                                                  reliability=zenoh.Reliability.RELIABLE,
                                                  priority=priority_of(topic))
             self._pubs[topic] = pub
@@ -133,6 +148,11 @@ class ServiceHost:
             if topic not in WIRE:
                 raise ValueError(f"{self.service}: no driver link and no wire topic for {topic!r}")
             self._subs[topic] = self.session.declare_subscriber(self.key(topic), self._on_sample(topic))
+        if self.clock.kind == "bench" and not self.clock.master:
+            # Ticks update the followed clock on Zenoh's thread (a few us; no wake-up).
+            key = self.key(CLOCK.name)
+            self._subs[CLOCK.name] = self.session.declare_subscriber(
+                key, tick_handler(self.clock, lambda exc: self._undecodable(key, exc)))
         for link in self.links.values():
             wake_on = getattr(link, "wake_on", None)
             if wake_on is not None:
@@ -152,8 +172,14 @@ class ServiceHost:
             wake.set()
         return on_sample
 
+    def _publish_clock(self, now: int, wall: int) -> None:
+        tick = m.BenchClock(header=m.header(now, self._clock_seq, self.service), wall_ns=wall,
+                            paused_ns=self.clock.paused_ns)
+        self._clock_seq += 1
+        self._publisher(CLOCK.name).put(tick.SerializeToString())
+
     # -- read / write -----------------------------------------------------------------
-    def _read(self, now: int) -> dict[str, list]:
+    def _read(self, now: int, wall: int | None = None) -> dict[str, list]:
         inbox: dict[str, list] = {t: [] for t in self.node.subscriptions}
         for topic, q in self._queues.items():
             cls = WIRE[topic].cls
@@ -166,9 +192,10 @@ class ServiceHost:
                     continue
                 self.stats.received += 1
                 if self.latency is not None:
-                    lat = self.latency(topic, msg, now)
-                    if lat is not None:
-                        self.stats.latency_us.append(lat / 1e3)
+                    origin = self.latency(topic, msg)
+                    if origin is not None:
+                        self.stats.clock_latency_us.append((now - origin) / 1e3)
+                        self.stats.latency_us.append(((wall or now) - self.clock.to_wall(origin)) / 1e3)
                 inbox[topic].append(msg)
         for topic, link in self.links.items():
             got = link.poll(now)   # output links are polled too: they pace what they send
@@ -224,17 +251,22 @@ class ServiceHost:
             return []
 
     # -- status -----------------------------------------------------------------------
-    def status_message(self, now: int, state: str = "running") -> m.ServiceStatus:
+    def status_message(self, wall: int, state: str = "running") -> m.ServiceStatus:
+        """``wall``: the wall clock now (uptime); the header carries the rig's clock."""
         st = self.stats
-        up = (now - self.started_ns) * 1e-9 if self.started_ns else 0.0
+        up = (wall - self.started_ns) * 1e-9 if self.started_ns else 0.0
         extra = self.extra_status() if self.extra_status else {}
+        extra.update(self.clock.status())
+        if self.clock.kind != "wall" and st.clock_latency_us:
+            extra["latency_clock_p50_us"] = st.percentile(st.clock_latency_us, 50)
+            extra["latency_clock_p99_us"] = st.percentile(st.clock_latency_us, 99)
         extra["undecodable_by_key"] = dict(st.undecodable)
         extra["overruns"] = st.overruns
         extra["step_errors"] = self.step_errors
         if self._bulk is not None:
             extra["bulk_dropped"] = self._bulk.dropped
         msg = m.ServiceStatus(
-            header=m.header(now, self._status_seq, self.service), service=self.service,
+            header=m.header(self._node_now or wall, self._status_seq, self.service), service=self.service,
             rate_hz=st.ticks / up if up > 0 else 0.0,
             jitter_p50_us=st.percentile(st.lateness_us, 50), jitter_p99_us=st.percentile(st.lateness_us, 99),
             latency_p50_us=st.percentile(st.latency_us, 50), latency_p99_us=st.percentile(st.latency_us, 99),
@@ -244,8 +276,17 @@ class ServiceHost:
         self._status_seq += 1
         return msg
 
-    def _publish_status(self, now: int, state: str = "running") -> None:
-        self._publisher(STATUS.name).put(self.status_message(now, state).SerializeToString())
+    def _publish_status(self, wall: int, state: str = "running") -> None:
+        self._publisher(STATUS.name).put(self.status_message(wall, state).SerializeToString())
+
+    def _clock_now(self, wall: int) -> int | None:
+        """The node's time: the master clock advances here (once per wake-up), a followed one
+        reports the bench's time (None before its first tick), the wall clock is ``wall``."""
+        if self.clock.master:
+            return self.clock.advance(wall)
+        if self.clock.kind == "wall":
+            return wall
+        return self.clock.now()
 
     # -- loop -------------------------------------------------------------------------
     def install_signal_handlers(self) -> None:
@@ -257,93 +298,117 @@ class ServiceHost:
     def run(self, duration_s: float | None = None) -> None:
         self._declare()
         period = self.node.period_ns
-        start = now_ns()
+        start = time.time_ns()
         self.started_ns = start
-        # Scheduled node times sit on the node's own grid, from a whole multiple of its period.
-        next_node = (start // period + 1) * period if period else None
-        next_wake = start
-        now = start
+        next_node: int | None = None     # scheduled node times, on the node's own grid (rig clock)
+        next_wake = start                # wake-ups, on the wall clock
         next_status = start + 1_000_000_000
         wd = self.notifier.watchdog_period_s if self.notifier is not None else None
         wd_ns = int(wd * 1e9 / 2) if wd else None
         next_wd = start
         end = start + int(duration_s * 1e9) if duration_s else None
+        waiting_logged = start + 5_000_000_000
         if self.notifier is not None:
             self.notifier.ready()
             self.notifier.status(f"{self.service} running")
         inbox: dict[str, list] = {t: [] for t in self.node.subscriptions}
         try:
             while not self.stop_event.is_set():
-                timeout = (next_wake - now_ns()) / 1e9
+                timeout = (next_wake - time.time_ns()) / 1e9
                 if timeout > 0:
                     self.wake.wait(timeout)
                 self.wake.clear()
-                now = now_ns()
-                woke_early = now < next_wake
+                wall = time.time_ns()
+                woke_early = wall < next_wake
                 if not woke_early:
-                    self.stats.lateness_us.append((now - next_wake) / 1e3)
+                    self.stats.lateness_us.append((wall - next_wake) / 1e3)
+                now = self._clock_now(wall)
+                if now is None:   # following the bench's clock, and no tick yet: nothing may step
+                    if wall >= waiting_logged:
+                        log.warning("%s: waiting for the bench clock on %s (services.clock = 'bench'; on real "
+                                    "hardware set services.clock = 'wall')", self.service, self.key(CLOCK.name))
+                        waiting_logged = wall + 30_000_000_000
+                    now = self._node_now
+                    ready = False
+                else:
+                    self._node_now = now
+                    ready = True
+                    if next_node is None and period:
+                        next_node = (now // period + 1) * period
                 # What arrives between node steps waits in the inbox for the next step: nothing is lost.
-                for topic, msgs in self._read(now).items():
+                for topic, msgs in self._read(now, wall).items():
                     inbox[topic].extend(msgs)
-                self._flush_pending(now)
                 ran = False
-                if self.trigger is not None:
-                    # On the trigger (a gyro frame), and also on anything urgent (an e-stop) or when
-                    # the trigger has been silent for too long (the node then sees no new sample).
-                    if (inbox[self.trigger] or any(inbox[t] for t in self.also_on if t in inbox)
-                            or now - self._last_trigger_ns > self.trigger_timeout_ns):
-                        self._last_trigger_ns = now
-                        self.publish(now, self._step(now, inbox))
-                        inbox = {t: [] for t in inbox}
-                        ran = True
-                elif period:
-                    steps = 0
-                    if now - next_node > self.max_catchup_ns:
-                        # Stalled for longer than the node may catch up on (the virtual bench: its
-                        # plant pauses with the process instead of running open-loop through the
-                        # stall in one burst). Skip ahead and count it.
-                        self.stats.overruns += 1
-                        next_node = (now // period) * period
-                    while next_node <= now:
-                        self.publish(now, self._step(next_node, inbox))
-                        inbox = {t: [] for t in inbox}
-                        next_node += period
-                        steps += 1
-                        ran = True
-                        if steps > 1000:  # more than 1000 periods behind: resynchronise, count it
-                            self.stats.overruns += 1
-                            next_node = (now // period + 1) * period
-                            break
-                elif any(inbox.values()):
-                    self.publish(now, self._step(now, inbox))
-                    inbox = {t: [] for t in inbox}
-                    ran = True
+                if ready:
+                    self._flush_pending(now)
+                    ran, inbox, next_node = self._update(now, inbox, period, next_node)
                 if ran:
                     for link in self._after_steps:
                         link.after_steps(now)
+                    if self.clock.master:
+                        self._publish_clock(now, wall)
                     self.stats.ticks += 1
-                    late = (now - next_wake) if not woke_early else 0
+                    late = (wall - next_wake) if not woke_early else 0
                     if (self.on_time_fn is None or self.on_time_fn()) and late < self.tick_ns // 2:
                         self.stats.on_time += 1
-                if wd_ns and now >= next_wd:
+                elif self.clock.master and not woke_early:
+                    self._publish_clock(now, wall)   # holding: followers still learn the bench is alive
+                if wd_ns and wall >= next_wd:
                     self.notifier.watchdog()
-                    next_wd = now + wd_ns
-                if now >= next_status:
-                    self._publish_status(now)
+                    next_wd = wall + wd_ns
+                if wall >= next_status:
+                    self._publish_status(wall)
                     next_status += 1_000_000_000
                 if woke_early:
                     continue
                 next_wake += self.tick_ns
-                if now - next_wake > 100 * self.tick_ns:  # stalled (VM hiccup): do not burst to catch up
+                if wall - next_wake > 100 * self.tick_ns:  # stalled (VM hiccup): do not burst to catch up
                     self.stats.overruns += 1
-                    next_wake = now + self.tick_ns
-                if end is not None and now >= end:
+                    next_wake = wall + self.tick_ns
+                if end is not None and wall >= end:
                     break
         finally:
             self.shutdown()
 
+    def _update(self, now: int, inbox: dict[str, list], period: int, next_node: int | None):
+        """The node steps due at ``now``; returns (stepped?, the emptied or kept inbox, next node time)."""
+        ran = False
+        if self.trigger is not None:
+            # On the trigger (a gyro frame), and also on anything urgent (an e-stop) or when
+            # the trigger has been silent for too long (the node then sees no new sample).
+            if (inbox[self.trigger] or any(inbox[t] for t in self.also_on if t in inbox)
+                    or now - self._last_trigger_ns > self.trigger_timeout_ns):
+                self._last_trigger_ns = now
+                self.publish(now, self._step(now, inbox))
+                return True, {t: [] for t in inbox}, next_node
+            return False, inbox, next_node
+        if period:
+            steps = 0
+            if now - next_node > self.max_catchup_ns:
+                # Stalled for longer than the node may catch up on (a wall-clock bench: its plant
+                # pauses with the process instead of running open-loop through the stall in one
+                # burst). Skip ahead and count it.
+                self.stats.overruns += 1
+                next_node = (now // period) * period
+            while next_node <= now:
+                self.publish(now, self._step(next_node, inbox))
+                inbox = {t: [] for t in inbox}
+                next_node += period
+                steps += 1
+                ran = True
+                if steps > 1000:  # more than 1000 periods behind: resynchronise, count it
+                    self.stats.overruns += 1
+                    next_node = (now // period + 1) * period
+                    break
+            return ran, inbox, next_node
+        if any(inbox.values()):
+            self.publish(now, self._step(now, inbox))
+            return True, {t: [] for t in inbox}, next_node
+        return False, inbox, next_node
+
     def shutdown(self) -> None:
-        now = now_ns()
+        wall = time.time_ns()
+        now = wall if self.clock.kind == "wall" else (self.clock.now() or self._node_now or wall)
         if self.notifier is not None:
             self.notifier.stopping()
         try:
@@ -355,7 +420,7 @@ class ServiceHost:
             while self._pending:
                 _, _, out = heapq.heappop(self._pending)
                 self._write(now, out)
-            self._publish_status(now, "stopped")
+            self._publish_status(wall, "stopped")
         except Exception:  # noqa: BLE001 - shutdown must go on (files, motors) whatever failed here
             log.exception("%s: error while stopping", self.service)
         finally:

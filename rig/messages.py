@@ -143,6 +143,11 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         ("state", 14, _STRING, _ONE, None),
         ("json", 15, _STRING, _ONE, None),            # service-specific counters
     ],
+    "BenchClock": [
+        _hdr(),                                   # stamp_ns: the virtual bench's time now
+        ("wall_ns", 2, _INT64, _ONE, None),       # the bench's wall clock at that moment
+        ("paused_ns", 3, _INT64, _ONE, None),     # total pause so far: wall = stamp + paused
+    ],
     "Fault": [
         _hdr(),
         ("code", 2, _STRING, _ONE, None),         # machine-readable, e.g. "velocity_cmd_nan"
@@ -220,11 +225,12 @@ BenchTruthBlock = _cls("rig.BenchTruthBlock")
 TrialEvent = _cls("rig.TrialEvent")
 Fault = _cls("rig.Fault")
 ServiceStatus = _cls("rig.ServiceStatus")
+BenchClock = _cls("rig.BenchClock")
 CameraFrame = _cls("foxglove.RawImage")
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     BoresightError, VelocityCommand, GyroRateBlock, MotorCommandBlock, TargetSetpointBlock,
-    ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus,
+    ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus, BenchClock,
 )
 _BY_NAME = {cls.DESCRIPTOR.full_name: cls for cls in MESSAGE_TYPES}
 

@@ -45,6 +45,7 @@ FAULTS = Topic("rig/faults", m.Fault, "faults and counted rejections of every se
 STATUS = Topic("rig/status", m.ServiceStatus, "per-service heartbeat: rate, jitter, latency, counters (1 Hz)")
 RAW_FRAMES = Topic("bench/frames", m.CameraFrame, "virtual camera driver stream: full frames from the bench")
 ESTOP = Topic("servo/estop", m.TrialEvent, "emergency stop: text 'stop' latches the servo at zero, 'reset' releases")
+CLOCK = Topic("bench/clock", m.BenchClock, "the virtual bench's time (services.clock = 'bench'), every bench wake-up")
 RECORDER_CONTROL = "recorder/control"   # queryable: start / stop / info (not a message topic)
 
 LINK_GYRO = Topic("link/gyro", None, "bench -> servo: (rate_x, rate_y) measured by the gyro")
@@ -55,7 +56,7 @@ LINK_FRAME = Topic("link/frame", None, "camera driver -> camera node: a RawFrame
 ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS)
 BY_NAME = {t.name: t for t in ALL}
 # Topics that exist on the wire of a distributed rig only (the in-process trial has no services).
-WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP)
+WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP, CLOCK)
 WIRE = {t.name: t for t in ALL + WIRE_ONLY}
 
 

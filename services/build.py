@@ -11,6 +11,7 @@ import can
 import numpy as np
 import zenoh
 
+from rig.clock import BenchClock, ServoGate, WallClock, follower_clock
 from rig.config import ConfigError, TrialConfig
 from rig.host import ServiceHost
 from rig.topics import BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
@@ -58,6 +59,7 @@ def build_host(ctx: ServiceContext) -> ServiceHost:
 
 
 def _host(ctx: ServiceContext, node, links=None, tick_hz: float | None = None, **kw) -> ServiceHost:
+    kw.setdefault("clock", follower_clock(ctx.cfg))
     return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, tick_hz or ctx.cfg.services.host_tick_hz,
                        links or {}, ctx.notifier, **kw)
 
@@ -69,15 +71,25 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = Bench(cfg.bench, cfg.log, np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(2)[0]))
     port = can_port(ctx)
+    max_gap_ns = 5_000_000
+    if cfg.services.clock == "bench":
+        # Lockstep with the servo: the plant holds while the newest gyro sample is unanswered.
+        gate = ServoGate(grace_ns=round(1.5e9 / cfg.servo.rate_hz))
+        clock = BenchClock(max_gap_ns=max_gap_ns, gate=gate)
+    else:
+        gate, clock = None, WallClock()
     links = {
-        LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y")),
+        LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y"),
+                                  on_receive=gate.answered if gate else None),
         LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
         # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
-        LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0}),
+        LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
+                                        on_sent=gate.sent if gate else None),
     }
-    host = _host(ctx, node, links, max_catchup_s=0.005,
+    host = _host(ctx, node, links, max_catchup_s=max_gap_ns / 1e9, clock=clock,
                  extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
-                                       "can_rejected": dict(port.codec.rejected)})
+                                       "can_rejected": dict(port.codec.rejected),
+                                       "servo_gave_up": gate.gave_up if gate else 0})
     host.links[LINK_FRAME.name] = FramePublisher(lambda data: host._bulk_publisher().put(RAW_FRAMES.name, data))
     return host
 
@@ -106,12 +118,12 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
 
     last_frame = {"seq": None}
 
-    def latency(topic, msg, now):
+    def latency(topic, msg):
         # Frame-to-command: the frame reached the camera service -> the first command computed from
         # it reached the servo (later commands reuse the same frame and say nothing about latency).
         if topic == VELOCITY_CMD.name and msg.frame_available_ns and msg.frame_seq != last_frame["seq"]:
             last_frame["seq"] = msg.frame_seq
-            return now - msg.frame_available_ns
+            return msg.frame_available_ns
         return None
 
     return _host(ctx, node, links, latency=latency, on_time=answered_in_time, trigger=LINK_GYRO.name,
@@ -155,10 +167,6 @@ def _camera(ctx: ServiceContext) -> ServiceHost:
         except OSError as exc:
             raise ConfigError(f"camera: {exc}") from None
     node = Camera(cfg.bench.camera, cfg.log, period_ns=0)
-
-    def latency(topic, msg, now):
-        return None
-
     return _host(ctx, node, {LINK_FRAME.name: driver},
                  extra_status=lambda: {"rejected": getattr(driver, "rejected", 0),
                                        "faults": dict(node.faults.counts)})
@@ -170,8 +178,8 @@ def _controller(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = Controller(cfg.controller, cfg.bench, cfg.log)
 
-    def latency(topic, msg, now):
-        return now - msg.available_ns if topic == BORESIGHT.name and msg.available_ns else None
+    def latency(topic, msg):
+        return msg.available_ns if topic == BORESIGHT.name and msg.available_ns else None
 
     return _host(ctx, node, latency=latency,
                  extra_status=lambda: {"rejected": sum(node.faults.counts.values()), "faults": dict(node.faults.counts),

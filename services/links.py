@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -41,6 +42,11 @@ class CanPort:
         return self.queues.setdefault(name, deque(maxlen=10000))
 
     def _dispatch(self, msg: can.Message) -> None:
+        # A well-known frame nobody here reads (the target hears the gyro) costs no decode; unknown
+        # ids still go through the codec, which rejects and counts them.
+        name = self.codec.name_of(msg)
+        if name is not None and name not in self.queues:
+            return
         try:
             name, signals = self.codec.decode(msg)
         except CanFrameError:
@@ -110,8 +116,10 @@ class CanPort:
 class CanInput:
     """A link topic fed by one CAN message: each frame becomes an (x, y) tuple for the node."""
 
-    def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False) -> None:
+    def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False,
+                 on_receive=None) -> None:
         self.port, self.name, self.fields = port, name, fields
+        self.on_receive = on_receive   # called when frames came (the bench's lockstep with the servo)
         self.queue = port.want(name)
         self.received = 0
         self.last_sent_s = 0.0          # the newest frame's send time (the sender's clock)
@@ -129,6 +137,8 @@ class CanInput:
             out.append((float(sig[self.fields[0]]), float(sig[self.fields[1]])))
             self.last_sent_s = ts
         self.received += len(out)
+        if out and self.on_receive is not None:
+            self.on_receive()
         return out
 
     def send(self, now_ns: int, msg: Any) -> None:
@@ -168,9 +178,10 @@ class LatestCanOutput(CanOutput):
     """Sends only the newest value of each wake-up, after the node's steps: a 5 kHz physics node
     stepped in batches hands the servo its freshest gyro sample, not the oldest of the batch."""
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, on_sent=None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._latest = None
+        self.on_sent = on_sent   # called with the wall time of each frame sent
 
     def send(self, now_ns: int, msg: Any) -> None:
         self._latest = msg
@@ -179,6 +190,8 @@ class LatestCanOutput(CanOutput):
         if self._latest is not None:
             msg, self._latest = self._latest, None
             CanOutput.send(self, now_ns, msg)
+            if self.on_sent is not None:
+                self.on_sent(time.time_ns())
 
 
 class SetpointPlayer:

@@ -24,6 +24,7 @@ from typing import Any
 import zenoh
 
 from rig import messages as m
+from rig.clock import follower_clock
 from rig.host import ServiceHost
 from rig.mcaplog import McapRecorder
 from rig.node import Out
@@ -173,7 +174,8 @@ class RawTap:
     (``bench/frames``, a driver link) is not recorded, and its 15 MB/s never reach the recorder.
     """
 
-    def __init__(self, session: zenoh.Session, rig_id: str) -> None:
+    def __init__(self, session: zenoh.Session, rig_id: str, clock=None) -> None:
+        self.now = clock.now if clock is not None else time.time_ns   # log time: the rig's clock
         self.subs = [session.declare_subscriber(f"rig/{rig_id}/{t.name}", zenoh.handlers.FifoChannel(1 << 14))
                      for t in RECORDED]
 
@@ -184,7 +186,7 @@ class RawTap:
                 s = sub.try_recv()
                 if s is None:
                     break
-                out.append((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+                out.append((str(s.key_expr), s.payload.to_bytes(), self.now() or now_ns))
         return out
 
     def send(self, now_ns: int, msg) -> None:
@@ -288,8 +290,9 @@ def build_recorder(ctx) -> ServiceHost:
     out_dir.mkdir(parents=True, exist_ok=True)
     tick_hz = 200.0  # samples wait in the FIFO between wake-ups: 5 ms batches cost nothing and save CPU
     node = RecorderNode(ctx.rig_id, out_dir, round(1e9 / tick_hz), ctx.cfg.log.compression)
-    links = {RAW: RawTap(ctx.session, ctx.rig_id), CONTROL: ControlLink(ctx.session, ctx.rig_id), MCAP: McapLink()}
-    return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, tick_hz, links, ctx.notifier,
+    clock = follower_clock(ctx.cfg)
+    links = {RAW: RawTap(ctx.session, ctx.rig_id, clock), CONTROL: ControlLink(ctx.session, ctx.rig_id), MCAP: McapLink()}
+    return ServiceHost(ctx.name, node, ctx.rig_id, ctx.session, tick_hz, links, ctx.notifier, clock=clock,
                        extra_status=lambda: {"recording": str(node.path) if node.path else None,
                                              "written": node.written, "file_errors": links[MCAP].errors,
                                              "rejected": sum(node.undecodable.values())})

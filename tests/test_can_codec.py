@@ -202,7 +202,7 @@ def test_decode_refuses_bad_frames_and_counts_them_by_reason(codec: CanCodec, ms
         (0x110, (0x7FFFFF).to_bytes(3, "little") + bytes(5)),  # rate_x = +8.388607 > 8.3
         (0x110, bytes(3) + (0x800000).to_bytes(3, "little") + bytes(2)),  # rate_y = -8.388608
         (0x120, (0x7F0000).to_bytes(3, "little") + bytes(5)),  # x = +0.8323072 > 0.83
-        (0x100, (32767).to_bytes(2, "little", signed=True) + bytes(6)),  # drive_x = 16.3835 > 16
+        (0x100, (8_200_000).to_bytes(3, "little", signed=True) + bytes(5)),  # drive_x = 16.4 > 16
         (0x703, bytes(4) + b"\x04" + bytes(3)),  # severity 4 > 3
     ],
     ids=["rate_x_hi", "rate_y_lo", "setpoint_hi", "drive_hi", "severity"],
@@ -215,8 +215,8 @@ def test_decode_refuses_raw_values_outside_the_physical_range(codec: CanCodec, a
 
 
 def test_reserved_bits_of_the_flags_byte_do_not_change_enable(codec: CanCodec) -> None:
-    assert codec.decode(_frame(0x100, bytes(4) + b"\xfe" + bytes(3)))[1]["enable"] == 0
-    assert codec.decode(_frame(0x100, bytes(4) + b"\x01" + bytes(2) + b"\x01"))[1]["enable"] == 1
+    assert codec.decode(_frame(0x100, bytes(6) + b"\xfe" + bytes(1)))[1]["enable"] == 0
+    assert codec.decode(_frame(0x100, bytes(6) + b"\x01" + b"\x01"))[1]["enable"] == 1
 
 
 def test_decode_accepts_values_exactly_on_the_range_bounds(codec: CanCodec) -> None:

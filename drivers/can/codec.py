@@ -6,9 +6,10 @@ rolling 8-bit ``counter`` (0..255, +1 per frame, wraps) in byte 7 of every messa
 ==========  ====================  =========================  =======================================
 id          message               sender -> receiver          signals (type, factor, physical range)
 ==========  ====================  =========================  =======================================
-0x100       MotorCommand          servo -> motor drivers      drive_x, drive_y: int16, 5e-4, [-16, 16]
-                                                              (dimensionless, +-10 nominal);
-                                                              enable: bit 0 of byte 4 (flags byte)
+0x100       MotorCommand          servo -> motor drivers      drive_x, drive_y: int24, 2e-6, [-16, 16]
+                                                              (dimensionless, limit +-10, ~1e-3
+                                                              when tracking); enable: bit 0 of
+                                                              byte 6 (flags byte)
 0x110       GyroRate              gyro -> servo               rate_x, rate_y: int24, 1e-6 rad/s,
                                                               [-8.3, 8.3] rad/s; status: uint8 bits
 0x120       TargetSetpoint        target -> target mirror     x, y: int24, 1e-7 rad, [-0.83, 0.83] rad
@@ -284,6 +285,11 @@ class CanCodec:
     def _refuse(self, reason: str, detail: str) -> CanFrameError:
         self.rejected[reason] += 1
         return CanFrameError(reason, detail)
+
+    def name_of(self, msg: can.Message) -> str | None:
+        """The database message name of a frame's id (None if unknown), without decoding it."""
+        spec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))
+        return spec.name if spec is not None else None
 
     def decode(self, msg: can.Message) -> tuple[str, dict[str, float | int]]:
         """``(message name, {signal: physical value})`` of a received frame.
