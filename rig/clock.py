@@ -159,7 +159,7 @@ class ServoGate:
     unanswered for more than ``grace_ns``; give up after ``give_up_ns`` (no servo on the bus: run
     free until it answers). ``sent()`` and ``answered()`` are called by the CAN links."""
 
-    def __init__(self, grace_ns: int = 1_500_000, give_up_ns: int = 250_000_000) -> None:
+    def __init__(self, grace_ns: int = 1_500_000, give_up_ns: int = 1_000_000_000) -> None:
         self.grace_ns = grace_ns
         self.give_up_ns = give_up_ns
         self._waiting_since: int | None = None

@@ -1,0 +1,70 @@
+"""The rig's clocks (rig/clock.py): the virtual bench's pausing clock, its followers, the servo gate."""
+
+from __future__ import annotations
+
+import pytest
+
+from rig import clock as rc
+from rig.config import ConfigError, load_config
+
+MS = 1_000_000
+
+
+def test_bench_clock_runs_with_the_wall_and_pauses_through_a_stall():
+    c = rc.BenchClock(max_gap_ns=5 * MS)
+    assert c.advance(1000 * MS) == 1000 * MS
+    assert c.advance(1001 * MS) == 1001 * MS
+    # The process was away for 80 ms: the virtual world was away with it.
+    assert c.advance(1081 * MS) == 1001 * MS
+    assert c.advance(1082 * MS) == 1002 * MS
+    assert (c.stalls, c.stall_ns) == (1, 80 * MS)
+    assert c.to_wall(1000 * MS) == 1000 * MS and c.to_wall(1002 * MS) == 1082 * MS
+
+
+def test_bench_clock_holds_while_the_gate_is_closed():
+    open_ = {"v": True}
+    c = rc.BenchClock(max_gap_ns=5 * MS, gate=lambda wall: open_["v"])
+    c.advance(0)
+    c.advance(1 * MS)
+    open_["v"] = False
+    assert c.advance(2 * MS) == 1 * MS and c.advance(3 * MS) == 1 * MS
+    open_["v"] = True
+    assert c.advance(4 * MS) == 2 * MS
+    assert (c.holds, c.hold_ns, c.paused_ns) == (2, 2 * MS, 2 * MS)
+
+
+def test_servo_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_a_silent_servo():
+    g = rc.ServoGate(grace_ns=1_500_000, give_up_ns=250 * MS)
+    assert g(0)
+    g.sent(10 * MS)
+    g.sent(11 * MS)               # the oldest unanswered sample counts
+    assert g(11 * MS) and not g(12 * MS)
+    g.answered()
+    assert g(12 * MS)
+    g.sent(20 * MS)
+    assert not g(200 * MS)
+    assert g(271 * MS) and g(300 * MS)    # no servo on the bus: run free, counted once
+    assert g.gave_up == 1
+
+
+def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back(monkeypatch):
+    wall = {"t": 0}
+    monkeypatch.setattr(rc.time, "time_ns", lambda: wall["t"])
+    c = rc.FollowedClock(max_ahead_ns=1 * MS)
+    assert c.now() is None
+    c.on_tick(500 * MS, paused_ns=7 * MS)
+    wall["t"] = 400_000
+    assert c.now() == 500 * MS + 400_000
+    wall["t"] = 50 * MS             # the bench stopped ticking: time stops one tick later
+    assert c.now() == 501 * MS
+    c.on_tick(500 * MS + 200_000, paused_ns=9 * MS)   # a tick behind what was already reported
+    assert c.now() == 501 * MS
+    assert c.to_wall(500 * MS + 300_000) == 500 * MS + 300_000 + 9 * MS
+    assert c.to_wall(499 * MS) == 499 * MS        # before any pause known
+
+
+def test_services_clock_is_validated_and_selects_the_followers_clock():
+    assert isinstance(rc.follower_clock(load_config(environ={})), rc.FollowedClock)
+    assert isinstance(rc.follower_clock(load_config(cli={"services": {"clock": "wall"}}, environ={})), rc.WallClock)
+    with pytest.raises(ConfigError, match="services.clock"):
+        load_config(cli={"services": {"clock": "gps"}}, environ={})
