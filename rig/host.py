@@ -57,11 +57,6 @@ class Link(Protocol):
     def close(self) -> None: ...
 
 
-def now_ns() -> int:
-    """The rig's clock: CLOCK_REALTIME in ns, comparable across processes (NTP/PTP across hosts)."""
-    return time.time_ns()
-
-
 @dataclass
 class HostStats:
     lateness_us: deque = field(default_factory=lambda: deque(maxlen=5000))
