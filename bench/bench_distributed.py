@@ -1,6 +1,6 @@
 """The distributed rig on this machine: latency, on-time cycles and lost messages.
 
-    python bench/bench_distributed.py [--duration 10] [--camera synthetic|ideal]
+    python bench/bench_distributed.py [--duration 10] [--camera synthetic|ideal] [--lockstep loop|servo|off]
 
 Runs a real-time two-axis DCCC trial across the services (separate processes, Zenoh on
 loopback, the velocity loop closed at 1 kHz over the CAN-over-Zenoh bus) and prints, from the
@@ -9,6 +9,10 @@ command computed from it received by the servo; measured by the servo from the c
 frame_available_ns) p50/p99, the fraction of on-time 1 kHz velocity-loop cycles, tick jitter per
 service, messages lost (publisher sequence gaps seen by the recorder, CAN frames lost, payloads
 undecodable), and the tracking error against the in-process trial.
+
+``--lockstep`` (``services.lockstep``) says what the virtual bench's clock waits for: ``loop``
+(the default) gives the virtual world the in-process trial's timing however slow the machine;
+``servo`` lets it see the frame-to-command latency the machine makes.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import tempfile
 from pathlib import Path
 
 from rig.analysis import db
-from rig.config import load_config
+from rig.config import LOCKSTEPS, load_config
 from rig.distributed import distributed_defaults, run_distributed
 from rig.mcaplog import read_messages
 from rig.trial import prepare, run_trial
@@ -30,8 +34,10 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--camera", default="synthetic", choices=("synthetic", "ideal"))
     ap.add_argument("--freq", default="0.5")
+    ap.add_argument("--lockstep", default="loop", choices=LOCKSTEPS)
     args = ap.parse_args()
     cfg = load_config(cli={"duration_s": args.duration, "bench": {"camera": {"backend": args.camera}},
+                           "services": {"lockstep": args.lockstep},
                            "waveform": {"name": "sine", "params": {"amplitude": "1mrad", "freq": args.freq}}},
                       environ={})
     cfg = distributed_defaults(cfg)
@@ -54,9 +60,12 @@ def main() -> None:
                                                    for k, v in sorted(last.items())))
     bench_clock = json.loads(last["bench"].json or "{}")
     if "stalls" in bench_clock:
-        print(f"bench clock: paused {bench_clock['paused_ms']:.0f} ms in total: {bench_clock['stalls']} stalls of the bench "
-              f"process ({bench_clock['stall_ms']:.0f} ms), {bench_clock['servo_holds']} wake-ups waiting for the servo "
-              f"({bench_clock['servo_hold_ms']:.0f} ms); wall {res.wall_s:.1f} s for the whole run")
+        holds = "".join(f", {bench_clock[g + '_holds']} wake-ups waiting for the {what} "
+                        f"({bench_clock[g + '_hold_ms']:.0f} ms, gave up {bench_clock[g + '_gave_up']}x)"
+                        for g, what in (("servo", "servo"), ("frame", "controller")) if g + "_holds" in bench_clock)
+        print(f"bench clock (lockstep {args.lockstep}): paused {bench_clock['paused_ms']:.0f} ms in total: "
+              f"{bench_clock['stalls']} stalls of the bench process ({bench_clock['stall_ms']:.0f} ms){holds}; "
+              f"wall {res.wall_s:.1f} s for the whole run")
         print(f"frame-to-command latency on the bench clock p50 {servo_extra.get('latency_clock_p50_us', 0) / 1e3:.2f} ms, "
               f"p99 {servo_extra.get('latency_clock_p99_us', 0) / 1e3:.2f} ms")
     rec = res.recorder

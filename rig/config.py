@@ -148,6 +148,9 @@ class LogConfig:
     block_s: float = 0.02                # length of logged sample blocks (kHz streams)
 
 
+LOCKSTEPS = ("loop", "servo", "off")
+
+
 @dataclass(frozen=True)
 class ServicesConfig:
     """How the services of a distributed rig reach their hardware (ignored in-process)."""
@@ -165,6 +168,10 @@ class ServicesConfig:
     # Whose time the services run on (rig/clock.py): "bench" = the virtual bench's clock, which
     # pauses through VM stalls and waits for the servo (virtual hardware); "wall" = real hardware.
     clock: str = "bench"
+    # What the bench clock waits for (rig/clock.py): "loop" = the servo's answer to each gyro sample
+    # and the controller's to each frame (the in-process trial's timing on any machine), "servo" =
+    # the servo only (frame-to-command latency as the machine makes it), "off" = nothing.
+    lockstep: str = "loop"
 
 
 @dataclass(frozen=True)
@@ -382,6 +389,9 @@ def _validate(obj: Any, where: str) -> None:
         if obj.clock not in ("bench", "wall"):
             raise ConfigError(f"unknown services.clock {obj.clock!r} (valid: bench = the virtual bench's time, "
                               "wall = real hardware)")
+        if obj.lockstep not in LOCKSTEPS:
+            raise ConfigError(f"unknown services.lockstep {obj.lockstep!r} (valid: loop = wait for the servo and "
+                              "the controller, servo = for the servo only, off)")
         _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure")
     elif isinstance(obj, LogConfig):
         if obj.frames not in ("all", "none"):

@@ -77,7 +77,8 @@ class ServiceHost:
     """Runs ``node`` for ``service`` of rig ``rig_id`` on ``session``, waking ``tick_hz`` times a second.
 
     ``latency(topic, msg)`` returns the rig-clock stamp at which an input originated (or None):
-    the host measures its latency on both clocks."""
+    the host measures its latency on both clocks. ``on_write(out)`` sees each output as it is
+    written (after any ``deliver_ns`` hold)."""
 
     def __init__(self, service: str, node: Node, rig_id: str, session: zenoh.Session, tick_hz: float,
                  links: dict[str, Link] | None = None, notifier=None,
@@ -85,7 +86,8 @@ class ServiceHost:
                  on_time: Callable[[], bool] | None = None, extra_status: Callable[[], dict] | None = None,
                  on_stop: Callable[[], None] | None = None, trigger: str | None = None,
                  max_catchup_s: float = 1.0, also_on: tuple[str, ...] = (),
-                 trigger_timeout_s: float = 0.01, clock=None) -> None:
+                 trigger_timeout_s: float = 0.01, clock=None,
+                 on_write: Callable[[Out], None] | None = None, barrier=None) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -97,6 +99,9 @@ class ServiceHost:
         self.on_time_fn = on_time
         self.extra_status = extra_status
         self.on_stop = on_stop
+        self.on_write = on_write       # sees each output as it goes out (the bench's lockstep gates)
+        self.barrier = barrier         # may a periodic node step at t? (rig.clock.FrameBarrier)
+        self.announce: Callable[[], tuple[int, int] | None] | None = None   # the bench's next frame, for its ticks
         self.stats = HostStats()
         self.stop_event = threading.Event()
         self._pending: list[tuple[int, int, Out]] = []
@@ -170,6 +175,9 @@ class ServiceHost:
     def _publish_clock(self, now: int, wall: int) -> None:
         tick = m.BenchClock(header=m.header(now, self._clock_seq, self.service), wall_ns=wall,
                             paused_ns=self.clock.paused_ns)
+        nxt = self.announce() if self.announce is not None else None
+        if nxt is not None:
+            tick.next_frame_seq, tick.next_frame_ns = nxt
         self._clock_seq += 1
         self._publisher(CLOCK.name).put(tick.SerializeToString())
 
@@ -186,6 +194,8 @@ class ServiceHost:
                     self._undecodable(key, exc)
                     continue
                 self.stats.received += 1
+                if self.barrier is not None:
+                    self.barrier.on_input(topic, msg)
                 if self.latency is not None:
                     origin = self.latency(topic, msg)
                     if origin is not None:
@@ -213,6 +223,8 @@ class ServiceHost:
             self._write(now, out)
 
     def _write(self, now: int, out: Out) -> None:
+        if self.on_write is not None:
+            self.on_write(out)
         link = self.links.get(out.topic)
         if link is not None:
             link.send(now, out.msg)
@@ -252,6 +264,8 @@ class ServiceHost:
         up = (wall - self.started_ns) * 1e-9 if self.started_ns else 0.0
         extra = self.extra_status() if self.extra_status else {}
         extra.update(self.clock.status())
+        if self.barrier is not None:
+            extra.update(self.barrier.status())
         if self.clock.kind != "wall" and st.clock_latency_us:
             extra["latency_clock_p50_us"] = st.percentile(st.clock_latency_us, 50)
             extra["latency_clock_p99_us"] = st.percentile(st.clock_latency_us, 99)
@@ -336,7 +350,7 @@ class ServiceHost:
                 ran = False
                 if ready:
                     self._flush_pending(now)
-                    ran, inbox, next_node = self._update(now, inbox, period, next_node)
+                    ran, inbox, next_node = self._update(now, inbox, period, next_node, wall)
                 if ran:
                     for link in self._after_steps:
                         link.after_steps(now)
@@ -365,7 +379,7 @@ class ServiceHost:
         finally:
             self.shutdown()
 
-    def _update(self, now: int, inbox: dict[str, list], period: int, next_node: int | None):
+    def _update(self, now: int, inbox: dict[str, list], period: int, next_node: int | None, wall: int = 0):
         """The node steps due at ``now``; returns (stepped?, the emptied or kept inbox, next node time)."""
         ran = False
         if self.trigger is not None:
@@ -386,6 +400,8 @@ class ServiceHost:
                 self.stats.overruns += 1
                 next_node = (now // period) * period
             while next_node <= now:
+                if self.barrier is not None and not self.barrier.may_step(next_node, wall):
+                    break          # an input due by then is still on its way (lockstep): wait for it
                 self.publish(now, self._step(next_node, inbox))
                 inbox = {t: [] for t in inbox}
                 next_node += period

@@ -147,6 +147,10 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         _hdr(),                                   # stamp_ns: the virtual bench's time now
         ("wall_ns", 2, _INT64, _ONE, None),       # the bench's wall clock at that moment
         ("paused_ns", 3, _INT64, _ONE, None),     # total pause so far: wall = stamp + paused
+        # The next camera frame the bench will deliver (lockstep "loop": the controller waits for
+        # it before stepping past its delivery); next_frame_ns = 0: none pending.
+        ("next_frame_seq", 4, _UINT64, _ONE, None),
+        ("next_frame_ns", 5, _INT64, _ONE, None),
     ],
     "Fault": [
         _hdr(),

@@ -11,10 +11,12 @@ import can
 import numpy as np
 import zenoh
 
-from rig.clock import BenchClock, ServoGate, WallClock, follower_clock
+from rig import messages as m
+from rig.clock import AnswerGate, BenchClock, FrameBarrier, WallClock, follower_clock
 from rig.config import ConfigError, TrialConfig
 from rig.host import ServiceHost
-from rig.topics import BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
+from rig.topics import (BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD,
+                        WIRE)
 from rig.zenoh_session import SERVICES, make_config, open_session, service_config
 from services.links import CanInput, CanOutput, CanPort, LatestCanOutput, SetpointPlayer
 
@@ -72,26 +74,87 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
     node = Bench(cfg.bench, cfg.log, np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(2)[0]))
     port = can_port(ctx)
     max_gap_ns = 5_000_000
-    if cfg.services.clock == "bench":
-        # Lockstep with the servo: the plant holds while the newest gyro sample is unanswered.
-        gate = ServoGate(grace_ns=round(1.5e9 / cfg.servo.rate_hz))
-        clock = BenchClock(max_gap_ns=max_gap_ns, gate=gate)
-    else:
-        gate, clock = None, WallClock()
+    lockstep = cfg.services.lockstep if cfg.services.clock == "bench" else "off"
+    servo_gate = frame_gate = None
+    if lockstep in ("servo", "loop"):
+        # The plant holds while the newest gyro sample is unanswered by a motor command at the next
+        # wake-up (half a period): in-process, the drive computed from gyro(t) acts over [t, t + T].
+        servo_gate = AnswerGate("servo", grace_ns=round(0.5e9 / cfg.servo.rate_hz))
+    if lockstep == "loop":
+        # ... and while the newest frame is unanswered by a velocity command computed from it (no
+        # grace: in-process, the command of a frame is computed at the frame's instant). A frame
+        # without a usable spot is answered by the camera's saying so.
+        frame_gate = AnswerGate("frame", grace_ns=0)
+    gates = tuple(g for g in (servo_gate, frame_gate) if g is not None)
+    clock = BenchClock(max_gap_ns=max_gap_ns, gates=gates) if cfg.services.clock == "bench" else WallClock()
     links = {
         LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y"),
-                                  on_receive=gate.answered if gate else None),
+                                  on_receive=servo_gate.answered if servo_gate else None),
         LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
         # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
         LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
-                                        on_sent=gate.sent if gate else None),
+                                        on_sent=servo_gate.sent if servo_gate else None),
     }
     host = _host(ctx, node, links, max_catchup_s=max_gap_ns / 1e9, clock=clock,
+                 on_write=_frame_sent(frame_gate) if frame_gate else None,
                  extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
-                                       "can_rejected": dict(port.codec.rejected),
-                                       "servo_gave_up": gate.gave_up if gate else 0})
+                                       "can_rejected": dict(port.codec.rejected), "lockstep": lockstep})
     host.links[LINK_FRAME.name] = FramePublisher(lambda data: host._bulk_publisher().put(RAW_FRAMES.name, data))
+    if frame_gate is not None:
+        host.announce = lambda: _next_frame(host)
+        for topic, answer in ((VELOCITY_CMD.name, _command_answers), (BORESIGHT.name, _lost_spot_answers)):
+            key = host.key(topic)
+            host._subs[f"lockstep:{topic}"] = ctx.session.declare_subscriber(
+                key, _answer_handler(frame_gate, WIRE[topic].cls, answer, lambda exc, k=key: host._undecodable(k, exc)))
     return host
+
+
+def _frame_sent(gate: AnswerGate):
+    def on_write(out) -> None:
+        if out.topic == LINK_FRAME.name:          # a synthetic frame to the camera service
+            gate.sent(time.time_ns(), out.msg.seq)
+        elif out.topic == BORESIGHT.name:         # the ideal camera's measurement
+            gate.sent(time.time_ns(), out.msg.frame_seq)
+    return on_write
+
+
+def _next_frame(host: ServiceHost) -> tuple[int, int] | None:
+    """(seq, delivery time) of the next frame the bench holds for delivery: the controller's
+    barrier waits for it (rig.clock.FrameBarrier)."""
+    best = None
+    for deliver_ns, _, out in host._pending:
+        if out.topic == LINK_FRAME.name:
+            seq = out.msg.seq
+        elif out.topic == BORESIGHT.name:
+            seq = out.msg.frame_seq
+        else:
+            continue
+        if best is None or deliver_ns < best[1]:
+            best = (seq, deliver_ns)
+    return best
+
+
+def _command_answers(msg) -> int | None:
+    return msg.frame_seq if msg.frame_available_ns else None
+
+
+def _lost_spot_answers(msg) -> int | None:
+    # The controller does not use a frame without a spot: the camera's verdict is the answer.
+    return msg.frame_seq if msg.status != m.SpotStatus.OK else None
+
+
+def _answer_handler(gate: AnswerGate, cls, answer, on_bad):
+    """A Zenoh callback: decode (a few us) and answer the gate; never raises on Zenoh's thread."""
+    def on_sample(sample) -> None:
+        try:
+            msg = m.decode(cls, sample.payload.to_bytes())
+        except m.DecodeError as exc:
+            on_bad(exc)
+            return
+        seq = answer(msg)
+        if seq is not None:
+            gate.answered(seq)
+    return on_sample
 
 
 def _servo(ctx: ServiceContext) -> ServiceHost:
@@ -177,11 +240,14 @@ def _controller(ctx: ServiceContext) -> ServiceHost:
 
     cfg = ctx.cfg
     node = Controller(cfg.controller, cfg.bench, cfg.log)
+    clock = follower_clock(cfg)
+    # Lockstep "loop": no step past a frame's delivery before the frame's measurement is in.
+    barrier = FrameBarrier(clock) if clock.kind == "bench" and cfg.services.lockstep == "loop" else None
 
     def latency(topic, msg):
         return msg.available_ns if topic == BORESIGHT.name and msg.available_ns else None
 
-    return _host(ctx, node, latency=latency,
+    return _host(ctx, node, latency=latency, clock=clock, barrier=barrier,
                  extra_status=lambda: {"rejected": sum(node.faults.counts.values()), "faults": dict(node.faults.counts),
                                        "cp": node.gains.cp})
 

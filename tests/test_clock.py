@@ -1,4 +1,4 @@
-"""The rig's clocks (rig/clock.py): the virtual bench's pausing clock, its followers, the servo gate."""
+"""The rig's clocks (rig/clock.py): the virtual bench's pausing clock, its followers, the lockstep gates."""
 
 from __future__ import annotations
 
@@ -21,20 +21,21 @@ def test_bench_clock_runs_with_the_wall_and_pauses_through_a_stall():
     assert c.to_wall(1000 * MS) == 1000 * MS and c.to_wall(1002 * MS) == 1082 * MS
 
 
-def test_bench_clock_holds_while_the_gate_is_closed():
-    open_ = {"v": True}
-    c = rc.BenchClock(max_gap_ns=5 * MS, gate=lambda wall: open_["v"])
+def test_bench_clock_holds_while_a_gate_is_closed_and_counts_the_hold_against_it():
+    servo, frame = rc.AnswerGate("servo", grace_ns=0), rc.AnswerGate("frame", grace_ns=0)
+    c = rc.BenchClock(max_gap_ns=5 * MS, gates=(servo, frame))
     c.advance(0)
     c.advance(1 * MS)
-    open_["v"] = False
+    frame.sent(1 * MS, seq=7)
     assert c.advance(2 * MS) == 1 * MS and c.advance(3 * MS) == 1 * MS
-    open_["v"] = True
+    frame.answered(7)
     assert c.advance(4 * MS) == 2 * MS
-    assert (c.holds, c.hold_ns, c.paused_ns) == (2, 2 * MS, 2 * MS)
+    assert (frame.holds, frame.hold_ns, servo.holds, c.paused_ns) == (2, 2 * MS, 0, 2 * MS)
+    assert c.status()["frame_hold_ms"] == 2.0 and c.status()["servo_hold_ms"] == 0.0
 
 
-def test_servo_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_a_silent_servo():
-    g = rc.ServoGate(grace_ns=1_500_000, give_up_ns=250 * MS)
+def test_answer_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_a_silent_peer():
+    g = rc.AnswerGate("servo", grace_ns=1_500_000, give_up_ns=250 * MS)
     assert g(0)
     g.sent(10 * MS)
     g.sent(11 * MS)               # the oldest unanswered sample counts
@@ -45,6 +46,15 @@ def test_servo_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_a
     assert not g(200 * MS)
     assert g(271 * MS) and g(300 * MS)    # no servo on the bus: run free, counted once
     assert g.gave_up == 1
+
+
+def test_answer_gate_takes_an_answer_for_a_newer_sample_and_ignores_one_for_an_older():
+    g = rc.AnswerGate("frame", grace_ns=0)
+    g.sent(10 * MS, seq=5)
+    g.answered(4)                 # a command still computed from the frame before
+    assert not g(11 * MS)
+    g.answered(6)                 # the controller skipped frame 5: the next answers it
+    assert g(11 * MS)
 
 
 def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back(monkeypatch):
@@ -68,3 +78,29 @@ def test_services_clock_is_validated_and_selects_the_followers_clock():
     assert isinstance(rc.follower_clock(load_config(cli={"services": {"clock": "wall"}}, environ={})), rc.WallClock)
     with pytest.raises(ConfigError, match="services.clock"):
         load_config(cli={"services": {"clock": "gps"}}, environ={})
+    with pytest.raises(ConfigError, match="services.lockstep"):
+        load_config(cli={"services": {"lockstep": "sometimes"}}, environ={})
+
+
+def test_frame_barrier_holds_a_step_past_an_announced_frame_until_its_measurement_is_in():
+    c = rc.FollowedClock()
+    b = rc.FrameBarrier(c, timeout_ns=1000 * MS)
+    c.on_tick(10 * MS, 0, next_frame=(5, 20 * MS))
+    assert b.may_step(19 * MS, wall_ns=0)              # before the frame's delivery: step
+    assert not b.may_step(20 * MS, wall_ns=1 * MS)     # at it: the measurement is not in yet
+    b.on_input("camera/boresight", type("B", (), {"frame_seq": 5})())
+    assert b.may_step(20 * MS, wall_ns=3 * MS)
+    assert (b.waits, b.wait_ns, b.timed_out) == (1, 2 * MS, 0)
+
+
+def test_frame_barrier_gives_up_on_a_lost_frame_and_runs_free_until_a_measurement_comes():
+    c = rc.FollowedClock()
+    b = rc.FrameBarrier(c, timeout_ns=1000 * MS)
+    c.on_tick(30 * MS, 0, next_frame=(6, 40 * MS))
+    assert not b.may_step(40 * MS, wall_ns=0)
+    assert b.may_step(40 * MS, wall_ns=1001 * MS) and b.timed_out == 1
+    c.on_tick(50 * MS, 0, next_frame=(7, 60 * MS))
+    assert b.may_step(61 * MS, wall_ns=1002 * MS)      # no camera: no wait per frame
+    b.seen(7)
+    c.on_tick(70 * MS, 0, next_frame=(8, 80 * MS))
+    assert not b.may_step(80 * MS, wall_ns=1100 * MS)  # measurements again: lockstep again

@@ -87,23 +87,29 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distribu
     assert res.recorder["missing"] == 0
 
 
-def test_distributed_tracking_error_stays_near_the_in_process_trial(distributed_trial):
-    """The same trial across processes, on the virtual bench's clock (rig/clock.py): the bench pauses
-    through VM stalls and waits for the servo, so what differs from the in-process trial is what
-    distribution itself adds (transport latency in both loops, CAN quantisation, jitter). Measured on
-    this 2-vCPU VM: ETF within 1.6 dB; RMS error +2.4 to +5.8 dB over ten bench runs, +8.7 dB once
-    inside a full test run (the issue's goal is 3 dB; a lone 1 kHz loop here is tens of ms late at
-    p99, and the frame-to-command latency on the bench clock is 3-4 ms at p50). The RMS bound is
-    12 dB: it catches a loop opened by stalls (+18 to +25 dB before the bench clock and the
-    drive-resolution fix) without failing on a noisy machine."""
+def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(distributed_trial):
+    """The same trial across processes, on the virtual bench's clock in lockstep with the loop
+    (services.lockstep = "loop", rig/clock.py): the bench holds its physics until the servo has
+    answered each gyro sample and the controller each frame, and the controller does not step past
+    a frame's delivery before its measurement is in. The virtual world then sees the in-process
+    trial's timing whatever the machine does (a lone 1 kHz loop on this VM is tens of ms late at
+    p99). Measured here: RMS +0.4 to +0.8 dB, ETF within 0.2 dB; without the lockstep of the loop
+    (lockstep = "servo") +3.6 to +5.8 dB, without any lockstep +29 dB."""
     cfg, res = distributed_trial
     local = run_trial(prepare(cfg))
     for ax in ("x", "y"):
         d, l = res.metrics.axes[ax], local.metrics.axes[ax]
         assert abs(d.etf_db - l.etf_db) < 3.0, f"{ax}: ETF distributed {d.etf_db:.2f} vs in-process {l.etf_db:.2f} dB"
-        assert db(d.rms / l.rms) < 12.0, f"{ax}: distributed {d.rms:.3g} vs in-process {l.rms:.3g} rad rms"
-    bench = [json.loads(st.json) for st in read_messages(res.out).messages["rig/status"] if st.service == "bench"][-1]
-    assert bench["clock"] == "bench (master)" and bench["servo_gave_up"] <= 1, bench   # 1: at start-up at most
+        assert db(d.rms / l.rms) < 3.0, f"{ax}: distributed {d.rms:.3g} vs in-process {l.rms:.3g} rad rms"
+    last = {st.service: json.loads(st.json) for st in read_messages(res.out).messages["rig/status"]
+            if st.state == "running"}
+    bench, controller, servo = last["bench"], last["controller"], last["servo"]
+    assert bench["clock"] == "bench (master)" and bench["lockstep"] == "loop", bench
+    assert bench["servo_gave_up"] <= 1 and bench["frame_gave_up"] <= 1, bench   # 1: at start-up at most
+    assert bench["frame_holds"] > 0 and controller["frame_waits"] > 0, (bench, controller)
+    assert controller["frame_wait_timed_out"] <= 1, controller
+    # On the bench's clock a frame's command reaches the servo within a few controller periods.
+    assert servo["latency_clock_p99_us"] < 5000, servo
 
 
 # ----------------------------------------------------------------------------- killing the controller
@@ -136,13 +142,13 @@ def test_killing_the_controller_ramps_the_servo_to_zero_within_the_timeout(tmp_p
 # ----------------------------------------------------------------------------- stopping a process
 
 def test_a_stopped_process_pauses_the_virtual_bench_instead_of_opening_the_loop(tmp_path):
-    """SIGSTOP (what a VM stall does to a process) of the servo, then of the bench, for 0.3 s each:
-    the bench waits for the servo, pauses with its own process, and the loop never opens: no
-    command or gyro timeout, and no error excursion."""
+    """SIGSTOP (what a VM stall does to a process) of the servo, the controller, then the bench, for
+    0.3 s each: the bench waits for the servo and the controller, pauses with its own process, and
+    the loop never opens: no command or gyro timeout, and no error excursion."""
     base = free_base_port()
     cfg = rig_cfg(base, duration_s=6.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
                   waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
-    plan = [("servo", 2.0), ("bench", 4.0)]
+    plan = [("servo", 1.5), ("controller", 3.0), ("bench", 4.5)]
     stopped: dict[str, float] = {}
     resumed: set[str] = set()
 
@@ -156,10 +162,11 @@ def test_a_stopped_process_pauses_the_virtual_bench_instead_of_opening_the_loop(
                 resumed.add(name)
 
     res = run_distributed(prepare(cfg), tmp_path / "stop.mcap", during=during, log_dir=tmp_path / "logs")
-    assert resumed == {"servo", "bench"}
+    assert resumed == {"servo", "controller", "bench"}
     log = read_messages(res.out)
     bench = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "bench"][-1]
     assert bench["servo_hold_ms"] >= 250, bench
+    assert bench["frame_hold_ms"] >= 250 and bench["frame_gave_up"] == 0, bench
     assert bench["stall_ms"] >= 250, bench
     faults = {f.code for f in log.messages.get("rig/faults", [])}
     assert not faults & {"velocity_cmd_timeout", "gyro_timeout"}, faults
