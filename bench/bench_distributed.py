@@ -60,12 +60,18 @@ def main() -> None:
                                                    for k, v in sorted(last.items())))
     bench_clock = json.loads(last["bench"].json or "{}")
     if "stalls" in bench_clock:
-        holds = "".join(f", {bench_clock[g + '_holds']} wake-ups waiting for the {what} "
-                        f"({bench_clock[g + '_hold_ms']:.0f} ms, gave up {bench_clock[g + '_gave_up']}x)"
-                        for g, what in (("servo", "servo"), ("frame", "controller")) if g + "_holds" in bench_clock)
+        held = (f", {bench_clock['servo_holds']} wake-ups waiting for the servo ({bench_clock['servo_hold_ms']:.0f} ms, "
+                f"gave up {bench_clock['servo_gave_up']}x)" if "servo_holds" in bench_clock else "")
+        behind = f", {bench_clock['behind_ms']:.0f} ms of late wake-ups" if "behind_ms" in bench_clock else ""
         print(f"bench clock (lockstep {args.lockstep}): paused {bench_clock['paused_ms']:.0f} ms in total: "
-              f"{bench_clock['stalls']} stalls of the bench process ({bench_clock['stall_ms']:.0f} ms){holds}; "
+              f"{bench_clock['stalls']} stalls of the bench process ({bench_clock['stall_ms']:.0f} ms){held}{behind}; "
               f"wall {res.wall_s:.1f} s for the whole run")
+        ctl = json.loads(last["controller"].json or "{}")
+        if "frame_waits" in ctl:
+            print(f"barriers: the controller waited for {ctl['frame_waits']} frames ({ctl['frame_wait_ms']:.0f} ms, "
+                  f"timed out {ctl['frame_wait_timed_out']}x), the servo for {servo_extra['command_waits']} "
+                  f"commands or ticks ({servo_extra['command_wait_ms']:.0f} ms, timed out "
+                  f"{servo_extra['command_wait_timed_out']}x)")
         print(f"frame-to-command latency on the bench clock p50 {servo_extra.get('latency_clock_p50_us', 0) / 1e3:.2f} ms, "
               f"p99 {servo_extra.get('latency_clock_p99_us', 0) / 1e3:.2f} ms")
     rec = res.recorder

@@ -162,6 +162,10 @@ class ServicesConfig:
     camera_fps: float | None = None
     camera_exposure: float | None = None
     target_can_rate_hz: float = 500.0    # target-mirror setpoint frames per second (the mirror smooths them)
+    # How long before its time each setpoint is sent (the virtual target mirror buffers them by
+    # their slot and interpolates, services/links.py). None: 10 ms on the bench clock, 0 on the
+    # wall clock (a real driver that plays each frame on arrival would otherwise run early).
+    target_lead_s: float | None = None
     host_tick_hz: float = 1000.0         # how often service hosts wake up
     recorder_dir: str = "recordings"     # where the recorder writes one MCAP per trial
     base_port: int = 7447                # default loopback port plan (rig/zenoh_session.py)
@@ -172,6 +176,11 @@ class ServicesConfig:
     # and the controller's to each frame (the in-process trial's timing on any machine), "servo" =
     # the servo only (frame-to-command latency as the machine makes it), "off" = nothing.
     lockstep: str = "loop"
+
+    @property
+    def target_lead_ns(self) -> int:
+        lead = self.target_lead_s if self.target_lead_s is not None else (0.01 if self.clock == "bench" else 0.0)
+        return round(lead * 1e9)
 
 
 @dataclass(frozen=True)
@@ -393,6 +402,10 @@ def _validate(obj: Any, where: str) -> None:
             raise ConfigError(f"unknown services.lockstep {obj.lockstep!r} (valid: loop = wait for the servo and "
                               "the controller, servo = for the servo only, off)")
         _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure")
+        _positive(obj, where, "target_lead_s", allow_zero=True)
+        if obj.target_lead_s is not None and obj.target_lead_s * obj.target_can_rate_hz > 100:
+            raise ConfigError(f"{where}target_lead_s ({obj.target_lead_s:g} s) must stay under 100 setpoint slots "
+                              f"(the slot counter wraps at 256): at most {100 / obj.target_can_rate_hz:g} s")
     elif isinstance(obj, LogConfig):
         if obj.frames not in ("all", "none"):
             raise ConfigError(f"{where}frames must be 'all' or 'none', got {obj.frames!r}")

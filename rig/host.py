@@ -77,8 +77,7 @@ class ServiceHost:
     """Runs ``node`` for ``service`` of rig ``rig_id`` on ``session``, waking ``tick_hz`` times a second.
 
     ``latency(topic, msg)`` returns the rig-clock stamp at which an input originated (or None):
-    the host measures its latency on both clocks. ``on_write(out)`` sees each output as it is
-    written (after any ``deliver_ns`` hold)."""
+    the host measures its latency on both clocks."""
 
     def __init__(self, service: str, node: Node, rig_id: str, session: zenoh.Session, tick_hz: float,
                  links: dict[str, Link] | None = None, notifier=None,
@@ -87,7 +86,7 @@ class ServiceHost:
                  on_stop: Callable[[], None] | None = None, trigger: str | None = None,
                  max_catchup_s: float = 1.0, also_on: tuple[str, ...] = (),
                  trigger_timeout_s: float = 0.01, clock=None,
-                 on_write: Callable[[Out], None] | None = None, barrier=None) -> None:
+                 barrier=None) -> None:
         self.service = service
         self.node = node
         self.rig_id = rig_id
@@ -99,8 +98,7 @@ class ServiceHost:
         self.on_time_fn = on_time
         self.extra_status = extra_status
         self.on_stop = on_stop
-        self.on_write = on_write       # sees each output as it goes out (the bench's lockstep gates)
-        self.barrier = barrier         # may a periodic node step at t? (rig.clock.FrameBarrier)
+        self.barrier = barrier         # may the node step at t? (rig.clock's lockstep barriers)
         self.announce: Callable[[], tuple[int, int] | None] | None = None   # the bench's next frame, for its ticks
         self.stats = HostStats()
         self.stop_event = threading.Event()
@@ -152,7 +150,8 @@ class ServiceHost:
             # Ticks update the followed clock on Zenoh's thread (a few us; no wake-up).
             key = self.key(CLOCK.name)
             self._subs[CLOCK.name] = self.session.declare_subscriber(
-                key, tick_handler(self.clock, lambda exc: self._undecodable(key, exc)))
+                key, tick_handler(self.clock, lambda exc: self._undecodable(key, exc),
+                                  self.wake if self.barrier is not None else None))
         for link in self.links.values():
             wake_on = getattr(link, "wake_on", None)
             if wake_on is not None:
@@ -223,8 +222,6 @@ class ServiceHost:
             self._write(now, out)
 
     def _write(self, now: int, out: Out) -> None:
-        if self.on_write is not None:
-            self.on_write(out)
         link = self.links.get(out.topic)
         if link is not None:
             link.send(now, out.msg)
@@ -331,6 +328,11 @@ class ServiceHost:
                 woke_early = wall < next_wake
                 if not woke_early:
                     self.stats.lateness_us.append((wall - next_wake) / 1e3)
+                if self.clock.master:
+                    # Inputs first: the lockstep gates decide on what has arrived by now (the
+                    # servo's answer to the last gyro sample), not on what came a wake-up ago.
+                    for topic, msgs in self._read(self._node_now or wall, wall).items():
+                        inbox[topic].extend(msgs)
                 now = self._clock_now(wall)
                 if now is None:   # following the bench's clock, and no tick yet: nothing may step
                     if wall >= waiting_logged:
@@ -345,17 +347,19 @@ class ServiceHost:
                     if next_node is None and period:
                         next_node = (now // period + 1) * period
                 # What arrives between node steps waits in the inbox for the next step: nothing is lost.
-                for topic, msgs in self._read(now, wall).items():
-                    inbox[topic].extend(msgs)
+                if not self.clock.master:
+                    for topic, msgs in self._read(now, wall).items():
+                        inbox[topic].extend(msgs)
                 ran = False
                 if ready:
                     self._flush_pending(now)
                     ran, inbox, next_node = self._update(now, inbox, period, next_node, wall)
                 if ran:
+                    if self.clock.master:
+                        # The tick first: a sample sent after it finds its instant known.
+                        self._publish_clock(now, wall)
                     for link in self._after_steps:
                         link.after_steps(now)
-                    if self.clock.master:
-                        self._publish_clock(now, wall)
                     self.stats.ticks += 1
                     late = (wall - next_wake) if not woke_early else 0
                     if (self.on_time_fn is None or self.on_time_fn()) and late < self.tick_ns // 2:
@@ -385,8 +389,11 @@ class ServiceHost:
         if self.trigger is not None:
             # On the trigger (a gyro frame), and also on anything urgent (an e-stop) or when
             # the trigger has been silent for too long (the node then sees no new sample).
-            if (inbox[self.trigger] or any(inbox[t] for t in self.also_on if t in inbox)
-                    or now - self._last_trigger_ns > self.trigger_timeout_ns):
+            urgent = any(inbox[t] for t in self.also_on if t in inbox)
+            if (not urgent and self.barrier is not None and inbox[self.trigger]
+                    and not self.barrier.may_step(now, wall)):
+                return False, inbox, next_node   # lockstep: the input of this instant is on its way
+            if inbox[self.trigger] or urgent or now - self._last_trigger_ns > self.trigger_timeout_ns:
                 self._last_trigger_ns = now
                 self.publish(now, self._step(now, inbox))
                 return True, {t: [] for t in inbox}, next_node

@@ -9,8 +9,10 @@ yields every complete chunk and reports what was lost instead of raising.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
+from collections import Counter
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +25,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from rig import messages as m
+
+log = logging.getLogger("rig.mcap")
 
 PROFILE = "pts-rig"
 _STOP = object()
@@ -46,6 +50,7 @@ class McapRecorder:
         self.busy_s = 0.0          # time the writer thread spent writing (compression included)
         self._error: BaseException | None = None
         self.count = 0
+        self.rejected: Counter[str] = Counter()   # messages that cannot be logged, by topic
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
         self._closed = False
@@ -75,6 +80,11 @@ class McapRecorder:
                     t0 = time.perf_counter()
                     for topic, cls, log_ns, pub_ns, data in item[1]:
                         ch = self.channel_for(topic, cls)
+                        if log_ns < 0 or pub_ns < 0:
+                            # MCAP times are unsigned, and a negative stamp is malformed
+                            # (messages.decode): counted and logged, the file and the rest go on.
+                            self._reject(topic, f"time before the epoch (log {log_ns} ns, stamp {pub_ns} ns)")
+                            continue
                         self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
                                                  sequence=self._seq[topic])
                         self._seq[topic] += 1
@@ -91,6 +101,12 @@ class McapRecorder:
             self._error = exc
             while self._queue.get() is not _STOP:
                 pass
+
+    def _reject(self, topic: str, why: str) -> None:
+        self.rejected[topic] += 1
+        n = sum(self.rejected.values())
+        if n == 1 or n % 1000 == 0:
+            log.warning("%s: not logged on %s (%d so far): %s", self.path.name, topic, n, why)
 
     def put(self, topic: str, msg: Any, log_ns: int, data: bytes | None = None) -> None:
         """Log ``msg`` (encoded once here unless its wire bytes ``data`` are given)."""

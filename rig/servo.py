@@ -45,6 +45,7 @@ class Servo:
         self.angle = [0.0, 0.0]
         self.limited = False
         self.last_gyro_ns: int | None = None
+        self.last_cycle_ns: int | None = None
         self.gyro_lost = False
         # Short gyro gaps (a busy bus, a stalled process) hold the drive; only a real loss of the sensor
         # (50 ms: many cycles) drops it to zero, the motor's safe state.
@@ -93,17 +94,23 @@ class Servo:
             outs.append(Out(_DRIVE, (0.0, 0.0)))
             return outs
         self.gyro_lost = False
-        if len(gyro) <= 1:
+        if len(gyro) > 1:
+            # Several gyro samples at once. A gyro faster than this loop (5 kHz physics samples at
+            # a 1 kHz servo, in-process) is sampled at the loop's rate: the newest only. A burst
+            # after a stall (the bus delivered the samples of several missed periods) runs one C_v
+            # step per missed period, in order, so C_v keeps the sample period it was designed for.
+            missed = 1 if self.last_cycle_ns is None else round((t_ns - self.last_cycle_ns) / self.period_ns)
+            gyro = gyro[-max(1, min(len(gyro), missed)):]
+        n = len(gyro)
+        if n <= 1:
             if gyro:
                 self.rate = gyro[0]
             self._cycle(t_ns, outs)
         else:
-            # Several gyro samples at once (the bus delivered a burst after a stall): one C_v step
-            # per sample, in order, so the controller keeps the sample period it was designed for.
-            n = len(gyro)
             for i, rate in enumerate(gyro):
                 self.rate = rate
                 self._cycle(t_ns - (n - 1 - i) * self.period_ns, outs)
+        self.last_cycle_ns = t_ns
         return outs
 
     def _cycle(self, t_ns: int, outs: list[Out]) -> None:

@@ -22,7 +22,7 @@ class Target:
     name = "target"
 
     def __init__(self, waveform, sample_rate_hz: float, block_s: float, source: str = "target",
-                 wait_for_start: bool = False) -> None:
+                 wait_for_start: bool = False, lead_ns: int = 0) -> None:
         self.waveform = waveform
         self.sample_ns = round(1e9 / sample_rate_hz)
         self.block = max(1, round(block_s * sample_rate_hz))
@@ -32,6 +32,10 @@ class Target:
         self.subscriptions: tuple[str, ...] = (EVENTS.name,) if wait_for_start else ()
         self.armed = not wait_for_start
         self.origin_ns = 0
+        # The block of step t covers [t + lead, t + lead + block): a driver that buffers timed
+        # setpoints (the virtual target mirror, like CANopen's interpolated position mode) gets
+        # each one before its time, whatever the transport's jitter.
+        self.lead_ns = lead_ns
 
     def _events(self, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
@@ -47,9 +51,10 @@ class Target:
         outs = self._events(inbox) if self.subscriptions else []
         if not self.armed:
             return outs
-        t = (t_ns - self.origin_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
+        t0 = t_ns + self.lead_ns
+        t = (t0 - self.origin_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
         x, y = self.waveform.value(t)
-        msg = m.TargetSetpointBlock(header=m.header(t_ns, self.seq, self.source), t0_ns=t_ns, dt_ns=self.sample_ns,
+        msg = m.TargetSetpointBlock(header=m.header(t0, self.seq, self.source), t0_ns=t0, dt_ns=self.sample_ns,
                                     x=np.broadcast_to(np.asarray(x, float), t.shape).tolist(),
                                     y=np.broadcast_to(np.asarray(y, float), t.shape).tolist())
         self.seq += 1

@@ -11,14 +11,12 @@ import can
 import numpy as np
 import zenoh
 
-from rig import messages as m
-from rig.clock import AnswerGate, BenchClock, FrameBarrier, WallClock, follower_clock
+from rig.clock import AnswerGate, BenchClock, CommandBarrier, FrameBarrier, WallClock, follower_clock
 from rig.config import ConfigError, TrialConfig
 from rig.host import ServiceHost
-from rig.topics import (BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD,
-                        WIRE)
+from rig.topics import BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
 from rig.zenoh_session import SERVICES, make_config, open_session, service_config
-from services.links import CanInput, CanOutput, CanPort, LatestCanOutput, SetpointPlayer
+from services.links import CanInput, CanOutput, CanPort, LatestCanOutput, SetpointPlayer, TimedSetpoints
 
 log = logging.getLogger("rig.services")
 
@@ -75,47 +73,35 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
     port = can_port(ctx)
     max_gap_ns = 5_000_000
     lockstep = cfg.services.lockstep if cfg.services.clock == "bench" else "off"
-    servo_gate = frame_gate = None
+    servo_gate = None
     if lockstep in ("servo", "loop"):
         # The plant holds while the newest gyro sample is unanswered by a motor command at the next
         # wake-up (half a period): in-process, the drive computed from gyro(t) acts over [t, t + T].
         servo_gate = AnswerGate("servo", grace_ns=round(0.5e9 / cfg.servo.rate_hz))
-    if lockstep == "loop":
-        # ... and while the newest frame is unanswered by a velocity command computed from it (no
-        # grace: in-process, the command of a frame is computed at the frame's instant). A frame
-        # without a usable spot is answered by the camera's saying so.
-        frame_gate = AnswerGate("frame", grace_ns=0)
-    gates = tuple(g for g in (servo_gate, frame_gate) if g is not None)
-    clock = BenchClock(max_gap_ns=max_gap_ns, gates=gates) if cfg.services.clock == "bench" else WallClock()
+    gates = (servo_gate,) if servo_gate is not None else ()
+    # In lockstep, one wake-up period of virtual time per wake-up (= the servo's period at the
+    # distributed default servo.rate_hz = services.host_tick_hz = 1 kHz: one gyro sample each).
+    step_ns = round(1e9 / cfg.services.host_tick_hz) if lockstep != "off" else None
+    clock = (BenchClock(max_gap_ns=max_gap_ns, gates=gates, step_ns=step_ns) if cfg.services.clock == "bench"
+             else WallClock())
     links = {
         LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y"),
                                   on_receive=servo_gate.answered if servo_gate else None),
-        LINK_TARGET.name: CanInput(port, "TargetSetpoint", ("x", "y")),
+        # Timed setpoints, interpolated to the physics rate: the in-process trial's sample-by-sample play.
+        LINK_TARGET.name: TimedSetpoints(port, cfg.services.target_can_rate_hz, node.period_ns,
+                                         horizon_ns=2 * round(1e9 / cfg.services.host_tick_hz)),
         # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
         LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
                                         on_sent=servo_gate.sent if servo_gate else None),
     }
     host = _host(ctx, node, links, max_catchup_s=max_gap_ns / 1e9, clock=clock,
-                 on_write=_frame_sent(frame_gate) if frame_gate else None,
                  extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
                                        "can_rejected": dict(port.codec.rejected), "lockstep": lockstep})
     host.links[LINK_FRAME.name] = FramePublisher(lambda data: host._bulk_publisher().put(RAW_FRAMES.name, data))
-    if frame_gate is not None:
+    if lockstep == "loop":
+        # The controller's barrier waits for each frame it would have had in-process.
         host.announce = lambda: _next_frame(host)
-        for topic, answer in ((VELOCITY_CMD.name, _command_answers), (BORESIGHT.name, _lost_spot_answers)):
-            key = host.key(topic)
-            host._subs[f"lockstep:{topic}"] = ctx.session.declare_subscriber(
-                key, _answer_handler(frame_gate, WIRE[topic].cls, answer, lambda exc, k=key: host._undecodable(k, exc)))
     return host
-
-
-def _frame_sent(gate: AnswerGate):
-    def on_write(out) -> None:
-        if out.topic == LINK_FRAME.name:          # a synthetic frame to the camera service
-            gate.sent(time.time_ns(), out.msg.seq)
-        elif out.topic == BORESIGHT.name:         # the ideal camera's measurement
-            gate.sent(time.time_ns(), out.msg.frame_seq)
-    return on_write
 
 
 def _next_frame(host: ServiceHost) -> tuple[int, int] | None:
@@ -132,29 +118,6 @@ def _next_frame(host: ServiceHost) -> tuple[int, int] | None:
         if best is None or deliver_ns < best[1]:
             best = (seq, deliver_ns)
     return best
-
-
-def _command_answers(msg) -> int | None:
-    return msg.frame_seq if msg.frame_available_ns else None
-
-
-def _lost_spot_answers(msg) -> int | None:
-    # The controller does not use a frame without a spot: the camera's verdict is the answer.
-    return msg.frame_seq if msg.status != m.SpotStatus.OK else None
-
-
-def _answer_handler(gate: AnswerGate, cls, answer, on_bad):
-    """A Zenoh callback: decode (a few us) and answer the gate; never raises on Zenoh's thread."""
-    def on_sample(sample) -> None:
-        try:
-            msg = m.decode(cls, sample.payload.to_bytes())
-        except m.DecodeError as exc:
-            on_bad(exc)
-            return
-        seq = answer(msg)
-        if seq is not None:
-            gate.answered(seq)
-    return on_sample
 
 
 def _servo(ctx: ServiceContext) -> ServiceHost:
@@ -189,7 +152,12 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
             return msg.frame_available_ns
         return None
 
+    clock = follower_clock(cfg)
+    # Lockstep "loop": a gyro sample waits for the velocity command of its instant.
+    barrier = (CommandBarrier(clock, round(1e9 / cfg.controller.rate_hz))
+               if clock.kind == "bench" and cfg.services.lockstep == "loop" else None)
     return _host(ctx, node, links, latency=latency, on_time=answered_in_time, trigger=LINK_GYRO.name,
+                 clock=clock, barrier=barrier,
                  also_on=(ESTOP.name,), trigger_timeout_s=5.0 / cfg.servo.rate_hz,
                  extra_status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                        "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
@@ -205,9 +173,10 @@ def _target(ctx: ServiceContext) -> ServiceHost:
         wf = make_waveform(cfg.waveform.name, **dict(cfg.waveform.params))
     except WaveformError as exc:
         raise ConfigError(f"waveform: {exc}") from None
-    node = Target(wf, cfg.bench.physics_rate_hz, cfg.log.block_s, wait_for_start=True)
+    lead = cfg.services.target_lead_ns
+    node = Target(wf, cfg.bench.physics_rate_hz, cfg.log.block_s, wait_for_start=True, lead_ns=lead)
     port = can_port(ctx)
-    player = SetpointPlayer(port, cfg.services.target_can_rate_hz)
+    player = SetpointPlayer(port, cfg.services.target_can_rate_hz, lead_ns=lead)
     # The target wakes as often as it sends setpoints, no more: CPU is shared with five other services.
     return _host(ctx, node, {LINK_TARGET.name: player}, tick_hz=cfg.services.target_can_rate_hz,
                  extra_status=lambda: {"armed": node.armed})

@@ -14,6 +14,7 @@ import math
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -56,8 +57,8 @@ class CanPort:
             q.append((signals, msg.timestamp))
 
     def pump(self) -> None:
-        """Receive what is waiting (when no reader thread does it)."""
-        if self._reader is not None:
+        """Receive what is waiting (when no reader thread or listener does it)."""
+        if self._wake is not None:
             return
         while True:
             msg = self.bus.recv(timeout=0)
@@ -66,10 +67,19 @@ class CanPort:
             self._dispatch(msg)
 
     def start_reader(self, wake: threading.Event) -> None:
-        """Receive on a thread and wake the host at each frame (a sensor-triggered service)."""
-        if self._reader is not None:
+        """Receive on a thread and wake the host at each frame (a sensor-triggered service).
+        A bus that can hand frames over on its own receive thread (ZenohCanBus.set_listener)
+        does so: decoding a frame is a few us, and the host wakes one thread handoff sooner."""
+        if self._reader is not None or self._wake is not None:
             return
         self._wake = wake
+        set_listener = getattr(self.bus, "set_listener", None)
+        if set_listener is not None:
+            def on_frame(msg: can.Message) -> None:
+                self._dispatch(msg)
+                wake.set()
+            set_listener(on_frame)
+            return
 
         def run() -> None:
             while not self._closed:
@@ -196,35 +206,108 @@ class LatestCanOutput(CanOutput):
 
 class SetpointPlayer:
     """Target service: streams a TargetSetpointBlock to the target-mirror driver as CAN frames,
-    one every ``1/rate_hz``, each when its time comes (the host polls it every tick)."""
+    one per ``1/rate_hz`` slot of the rig's clock, each ``lead_ns`` before its slot's time (the
+    host polls it every tick). The frame's rolling counter is the slot number mod 256, so it
+    still steps by one per frame and a driver that buffers can tell each setpoint's time
+    (:class:`TimedSetpoints`); one that plays on arrival sees an ordinary setpoint stream."""
 
-    def __init__(self, port: CanPort, rate_hz: float) -> None:
+    def __init__(self, port: CanPort, rate_hz: float, lead_ns: int = 0) -> None:
         self.port = port
         self.period_ns = round(1e9 / rate_hz)
+        self.lead_ns = lead_ns
         self.queue: deque[tuple[int, float, float]] = deque()
-        self._next_ns = 0
+        self._last_sent = -1
 
     def send(self, now_ns: int, block: Any) -> None:
-        if isinstance(block, tuple):       # a single setpoint (e.g. back to zero at the end): now
+        if isinstance(block, tuple):       # a single setpoint (e.g. back to zero at the end): next
             self.queue.clear()
-            self.queue.append((now_ns, *block))
+            t = max(now_ns // self.period_ns * self.period_ns + self.lead_ns, self._last_sent + self.period_ns)
+            self.queue.append((t, *block))
             return
         t = block.t0_ns + np.arange(len(block.x), dtype=np.int64) * block.dt_ns
+        last = self.queue[-1][0] if self.queue else self._last_sent
         for ti, x, y in zip(t.tolist(), block.x, block.y):
-            if ti >= self._next_ns:
+            if ti % self.period_ns == 0 and ti > last:    # the block's samples on the slot grid
                 self.queue.append((ti, x, y))
-                self._next_ns = ti + self.period_ns
 
     def poll(self, now_ns: int) -> list[Any]:
         # Drain the bus even though the target reads nothing from it: frames left unread fill the
         # receive FIFO, and with reliable BLOCK publishers that stalls every sender on the bus.
         self.port.pump()
-        last = None
-        while self.queue and self.queue[0][0] <= now_ns:
-            last = self.queue.popleft()
-        if last is not None:  # late samples are skipped: only the newest setpoint is worth sending
-            self.port.send("TargetSetpoint", x=last[1], y=last[2])
+        due = []
+        while self.queue and self.queue[0][0] - self.lead_ns <= now_ns:
+            due.append(self.queue.popleft())
+        # After a stall, setpoints already past are not worth a frame: the newest due one is.
+        fresh = [d for d in due if d[0] >= now_ns - self.period_ns] or due[-1:]
+        for ti, x, y in fresh:
+            self.port.send("TargetSetpoint", x=x, y=y, counter=(ti // self.period_ns) & 0xFF)
+            self._last_sent = ti
         return []
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@dataclass
+class SetpointSamples:
+    """Setpoints at the bench's physics rate, played sample by sample (TargetSetpointBlock's shape)."""
+
+    t0_ns: int
+    dt_ns: int
+    x: list[float]
+    y: list[float]
+
+
+class TimedSetpoints:
+    """Bench side of the target mirror's CAN link, like a drive in CANopen's interpolated position
+    mode: it buffers the setpoints (each one's time from its slot counter, see
+    :class:`SetpointPlayer`) and hands the bench node, at every poll, the setpoints of the coming
+    wake-up interpolated linearly to the physics rate. A setpoint that arrives late still
+    counts from its time; past the newest one the mirror holds it."""
+
+    def __init__(self, port: CanPort, rate_hz: float, physics_dt_ns: int, horizon_ns: int) -> None:
+        self.port = port
+        self.period_ns = round(1e9 / rate_hz)
+        self.dt_ns = physics_dt_ns
+        self.horizon_ns = horizon_ns
+        self.queue = port.want("TargetSetpoint")
+        self.t: deque[int] = deque()
+        self.x: deque[float] = deque()
+        self.y: deque[float] = deque()
+        self.received = 0
+        self.late = 0
+
+    def _slot_time(self, counter: int, now_ns: int) -> int:
+        # The slot nearest to now with this counter: unambiguous within +-128 slots (+-256 ms at 500 Hz).
+        now_slot = now_ns // self.period_ns
+        slot = now_slot + ((int(counter) - now_slot + 128) & 0xFF) - 128
+        return slot * self.period_ns
+
+    def poll(self, now_ns: int) -> list[Any]:
+        self.port.pump()
+        while self.queue:
+            sig, _ = self.queue.popleft()
+            t = self._slot_time(sig["counter"], now_ns)
+            self.received += 1
+            if t <= now_ns - self.horizon_ns:
+                self.late += 1
+            while self.t and self.t[-1] >= t:      # a restarted stream: the newest word counts
+                self.t.pop(), self.x.pop(), self.y.pop()
+            self.t.append(t), self.x.append(float(sig["x"])), self.y.append(float(sig["y"]))
+        if not self.t:
+            return []
+        # Keep one setpoint before the interval for the interpolation, drop older ones.
+        start = now_ns - self.horizon_ns
+        while len(self.t) > 1 and self.t[1] <= start:
+            self.t.popleft(), self.x.popleft(), self.y.popleft()
+        t0 = start // self.dt_ns * self.dt_ns
+        ts = t0 + np.arange(2 * self.horizon_ns // self.dt_ns + 1, dtype=np.int64) * self.dt_ns
+        tk = np.fromiter(self.t, np.int64, len(self.t))
+        return [SetpointSamples(int(t0), self.dt_ns, np.interp(ts, tk, np.fromiter(self.x, float, len(self.x))).tolist(),
+                                np.interp(ts, tk, np.fromiter(self.y, float, len(self.y))).tolist())]
+
+    def send(self, now_ns: int, msg: Any) -> None:
+        raise TypeError("TargetSetpoint is an input link")
 
     def close(self) -> None:
         self.port.close()

@@ -436,3 +436,25 @@ def test_two_processes_share_the_bus(endpoint: str) -> None:
         assert r["angle_x"] == pytest.approx((i % 200) * 0.05 / 100, abs=1e-7)
         assert r["angle_y"] == pytest.approx(-(i % 100) * 0.1 / 100, abs=1e-7)
     assert rx.lost_frames("MirrorAngle") == 0
+
+
+def test_a_listener_gets_every_frame_in_order_on_zenohs_thread_and_recv_then_refuses(pair) -> None:
+    """A sensor-triggered service (the servo) takes frames on Zenoh's receive thread: two thread
+    handoffs fewer per frame."""
+    a, b = pair
+    got: list[can.Message] = []
+    done = threading.Event()
+
+    def on_frame(msg: can.Message) -> None:
+        got.append(msg)
+        if len(got) == 1000:
+            done.set()
+
+    b.set_listener(on_frame)
+    time.sleep(0.2)   # the new subscriber reaches the peer
+    for i in range(1000):
+        a.send(can.Message(arbitration_id=0x110, data=i.to_bytes(2, "little"), is_extended_id=False))
+    assert done.wait(5.0), f"{len(got)} of 1000 frames"
+    assert [int.from_bytes(m.data, "little") for m in got] == list(range(1000)) and b.lost == 0
+    with pytest.raises(can.CanOperationError, match="listener"):
+        b.recv(timeout=0)

@@ -26,9 +26,9 @@ def test_bench_clock_holds_while_a_gate_is_closed_and_counts_the_hold_against_it
     c = rc.BenchClock(max_gap_ns=5 * MS, gates=(servo, frame))
     c.advance(0)
     c.advance(1 * MS)
-    frame.sent(1 * MS, seq=7)
+    frame.sent(1 * MS)
     assert c.advance(2 * MS) == 1 * MS and c.advance(3 * MS) == 1 * MS
-    frame.answered(7)
+    frame.answered()
     assert c.advance(4 * MS) == 2 * MS
     assert (frame.holds, frame.hold_ns, servo.holds, c.paused_ns) == (2, 2 * MS, 0, 2 * MS)
     assert c.status()["frame_hold_ms"] == 2.0 and c.status()["servo_hold_ms"] == 0.0
@@ -46,15 +46,6 @@ def test_answer_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_
     assert not g(200 * MS)
     assert g(271 * MS) and g(300 * MS)    # no servo on the bus: run free, counted once
     assert g.gave_up == 1
-
-
-def test_answer_gate_takes_an_answer_for_a_newer_sample_and_ignores_one_for_an_older():
-    g = rc.AnswerGate("frame", grace_ns=0)
-    g.sent(10 * MS, seq=5)
-    g.answered(4)                 # a command still computed from the frame before
-    assert not g(11 * MS)
-    g.answered(6)                 # the controller skipped frame 5: the next answers it
-    assert g(11 * MS)
 
 
 def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back(monkeypatch):
@@ -104,3 +95,27 @@ def test_frame_barrier_gives_up_on_a_lost_frame_and_runs_free_until_a_measuremen
     b.seen(7)
     c.on_tick(70 * MS, 0, next_frame=(8, 80 * MS))
     assert not b.may_step(80 * MS, wall_ns=1100 * MS)  # measurements again: lockstep again
+
+
+def test_stepped_bench_clock_advances_whole_periods_on_its_grid_whatever_the_wake_ups_did():
+    c = rc.BenchClock(max_gap_ns=5 * MS, step_ns=1 * MS)
+    assert c.advance(1000 * MS + 300_000) == 1000 * MS          # starts on the grid
+    assert c.advance(1001 * MS + 900_000) == 1001 * MS          # a late wake-up: one period, no more
+    assert c.advance(1002 * MS + 100_000) == 1002 * MS          # an early one: one period too
+    assert c.advance(1020 * MS) == 1002 * MS and c.stalls == 1   # away 18 ms: paused
+    assert c.behind_ns == 600_000 and c.paused_ns == 18 * MS
+    assert c.to_wall(1002 * MS) == 1020 * MS
+
+
+def test_command_barrier_waits_for_the_tick_of_the_sample_then_for_that_instants_command():
+    c = rc.FollowedClock(max_ahead_ns=0)
+    b = rc.CommandBarrier(c, period_ns=1 * MS)
+    cmd = type("C", (), {})
+    cmd.header = type("H", (), {"stamp_ns": 5 * MS})()
+    b.on_input("controller/velocity_cmd", cmd)
+    assert b.may_step(5 * MS, wall_ns=0)                 # the command of 5 ms is in
+    assert not b.may_step(5 * MS, wall_ns=1)             # a new sample, but no new tick yet
+    assert not b.may_step(6 * MS, wall_ns=2)             # tick 6 ms: its command is not in
+    cmd.header = type("H", (), {"stamp_ns": 6 * MS})()
+    b.on_input("controller/velocity_cmd", cmd)
+    assert b.may_step(6 * MS, wall_ns=3) and (b.waits, b.wait_ns) == (1, 2)

@@ -89,12 +89,12 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distribu
 
 def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(distributed_trial):
     """The same trial across processes, on the virtual bench's clock in lockstep with the loop
-    (services.lockstep = "loop", rig/clock.py): the bench holds its physics until the servo has
-    answered each gyro sample and the controller each frame, and the controller does not step past
-    a frame's delivery before its measurement is in. The virtual world then sees the in-process
-    trial's timing whatever the machine does (a lone 1 kHz loop on this VM is tens of ms late at
-    p99). Measured here: RMS +0.4 to +0.8 dB, ETF within 0.2 dB; without the lockstep of the loop
-    (lockstep = "servo") +3.6 to +5.8 dB, without any lockstep +29 dB."""
+    (services.lockstep = "loop", rig/clock.py): the bench advances in whole servo periods once the
+    servo has answered each gyro sample, the servo waits for each instant's velocity command, the
+    controller for each frame's measurement, and the target mirror plays timed setpoints sent
+    ahead. The virtual world then sees the in-process trial's timing whatever the machine does
+    (a lone 1 kHz loop on this VM is tens of ms late at p99). Measured here: RMS +0.1 to +0.3 dB;
+    with lockstep = "servo" +3 to +6 dB, with none +29 dB."""
     cfg, res = distributed_trial
     local = run_trial(prepare(cfg))
     for ax in ("x", "y"):
@@ -104,12 +104,10 @@ def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(di
     last = {st.service: json.loads(st.json) for st in read_messages(res.out).messages["rig/status"]
             if st.state == "running"}
     bench, controller, servo = last["bench"], last["controller"], last["servo"]
-    assert bench["clock"] == "bench (master)" and bench["lockstep"] == "loop", bench
-    assert bench["servo_gave_up"] <= 1 and bench["frame_gave_up"] <= 1, bench   # 1: at start-up at most
-    assert bench["frame_holds"] > 0 and controller["frame_waits"] > 0, (bench, controller)
-    assert controller["frame_wait_timed_out"] <= 1, controller
-    # On the bench's clock a frame's command reaches the servo within a few controller periods.
-    assert servo["latency_clock_p99_us"] < 5000, servo
+    assert bench["clock"] == "bench (master)" and bench["lockstep"] == "loop" and bench["step_us"] == 1000, bench
+    assert bench["servo_gave_up"] <= 1, bench   # 1: at start-up at most
+    assert controller["frame_waits"] > 0 and controller["frame_wait_timed_out"] <= 1, controller
+    assert servo["command_waits"] > 0 and servo["command_wait_timed_out"] <= 1, servo
 
 
 # ----------------------------------------------------------------------------- killing the controller
@@ -166,7 +164,9 @@ def test_a_stopped_process_pauses_the_virtual_bench_instead_of_opening_the_loop(
     log = read_messages(res.out)
     bench = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "bench"][-1]
     assert bench["servo_hold_ms"] >= 250, bench
-    assert bench["frame_hold_ms"] >= 250 and bench["frame_gave_up"] == 0, bench
+    assert bench["servo_gave_up"] == 0, bench
+    servo = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "servo"][-1]
+    assert servo["command_wait_ms"] >= 250 and servo["command_wait_timed_out"] == 0, servo   # the controller
     assert bench["stall_ms"] >= 250, bench
     faults = {f.code for f in log.messages.get("rig/faults", [])}
     assert not faults & {"velocity_cmd_timeout", "gyro_timeout"}, faults

@@ -8,7 +8,7 @@ from contextlib import contextmanager
 import pytest
 import zenoh
 
-from rig.clock import FrameBarrier
+from rig.clock import CommandBarrier, FrameBarrier
 from rig.zenoh_session import make_config
 from services.build import ServiceContext, build_host
 from tests.conftest import trial_cfg
@@ -24,7 +24,7 @@ def session():
 def hosts(session, **services):
     cfg = trial_cfg(services={"can_interface": "virtual", "can_channel": "lockstep", **services})
     built = {name: build_host(ServiceContext(name, cfg, "lockstep", session, None, None))
-             for name in ("bench", "controller")}
+             for name in ("bench", "controller", "servo", "target")}
     try:
         yield built
     finally:
@@ -33,15 +33,24 @@ def hosts(session, **services):
                 link.close()
 
 
-@pytest.mark.parametrize("lockstep, gates, barrier", [("loop", ["servo", "frame"], True),
-                                                      ("servo", ["servo"], False), ("off", [], False)])
-def test_lockstep_setting_selects_the_bench_gates_and_the_controller_barrier(session, lockstep, gates, barrier):
+@pytest.mark.parametrize("lockstep, gates, barriers", [("loop", ["servo"], True), ("servo", ["servo"], False),
+                                                       ("off", [], False)])
+def test_lockstep_setting_selects_the_bench_gates_and_the_barriers_of_controller_and_servo(session, lockstep, gates,
+                                                                                          barriers):
     with hosts(session, lockstep=lockstep) as h:
-        assert [g.name for g in h["bench"].clock.gates] == gates
-        assert isinstance(h["controller"].barrier, FrameBarrier) == barrier
-        assert (h["bench"].announce is not None) == barrier
+        clock = h["bench"].clock
+        assert [g.name for g in clock.gates] == gates
+        assert clock.step_ns == (None if lockstep == "off" else 1_000_000)   # whole servo periods
+        assert isinstance(h["controller"].barrier, FrameBarrier) == barriers
+        assert isinstance(h["servo"].barrier, CommandBarrier) == barriers
+        assert (h["bench"].announce is not None) == barriers
+        assert h["controller"].clock.max_ahead_ns == (0 if barriers else 1_000_000)
 
 
-def test_the_wall_clock_has_no_lockstep(session):
+def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(session):
     with hosts(session, clock="wall") as h:
         assert not hasattr(h["bench"].clock, "gates") and h["controller"].barrier is None
+        assert h["servo"].barrier is None
+        assert h["target"].links["link/target"].lead_ns == 0 and h["target"].node.lead_ns == 0
+    with hosts(session) as h:
+        assert h["target"].links["link/target"].lead_ns == 10_000_000 == h["target"].node.lead_ns

@@ -46,3 +46,16 @@ def test_recorder_finishes_the_file_even_when_the_run_fails(tmp_path):
             raise RuntimeError("node crashed")
     log = read_messages(out)
     assert not log.truncated and log.metadata["trial"]["seed"] == "1"
+
+
+def test_a_message_stamped_before_the_epoch_is_rejected_and_counted_and_nothing_else_is_lost(tmp_path):
+    from rig import messages as m
+    out = tmp_path / "neg.mcap"
+    with McapRecorder(out) as rec:
+        rec.put("servo/estop", m.TrialEvent(header=m.header(-3_000_000, 0, "t"), text="early"), log_ns=1000)
+        rec.put("servo/estop", m.TrialEvent(header=m.header(-1, 1, "t"), text="bad"), log_ns=-1)
+        for i in range(2, 100):
+            rec.put("servo/estop", m.TrialEvent(header=m.header(i, i, "t"), text="x"), log_ns=1000 + i)
+    log = read_messages(out)
+    stamps = [e.header.stamp_ns for e in log.messages["servo/estop"]]
+    assert stamps == list(range(2, 100)) and rec.rejected["servo/estop"] == 2 and log.undecodable == 0

@@ -143,3 +143,19 @@ def test_servo_holds_through_a_short_gyro_gap_and_drops_the_drive_when_the_gyro_
     assert outs_of(short, LINK_DRIVE.name)[0] != (0.0, 0.0) and "gyro_timeout" not in servo.faults.counts
     lost = servo.step(60_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})    # 60 ms without gyro
     assert outs_of(lost, LINK_DRIVE.name) == [(0.0, 0.0)] and servo.faults.counts["gyro_timeout"] == 1
+
+
+def test_servo_samples_a_faster_gyro_at_its_own_rate_and_replays_a_burst_one_cycle_per_missed_period():
+    """In-process, a 1 kHz servo gets the five 5 kHz physics samples of each tick: it closes C_v
+    once, on the newest. Across processes, after a stall the bus delivers the samples of several
+    missed periods at once: one C_v cycle each, at their own times."""
+    servo = Servo(ServoConfig(rate_hz=1000.0), 50.0, LogConfig(block_s=0.001))
+    cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
+    motor = []
+    for k in range(3):
+        fast = [(1e-4 * i, 0.0) for i in range(5)]          # 5 samples in one 1 ms tick
+        motor += outs_of(servo.step(k * 1_000_000, {LINK_GYRO.name: fast, VELOCITY_CMD.name: [cmd]}), "servo/motor")
+    assert [b.t0_ns for b in motor] == [0, 1_000_000, 2_000_000]      # one cycle per tick, never in the past
+    burst = outs_of(servo.step(6_000_000, {LINK_GYRO.name: [(0.0, 0.0)] * 4, VELOCITY_CMD.name: [cmd]}),
+                    "servo/motor")
+    assert [b.t0_ns for b in burst] == [3_000_000, 4_000_000, 5_000_000, 6_000_000]

@@ -94,3 +94,16 @@ def test_frames_can_be_decimated_and_cropped(tmp_path):
     frames = read_messages(out).messages["camera/frame"]
     assert len(frames) == 20 and {(f.width, f.height) for f in frames} == {(64, 64)}
     assert all(f.sensor_width == 640 for f in frames)
+
+
+def test_a_1_khz_velocity_loop_logs_one_cycle_per_period_with_nothing_rejected(tmp_path):
+    """servo.rate_hz = 1000 below the 5 kHz physics (the distributed rig's setting, compared
+    in-process): the servo samples the gyro at its own rate, and every message reads back."""
+    out = tmp_path / "servo1k.mcap"
+    assert main(["trial", "--duration", "1", "--set", "servo.rate_hz=1000", "--frames", "none", "--quiet",
+                 "--out", str(out)]) == 0
+    log = read_messages(out)
+    assert log.undecodable == 0 and not log.truncated
+    t0 = [b.t0_ns for b in log.messages["servo/motor"]]
+    n = sum(len(b.drive_x) for b in log.messages["servo/motor"])
+    assert t0 == sorted(t0) and t0[0] >= 0 and 990 <= n <= 1001, (t0[:3], n)

@@ -43,7 +43,7 @@ Wire format (little-endian, 24-byte header + data)::
 
 flags: bit0 extended id, bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI.
 
-Receiving, two paths, chosen by how the bus is used:
+Receiving, three paths, chosen by how the bus is used:
 
 * ``recv(timeout=0)`` (a service polling once per tick) reads Zenoh's FIFO directly with
   ``try_recv``: no thread, no wake-up per frame.
@@ -54,6 +54,9 @@ Receiving, two paths, chosen by how the bus is used:
   polling the FIFO with sleeps instead cost ~4 % of a core per idle waiting bus and ~30 % while
   waiting between 1 kHz frames on this VM. A reader left inside Zenoh at interpreter exit would
   abort the process, so buses not shut down are closed by an ``atexit`` hook.
+* :meth:`ZenohCanBus.set_listener` (a sensor-triggered service): each frame is parsed and handed
+  to a callback on Zenoh's own receive thread; ``recv`` is then refused. No reader thread and no
+  queue: the caller's thread is woken by the callback, two thread handoffs sooner.
 """
 
 from __future__ import annotations
@@ -365,6 +368,7 @@ class ZenohCanBus(can.BusABC):
         self._reader: threading.Thread | None = None
         self._reader_lock = threading.Lock()
         self._closing = threading.Event()
+        self._listening = False
         try:
             super().__init__(channel=channel, can_filters=can_filters)
         except Exception:
@@ -471,6 +475,36 @@ class ZenohCanBus(can.BusABC):
             is_rx=True,
         )
 
+    def set_listener(self, callback: Callable[[can.Message], None]) -> None:
+        """Deliver every frame received from now on to ``callback``, on Zenoh's receive thread,
+        instead of to ``recv()``: for a sensor-triggered service, one thread handoff per frame
+        instead of three (Zenoh -> reader thread -> caller's thread). The callback must be short
+        (it holds Zenoh's thread for its duration) and its errors are logged, never raised. Call
+        it before any ``recv()`` that may wait; afterwards ``recv()`` raises."""
+        with self._reader_lock:
+            if self._rxq is not None:
+                raise can.CanOperationError(f"{self.channel_info}: set_listener after a blocking recv()")
+            parse = self._parse
+            name = self.channel_info
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                try:
+                    msg = parse(sample.payload.to_bytes())
+                    if msg is not None:
+                        callback(msg)
+                except Exception:  # noqa: BLE001 - Zenoh's thread must never see an exception
+                    log.exception("listener of %s failed", name)
+
+            old = self._sub
+            try:
+                self._sub = self._session.declare_subscriber(
+                    self.key, zenoh.handlers.Callback(on_sample, indirect=False),
+                    allowed_origin=zenoh.Locality.REMOTE)
+            except zenoh.ZError as e:
+                raise can.CanOperationError(f"cannot listen on {self.channel_info}: {e}") from e
+            self._listening = True
+            old.undeclare()
+
     def _start_reader(self) -> queue.Queue[bytes | None]:
         with self._reader_lock:
             if self._rxq is None:
@@ -488,6 +522,8 @@ class ZenohCanBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
+        if self._listening:
+            raise can.CanOperationError(f"{self.channel_info}: frames go to the listener (set_listener)")
         rxq = self._rxq
         if rxq is None:
             if timeout is not None and timeout <= 0:

@@ -1,0 +1,68 @@
+"""The target mirror's CAN link: timed setpoints sent ahead, buffered and interpolated by the
+virtual target-mirror driver (services/links.py), over python-can's in-process virtual bus."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rig import messages as m
+from services.links import CanPort, SetpointPlayer, TimedSetpoints
+
+MS = 1_000_000
+
+
+@pytest.fixture
+def link(request):
+    channel = f"target-link-{request.node.name}"
+    target, bench = CanPort("virtual", channel), CanPort("virtual", channel)
+    player = SetpointPlayer(target, rate_hz=500, lead_ns=10 * MS)
+    driver = TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS)
+    yield player, driver
+    target.close(), bench.close()
+
+
+def block(t0_ns, n=100, dt_ns=200_000, slope=1e-3):
+    t = t0_ns + np.arange(n) * dt_ns
+    return m.TargetSetpointBlock(t0_ns=t0_ns, dt_ns=dt_ns, x=(slope * t * 1e-9).tolist(), y=[0.0] * n)
+
+
+def play(player, start_ms, end_ms, driver=None):
+    for now in range(start_ms, end_ms + 1):
+        player.poll(now * MS)
+        if driver is not None:
+            driver.poll(now * MS)
+
+
+def test_setpoints_go_out_ahead_and_play_at_their_own_time_interpolated_to_the_physics_rate(link):
+    player, driver = link
+    player.send(1000 * MS, block(1010 * MS))     # the target node's block, 10 ms ahead
+    play(player, 1000, 1011, driver)              # each slot goes out 10 ms before its time
+    samples = driver.poll(1012 * MS)[0]
+    t = samples.t0_ns + np.arange(len(samples.x)) * samples.dt_ns
+    inside = (t >= 1010 * MS) & (t <= 1014 * MS)
+    # A ramp sampled at 500 Hz and interpolated back at 5 kHz is the ramp itself.
+    assert np.allclose(np.array(samples.x)[inside], 1e-3 * t[inside] * 1e-9, atol=1e-9)
+    assert samples.dt_ns == 200_000 and driver.late == 0
+
+
+def test_a_setpoint_is_placed_by_its_slot_counter_even_when_it_arrives_late(link):
+    player, driver = link
+    player.send(1000 * MS, block(1010 * MS))
+    play(player, 1000, 1018)                  # slots up to 1028 ms sent
+    samples = driver.poll(1030 * MS)[0]       # the bench reads them late
+    t = samples.t0_ns + np.arange(len(samples.x)) * samples.dt_ns
+    # Past the newest setpoint (1028 ms) the mirror holds it; nothing is played at a wrong time.
+    assert np.allclose(samples.x, 1e-3 * 1028e-3, atol=1e-9) and t[0] <= 1028 * MS
+    assert driver.late > 0
+
+
+def test_the_stop_setpoint_follows_the_stream_without_a_repeated_counter(link):
+    player, driver = link
+    player.send(1000 * MS, block(1010 * MS, n=10))
+    play(player, 1000, 1001)
+    player.send(1001 * MS, (0.0, 0.0))            # TRIAL_STOP: back to zero
+    play(player, 1002, 1010)
+    driver.poll(1013 * MS)
+    assert sum(driver.port.codec.rejected.values()) == 0
+    assert driver.poll(1020 * MS)[0].x[-1] == 0.0
