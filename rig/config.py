@@ -172,9 +172,10 @@ class ServicesConfig:
     # Whose time the services run on (rig/clock.py): "bench" = the virtual bench's clock, which
     # pauses through VM stalls and waits for the servo (virtual hardware); "wall" = real hardware.
     clock: str = "bench"
-    # What the bench clock waits for (rig/clock.py): "loop" = the servo's answer to each gyro sample
-    # and the controller's to each frame (the in-process trial's timing on any machine), "servo" =
-    # the servo only (frame-to-command latency as the machine makes it), "off" = nothing.
+    # What the bench clock waits for (rig/clock.py; on the bench clock only): "loop" = lockstep of
+    # the whole loop, servo, controller and camera (the in-process trial's timing on any machine),
+    # "servo" = the servo's answer to each gyro sample only (frame-to-command latency as the machine
+    # makes it), "off" = nothing but the bench's own stalls.
     lockstep: str = "loop"
 
     @property
