@@ -546,7 +546,7 @@ def _check_task(path: str, config_json: str) -> tuple[str, Any]:
 def _run_task(trial_id: str, fragment: dict, config_json: str, path: str, distributed: bool = False) -> dict:
     """Run one trial in a worker; the MCAP appears under its final name only when finished.
 
-    ``distributed``: across the live services, in real time (the recorder service writes the
+    ``distributed``: across the live services, on the rig's clock (the recorder service writes the
     log; an interrupted one is incomplete and is redone on the next run)."""
     from rig.analyze import analyze_path
     from rig.trial import prepare, run_trial

@@ -145,7 +145,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="redo every trial, complete or not")
     p.add_argument("--list", action="store_true", help="list the trials and exit")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--distributed", action="store_true", help="run each trial across the live services in real time (one at a time; "
+    p.add_argument("--distributed", action="store_true", help="run each trial across the live services, on the rig's clock (one at a time; "
                         "the services are started for each trial)")
     p.set_defaults(func=cmd_campaign)
 

@@ -152,7 +152,10 @@ def _distributed_trial(args, prep, out, show) -> int:
                           log_dir=Path(args.log_dir) if args.log_dir else None, progress=show)
     cfg = prep.cfg
     rec = res.recorder
-    print(f"trial (distributed): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s in real time, "
+    s = cfg.services
+    timing = ("in real time" if s.clock == "wall" or s.lockstep == "off"
+              else f"on the bench's clock in lockstep ({s.lockstep}), {res.wall_s:.1f} s of wall time in all")
+    print(f"trial (distributed): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s {timing}, "
           f"{rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {out}")
     _print_metrics(res.metrics, cfg.settle_s)
     return 0
@@ -223,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-crop", type=int, metavar="N", help="log NxN crops around the spot (default 0: full)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--distributed", action="store_true",
-                   help="run across the services in real time (starts them locally unless --attach)")
+                   help="run across the services, on their clocks (real time, or the virtual bench's clock in "
+                        "lockstep: services.lockstep; starts them locally unless --attach)")
     p.add_argument("--attach", action="store_true", help="with --distributed: use services already running")
     p.add_argument("--zenoh-config", metavar="FILE", help="with --distributed: Zenoh JSON5 config")
     p.add_argument("--log-dir", metavar="DIR", help="with --distributed: write service logs to DIR")

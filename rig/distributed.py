@@ -1,4 +1,4 @@
-"""A trial across the live services, in real time: ``rig trial --distributed``.
+"""A trial across the live services: ``rig trial --distributed``.
 
 The same trial as the in-process one, but every node runs in its own service process and talks
 over Zenoh and the (virtual) CAN bus. Steps: start the rig's services (or attach to running
@@ -6,6 +6,10 @@ ones), wait for their liveliness tokens, ask the recorder to open the trial's MC
 same metadata as the in-process trial), publish TRIAL_START (the target's t = 0), wait the
 trial's duration, publish TRIAL_STOP, let in-flight data land, ask the recorder to finish, stop
 the services. The analysis reads the recorder's MCAP, from the TRIAL_START stamp.
+
+Its times are the rig's clock (rig/clock.py): the wall clock on real hardware, in real time;
+on virtual hardware the virtual bench's clock, in lockstep with the loop by default
+(``services.lockstep``), which runs slower than real time on a busy machine.
 """
 
 from __future__ import annotations
