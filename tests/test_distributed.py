@@ -93,8 +93,9 @@ def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(di
     servo has answered each gyro sample, the servo waits for each instant's velocity command, the
     controller for each frame's measurement, and the target mirror plays timed setpoints sent
     ahead. The virtual world then sees the in-process trial's timing whatever the machine does
-    (a lone 1 kHz loop on this VM is tens of ms late at p99). Measured here: RMS +0.1 to +0.3 dB;
-    with lockstep = "servo" +3 to +6 dB, with none +29 dB."""
+    (a lone 1 kHz loop on this VM is tens of ms late at p99). Measured here (bench_distributed.py):
+    RMS +0.14 to +0.23 dB in three runs; +4.7 / +8.0 dB with lockstep = "servo", +11 / +14 dB with
+    "off"."""
     cfg, res = distributed_trial
     local = run_trial(prepare(cfg))
     for ax in ("x", "y"):
