@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import bisect
 import threading
+from array import array
 import time
 
 CLOCKS = ("wall", "bench")
@@ -54,15 +55,18 @@ class WallClock:
 
 
 class _PauseHistory:
-    """(virtual time, cumulative pause) at each pause: wall = virtual + pause in force then."""
+    """(virtual time, cumulative pause) at each new virtual time (each bench wake-up that
+    advanced): wall = virtual + the pause then. A virtual instant the bench held at maps to when it
+    was first reached (a stamp taken during a hold is not known to be later); a stamp older than
+    the history to the oldest pause known. The last ~65 s at 1 kHz, in compact arrays."""
 
-    def __init__(self, size: int = 4096) -> None:
-        self.at: list[int] = []
-        self.paused: list[int] = []
+    def __init__(self, size: int = 65536) -> None:
+        self.at = array("q")
+        self.paused = array("q")
         self.size = size
 
     def add(self, virtual_ns: int, paused_ns: int) -> None:
-        if self.paused and self.paused[-1] == paused_ns:
+        if self.at and virtual_ns <= self.at[-1]:
             return
         self.at.append(virtual_ns)
         self.paused.append(paused_ns)
@@ -70,8 +74,10 @@ class _PauseHistory:
             del self.at[: self.size // 2], self.paused[: self.size // 2]
 
     def to_wall(self, t_ns: int) -> int:
+        if not self.at:
+            return t_ns
         i = bisect.bisect_right(self.at, t_ns) - 1
-        return t_ns + (self.paused[i] if i >= 0 else 0)
+        return t_ns + self.paused[max(i, 0)]
 
 
 class BenchClock:
@@ -201,10 +207,12 @@ class FollowedClock:
 
 class AnswerGate:
     """The bench's lockstep with the servo, like PX4's lockstep SITL waiting for the actuator
-    outputs of each sensor sample: the gate is closed (the plant holds) while the oldest gyro
-    sample sent has gone unanswered for more than ``grace_ns``; it gives up after
-    ``give_up_ns`` (nobody on the other end: run free until an answer comes, counted). The CAN
-    links call :meth:`sent` and :meth:`answered`; the bench clock calls the gate once per wake-up."""
+    outputs of each sensor sample: the gate is closed (the plant holds) once a gyro sample has
+    gone unanswered for more than ``grace_ns`` (0 in lockstep: the plant never steps past an
+    unanswered sample, so one is outstanding at a time and any answer is its answer); it gives
+    up after ``give_up_ns`` (nobody on the other end: run free until an answer comes, counted).
+    The CAN links call :meth:`sent` and :meth:`answered`; the bench clock calls the gate once per
+    wake-up."""
 
     def __init__(self, name: str, grace_ns: int = 1_500_000, give_up_ns: int = 1_000_000_000) -> None:
         self.name = name
@@ -267,6 +275,9 @@ class _Barrier:
 
     def _came(self) -> None:
         self._free = False
+
+    def stepped(self, t_ns: int) -> None:
+        """The host stepped the node at ``t_ns`` (whether or not this barrier was asked)."""
 
     def may_step(self, t_ns: int, wall_ns: int) -> bool:
         awaited = None if self._free else self._awaited(t_ns)
@@ -351,11 +362,8 @@ class CommandBarrier(_Barrier):
         tick = t_ns // self.period_ns * self.period_ns
         return ("command", tick) if self._newest < tick else None
 
-    def may_step(self, t_ns: int, wall_ns: int) -> bool:
-        ok = super().may_step(t_ns, wall_ns)
-        if ok:
-            self._last_step = t_ns
-        return ok
+    def stepped(self, t_ns: int) -> None:
+        self._last_step = t_ns
 
 
 def follower_clock(cfg) -> WallClock | FollowedClock:

@@ -163,8 +163,9 @@ class ServicesConfig:
     camera_exposure: float | None = None
     target_can_rate_hz: float = 500.0    # target-mirror setpoint frames per second (the mirror smooths them)
     # How long before its time each setpoint is sent (the virtual target mirror buffers them by
-    # their slot and interpolates, services/links.py). None: 10 ms on the bench clock, 0 on the
-    # wall clock (a real driver that plays each frame on arrival would otherwise run early).
+    # their slot and interpolates, services/links.py). None: 50 ms on the bench clock (more than
+    # this VM's usual stalls of the target process), 0 on the wall clock (a real driver that plays
+    # each frame on arrival would otherwise run early).
     target_lead_s: float | None = None
     host_tick_hz: float = 1000.0         # how often service hosts wake up
     recorder_dir: str = "recordings"     # where the recorder writes one MCAP per trial
@@ -180,7 +181,7 @@ class ServicesConfig:
 
     @property
     def target_lead_ns(self) -> int:
-        lead = self.target_lead_s if self.target_lead_s is not None else (0.01 if self.clock == "bench" else 0.0)
+        lead = self.target_lead_s if self.target_lead_s is not None else (0.05 if self.clock == "bench" else 0.0)
         return round(lead * 1e9)
 
 

@@ -147,7 +147,8 @@ class ServiceHost:
                 raise ValueError(f"{self.service}: no driver link and no wire topic for {topic!r}")
             self._subs[topic] = self.session.declare_subscriber(self.key(topic), self._on_sample(topic))
         if self.clock.kind == "bench" and not self.clock.master:
-            # Ticks update the followed clock on Zenoh's thread (a few us; no wake-up).
+            # Ticks update the followed clock on Zenoh's thread (a few us); they wake only a node
+            # in lockstep (a barrier), which may step as soon as the bench's time has moved.
             key = self.key(CLOCK.name)
             self._subs[CLOCK.name] = self.session.declare_subscriber(
                 key, tick_handler(self.clock, lambda exc: self._undecodable(key, exc),
@@ -396,6 +397,8 @@ class ServiceHost:
             if inbox[self.trigger] or urgent or now - self._last_trigger_ns > self.trigger_timeout_ns:
                 self._last_trigger_ns = now
                 self.publish(now, self._step(now, inbox))
+                if self.barrier is not None:
+                    self.barrier.stepped(now)
                 return True, {t: [] for t in inbox}, next_node
             return False, inbox, next_node
         if period:

@@ -75,9 +75,10 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
     lockstep = cfg.services.lockstep if cfg.services.clock == "bench" else "off"
     servo_gate = None
     if lockstep in ("servo", "loop"):
-        # The plant holds while the newest gyro sample is unanswered by a motor command at the next
-        # wake-up (half a period): in-process, the drive computed from gyro(t) acts over [t, t + T].
-        servo_gate = AnswerGate("servo", grace_ns=round(0.5e9 / cfg.servo.rate_hz))
+        # The plant takes no step while the last gyro sample is unanswered by a motor command (no
+        # grace: one step per answer, also on wake-ups that come back to back after a late one):
+        # in-process, the drive computed from gyro(t) acts over [t, t + T].
+        servo_gate = AnswerGate("servo", grace_ns=0)
     gates = (servo_gate,) if servo_gate is not None else ()
     # In lockstep, one wake-up period of virtual time per wake-up (= the servo's period at the
     # distributed default servo.rate_hz = services.host_tick_hz = 1 kHz: one gyro sample each).
@@ -89,14 +90,17 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
                                   on_receive=servo_gate.answered if servo_gate else None),
         # Timed setpoints, interpolated to the physics rate: the in-process trial's sample-by-sample play.
         LINK_TARGET.name: TimedSetpoints(port, cfg.services.target_can_rate_hz, node.period_ns,
-                                         horizon_ns=2 * round(1e9 / cfg.services.host_tick_hz)),
+                                         horizon_ns=2 * round(1e9 / cfg.services.host_tick_hz),
+                                         max_lead_ns=cfg.services.target_lead_ns),
         # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
         LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
                                         on_sent=servo_gate.sent if servo_gate else None),
     }
     host = _host(ctx, node, links, max_catchup_s=max_gap_ns / 1e9, clock=clock,
                  extra_status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
-                                       "can_rejected": dict(port.codec.rejected), "lockstep": lockstep})
+                                       "can_rejected": dict(port.codec.rejected), "lockstep": lockstep,
+                                       "target_setpoints": links[LINK_TARGET.name].received,
+                                       "target_setpoints_late": links[LINK_TARGET.name].late})
     host.links[LINK_FRAME.name] = FramePublisher(lambda data: host._bulk_publisher().put(RAW_FRAMES.name, data))
     if lockstep == "loop":
         # The controller's barrier waits for each frame it would have had in-process.
@@ -108,6 +112,9 @@ def _next_frame(host: ServiceHost) -> tuple[int, int] | None:
     """(seq, delivery time) of the next frame the bench holds for delivery: the controller's
     barrier waits for it (rig.clock.FrameBarrier)."""
     best = None
+    # None pending (a frame delivered in the wake-up that made it): the last one, which a
+    # controller that has seen it ignores.
+    last = host.node.last_frame
     for deliver_ns, _, out in host._pending:
         if out.topic == LINK_FRAME.name:
             seq = out.msg.seq
@@ -117,7 +124,7 @@ def _next_frame(host: ServiceHost) -> tuple[int, int] | None:
             continue
         if best is None or deliver_ns < best[1]:
             best = (seq, deliver_ns)
-    return best
+    return best or last
 
 
 def _servo(ctx: ServiceContext) -> ServiceHost:

@@ -225,10 +225,13 @@ class SetpointPlayer:
             self.queue.append((t, *block))
             return
         t = block.t0_ns + np.arange(len(block.x), dtype=np.int64) * block.dt_ns
-        last = self.queue[-1][0] if self.queue else self._last_sent
-        for ti, x, y in zip(t.tolist(), block.x, block.y):
-            if ti % self.period_ns == 0 and ti > last:    # the block's samples on the slot grid
-                self.queue.append((ti, x, y))
+        p = self.period_ns
+        after = self.queue[-1][0] if self.queue else self._last_sent
+        first = max(-(-int(t[0]) // p) * p, after + p)
+        slots = np.arange(first, int(t[-1]) + 1, p, dtype=np.int64)   # the slots the block covers
+        if len(slots):
+            xs, ys = np.interp(slots, t, block.x), np.interp(slots, t, block.y)
+            self.queue.extend(zip(slots.tolist(), xs.tolist(), ys.tolist()))
 
     def poll(self, now_ns: int) -> list[Any]:
         # Drain the bus even though the target reads nothing from it: frames left unread fill the
@@ -240,7 +243,10 @@ class SetpointPlayer:
         # After a stall, setpoints already past are not worth a frame: the newest due one is.
         fresh = [d for d in due if d[0] >= now_ns - self.period_ns] or due[-1:]
         for ti, x, y in fresh:
-            self.port.send("TargetSetpoint", x=x, y=y, counter=(ti // self.period_ns) & 0xFF)
+            counter = (ti // self.period_ns) & 0xFF
+            if counter == (self._last_sent // self.period_ns) & 0xFF:
+                continue   # a pause of exactly k x 256 slots: the receiver would refuse a repeated counter
+            self.port.send("TargetSetpoint", x=x, y=y, counter=counter)
             self._last_sent = ti
         return []
 
@@ -265,9 +271,13 @@ class TimedSetpoints:
     wake-up interpolated linearly to the physics rate. A setpoint that arrives late still
     counts from its time; past the newest one the mirror holds it."""
 
-    def __init__(self, port: CanPort, rate_hz: float, physics_dt_ns: int, horizon_ns: int) -> None:
+    def __init__(self, port: CanPort, rate_hz: float, physics_dt_ns: int, horizon_ns: int,
+                 max_lead_ns: int = 0) -> None:
         self.port = port
         self.period_ns = round(1e9 / rate_hz)
+        # A counter maps to the latest slot at most this far ahead: setpoints come at most the
+        # sender's lead early, and up to (256 slots - that) late.
+        self.ahead_slots = max_lead_ns // self.period_ns + 4
         self.dt_ns = physics_dt_ns
         self.horizon_ns = horizon_ns
         self.queue = port.want("TargetSetpoint")
@@ -278,10 +288,8 @@ class TimedSetpoints:
         self.late = 0
 
     def _slot_time(self, counter: int, now_ns: int) -> int:
-        # The slot nearest to now with this counter: unambiguous within +-128 slots (+-256 ms at 500 Hz).
-        now_slot = now_ns // self.period_ns
-        slot = now_slot + ((int(counter) - now_slot + 128) & 0xFF) - 128
-        return slot * self.period_ns
+        top = now_ns // self.period_ns + self.ahead_slots
+        return (top - ((top - int(counter)) & 0xFF)) * self.period_ns
 
     def poll(self, now_ns: int) -> list[Any]:
         self.port.pump()
@@ -293,6 +301,10 @@ class TimedSetpoints:
                 self.late += 1
             while self.t and self.t[-1] >= t:      # a restarted stream: the newest word counts
                 self.t.pop(), self.x.pop(), self.y.pop()
+            if self.t and t - self.t[-1] > 2 * self.period_ns:
+                # After a pause in the stream the mirror holds until the new one begins (it does
+                # not creep towards it over the pause).
+                self.t.append(t - self.period_ns), self.x.append(self.x[-1]), self.y.append(self.y[-1])
             self.t.append(t), self.x.append(float(sig["x"])), self.y.append(float(sig["y"]))
         if not self.t:
             return []

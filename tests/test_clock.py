@@ -61,7 +61,7 @@ def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back(monke
     c.on_tick(500 * MS + 200_000, paused_ns=9 * MS)   # a tick behind what was already reported
     assert c.now() == 501 * MS
     assert c.to_wall(500 * MS + 300_000) == 500 * MS + 300_000 + 9 * MS
-    assert c.to_wall(499 * MS) == 499 * MS        # before any pause known
+    assert c.to_wall(499 * MS) == 499 * MS + 7 * MS   # older than the history: the oldest pause known
 
 
 def test_services_clock_is_validated_and_selects_the_followers_clock():
@@ -104,7 +104,7 @@ def test_stepped_bench_clock_advances_whole_periods_on_its_grid_whatever_the_wak
     assert c.advance(1002 * MS + 100_000) == 1002 * MS          # an early one: one period too
     assert c.advance(1020 * MS) == 1002 * MS and c.stalls == 1   # away 18 ms: paused
     assert c.behind_ns == 600_000 and c.paused_ns == 18 * MS
-    assert c.to_wall(1002 * MS) == 1020 * MS
+    assert c.to_wall(1002 * MS) == 1002 * MS + 100_000   # a held instant: when it was first reached
 
 
 def test_command_barrier_waits_for_the_tick_of_the_sample_then_for_that_instants_command():
@@ -114,6 +114,7 @@ def test_command_barrier_waits_for_the_tick_of_the_sample_then_for_that_instants
     cmd.header = type("H", (), {"stamp_ns": 5 * MS})()
     b.on_input("controller/velocity_cmd", cmd)
     assert b.may_step(5 * MS, wall_ns=0)                 # the command of 5 ms is in
+    b.stepped(5 * MS)
     assert not b.may_step(5 * MS, wall_ns=1)             # a new sample, but no new tick yet
     assert not b.may_step(6 * MS, wall_ns=2)             # tick 6 ms: its command is not in
     cmd.header = type("H", (), {"stamp_ns": 6 * MS})()

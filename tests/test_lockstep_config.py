@@ -53,4 +53,4 @@ def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(sessi
         assert h["servo"].barrier is None
         assert h["target"].links["link/target"].lead_ns == 0 and h["target"].node.lead_ns == 0
     with hosts(session) as h:
-        assert h["target"].links["link/target"].lead_ns == 10_000_000 == h["target"].node.lead_ns
+        assert h["target"].links["link/target"].lead_ns == 50_000_000 == h["target"].node.lead_ns

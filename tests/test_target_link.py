@@ -17,7 +17,7 @@ def link(request):
     channel = f"target-link-{request.node.name}"
     target, bench = CanPort("virtual", channel), CanPort("virtual", channel)
     player = SetpointPlayer(target, rate_hz=500, lead_ns=10 * MS)
-    driver = TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS)
+    driver = TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS, max_lead_ns=10 * MS)
     yield player, driver
     target.close(), bench.close()
 
@@ -66,3 +66,35 @@ def test_the_stop_setpoint_follows_the_stream_without_a_repeated_counter(link):
     driver.poll(1013 * MS)
     assert sum(driver.port.codec.rejected.values()) == 0
     assert driver.poll(1020 * MS)[0].x[-1] == 0.0
+
+
+def test_any_setpoint_rate_gets_every_slot_of_a_block_interpolated(request):
+    channel = f"target-rate-{request.node.name}"
+    target, bench = CanPort("virtual", channel), CanPort("virtual", channel)
+    try:
+        player = SetpointPlayer(target, rate_hz=400, lead_ns=10_100_000)   # 2.5 ms slots, lead off the grid
+        player.send(1000 * MS, block(1010 * MS))                          # 20 ms of 0.2 ms samples
+        assert [round(t / 1e6, 1) for t, _, _ in player.queue] == [1010.0, 1012.5, 1015.0, 1017.5,
+                                                                   1020.0, 1022.5, 1025.0, 1027.5]
+        assert np.allclose([x for _, x, _ in player.queue], [1e-3 * t * 1e-9 for t, _, _ in player.queue])
+    finally:
+        target.close(), bench.close()
+
+
+def test_a_setpoint_far_behind_is_late_and_never_mistaken_for_one_ahead(link):
+    player, driver = link
+    player.send(1000 * MS, block(1010 * MS, n=20))
+    play(player, 1000, 1002)                  # slots 1010 and 1012 ms sent
+    samples = driver.poll(1312 * MS)[0]       # read 300 ms later (a stalled bench side)
+    assert driver.late == 2 and samples.t0_ns > 1300 * MS
+    assert np.allclose(samples.x, 1e-3 * 1012e-3)  # held: not played as if it were 212 ms ahead
+
+
+def test_after_a_pause_in_the_stream_the_mirror_holds_until_the_new_setpoints_begin(link):
+    player, driver = link
+    player.send(1000 * MS, block(1010 * MS, n=20))
+    play(player, 1000, 1012, driver)          # slots 1010 and 1012 ms, then the stream pauses
+    player.send(1100 * MS, block(1200 * MS, n=10, slope=2e-3))
+    play(player, 1185, 1195, driver)          # the next stream's slots from 1200 ms
+    samples = driver.poll(1196 * MS)[0]
+    assert np.allclose(samples.x, 1e-3 * 1012e-3)   # 1194..1198 ms: still the old setpoint

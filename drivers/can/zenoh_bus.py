@@ -480,17 +480,18 @@ class ZenohCanBus(can.BusABC):
         instead of to ``recv()``: for a sensor-triggered service, one thread handoff per frame
         instead of three (Zenoh -> reader thread -> caller's thread). The callback must be short
         (it holds Zenoh's thread for its duration) and its errors are logged, never raised. Call
-        it before any ``recv()`` that may wait; afterwards ``recv()`` raises."""
+        it before any ``recv()`` that may wait (frames still in the FIFO it replaces are dropped:
+        call it at start-up); afterwards ``recv()`` raises."""
         with self._reader_lock:
             if self._rxq is not None:
                 raise can.CanOperationError(f"{self.channel_info}: set_listener after a blocking recv()")
-            parse = self._parse
             name = self.channel_info
 
             def on_sample(sample: zenoh.Sample) -> None:
                 try:
-                    msg = parse(sample.payload.to_bytes())
+                    msg = self._parse(sample.payload.to_bytes())
                     if msg is not None:
+                        self.received += 1
                         callback(msg)
                 except Exception:  # noqa: BLE001 - Zenoh's thread must never see an exception
                     log.exception("listener of %s failed", name)

@@ -78,6 +78,7 @@ class Bench:
         self._setpoints = None            # the target-mirror driver's sample buffer (last block)
         self._noisy_gyro = bool(cfg.gyro_noise or cfg.gyro_bias or cfg.gyro_lsb)
         self.frame_seq = 0
+        self.last_frame: tuple[int, int] | None = None    # (seq, delivery time) of the newest frame
         self._acc = [0.0, 0.0]
         self._acc_n = 0
         self._started = False
@@ -156,6 +157,7 @@ class Bench:
         deliver = max(t_ns, stamp + delay)
         seq = self.frame_seq
         self.frame_seq += 1
+        self.last_frame = (seq, deliver)
         if self.camera is None:
             cx, cy = self.optics.to_px(ex, ey)
             msg = m.BoresightError(header=m.header(stamp, seq, self.source + ".ideal_camera"), ex=ex, ey=ey,
