@@ -94,8 +94,8 @@ def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(di
     controller for each frame's measurement, and the target mirror plays timed setpoints sent
     ahead. The virtual world then sees the in-process trial's timing whatever the machine does
     (a lone 1 kHz loop on this VM is tens of ms late at p99). Measured here (bench_distributed.py):
-    RMS +0.14 to +0.23 dB in three runs; +4.7 / +8.0 dB with lockstep = "servo", +11 / +14 dB with
-    "off"."""
+    RMS -0.01 to +0.02 dB in three runs; +0.8 / +1.1 dB with lockstep = "servo", +22 to +67 dB with
+    "off" (the loop goes unstable through some of the VM's stalls)."""
     cfg, res = distributed_trial
     local = run_trial(prepare(cfg))
     for ax in ("x", "y"):
