@@ -87,7 +87,7 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distribu
     assert res.recorder["missing"] == 0
 
 
-def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(distributed_trial):
+def test_distributed_tracking_error_matches_the_in_process_trial_within_1_db(distributed_trial):
     """The same trial across processes, on the virtual bench's clock in lockstep with the loop
     (services.lockstep = "loop", rig/clock.py): the bench advances in whole servo periods once the
     servo has answered each gyro sample, the servo waits for each instant's velocity command, the
@@ -100,8 +100,10 @@ def test_distributed_tracking_error_stays_within_3_db_of_the_in_process_trial(di
     local = run_trial(prepare(cfg))
     for ax in ("x", "y"):
         d, l = res.metrics.axes[ax], local.metrics.axes[ax]
-        assert abs(d.etf_db - l.etf_db) < 3.0, f"{ax}: ETF distributed {d.etf_db:.2f} vs in-process {l.etf_db:.2f} dB"
-        assert db(d.rms / l.rms) < 3.0, f"{ax}: distributed {d.rms:.3g} vs in-process {l.rms:.3g} rad rms"
+        # The goal is 3 dB; in lockstep the figures agree to hundredths of a dB, so 1 dB already
+        # catches a timing regression (a staircase target, a late command, a skipped frame).
+        assert abs(d.etf_db - l.etf_db) < 1.0, f"{ax}: ETF distributed {d.etf_db:.2f} vs in-process {l.etf_db:.2f} dB"
+        assert abs(db(d.rms / l.rms)) < 1.0, f"{ax}: distributed {d.rms:.3g} vs in-process {l.rms:.3g} rad rms"
     last = {st.service: json.loads(st.json) for st in read_messages(res.out).messages["rig/status"]
             if st.state == "running"}
     bench, controller, servo = last["bench"], last["controller"], last["servo"]
