@@ -24,6 +24,14 @@ def _cfg(args):
     return load_config(args.config, parse_set(args.set or []))
 
 
+def _rig_cfg(args, quiet: bool):
+    """The config of a rig's services: the distributed defaults (a 1 kHz velocity loop closed
+    over CAN, frame delay from the exposure stamps) where the in-process ones were left."""
+    from rig.distributed import distributed_defaults
+
+    return distributed_defaults(_cfg(args), quiet=quiet)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from rig.sdnotify import Notifier
     from services.build import ServiceContext, build_host, open_service_session
@@ -31,7 +39,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
-    cfg = _cfg(args)
+    cfg = _rig_cfg(args, quiet=True)
     rig_id = args.rig or cfg.rig_id
     session = open_service_session(args.name, cfg, args.zenoh_config)
     try:
@@ -52,7 +60,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     from rig.supervisor import Supervisor
 
-    cfg = _cfg(args)
+    cfg = _rig_cfg(args, quiet=False)
     rig_id = args.rig or cfg.rig_id
     config = _materialise(cfg, args)
     names = _services_for(cfg, args.services)

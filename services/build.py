@@ -69,6 +69,10 @@ def _bench(ctx: ServiceContext) -> ServiceHost:
     from drivers.virtual.bench import Bench
 
     cfg = ctx.cfg
+    if cfg.servo.rate_hz != cfg.services.host_tick_hz:
+        raise ConfigError(f"bench: the virtual bench sends one gyro frame per wake-up (services.host_tick_hz = "
+                          f"{cfg.services.host_tick_hz:g} Hz) but the servo's velocity loop is designed for "
+                          f"servo.rate_hz = {cfg.servo.rate_hz:g} Hz: set them equal")
     node = Bench(cfg.bench, cfg.log, np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(2)[0]))
     port = can_port(ctx)
     max_gap_ns = 5_000_000

@@ -9,9 +9,11 @@ import pytest
 import zenoh
 
 from rig.clock import CommandBarrier, FrameBarrier
+from rig.distributed import distributed_defaults
 from rig.zenoh_session import make_config
 from services.build import ServiceContext, build_host
 from tests.conftest import trial_cfg
+from tests.test_can_zenoh_bus import free_port
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +24,9 @@ def session():
 
 @contextmanager
 def hosts(session, **services):
-    cfg = trial_cfg(services={"can_interface": "virtual", "can_channel": "lockstep", **services})
+    # As `rig serve` resolves it: the distributed defaults (a 1 kHz servo) over the in-process ones.
+    cfg = distributed_defaults(trial_cfg(services={"can_interface": "virtual", "can_channel": "lockstep", **services}),
+                               quiet=True)
     built = {name: build_host(ServiceContext(name, cfg, "lockstep", session, None, None))
              for name in ("bench", "controller", "servo", "target")}
     try:
@@ -54,3 +58,13 @@ def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(sessi
         assert h["target"].links["link/target"].lead_ns == 0 and h["target"].node.lead_ns == 0
     with hosts(session) as h:
         assert h["target"].links["link/target"].lead_ns == 50_000_000 == h["target"].node.lead_ns
+
+
+def test_a_virtual_bench_refuses_a_servo_rate_other_than_its_gyro_rate(capsys):
+    """One gyro frame per bench wake-up: a velocity loop designed for another rate would be wrong."""
+    from rig.cli import main
+
+    rc = main(["serve", "bench", "--set", "servo.rate_hz=500", "--set", "services.can_interface=virtual",
+               "--set", f"services.base_port={free_port()}", "--duration", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "servo.rate_hz = 500" in err and "Traceback" not in err
