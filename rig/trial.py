@@ -30,7 +30,7 @@ from rig.config import ConfigError, TrialConfig, as_dict, resolve_gains
 from rig.control import Controller
 from rig.mcaplog import McapRecorder
 from rig.models import design_velocity_loop
-from rig.node import Out, Scheduler
+from rig.node import Scheduler
 from rig.sampled import lifted_loop
 from rig.servo import Servo
 from rig.target import Target
