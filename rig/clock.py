@@ -187,6 +187,16 @@ class FollowedClock:
                 if len(self.frames_due) > 64:     # nobody consumes them (no barrier): stay bounded
                     del self.frames_due[min(self.frames_due)]
 
+    def first_frame_due(self, t_ns: int, seen: int) -> int | None:
+        """The oldest announced frame newer than ``seen`` delivered at or before ``t_ns`` (those
+        up to ``seen`` are forgotten)."""
+        with self._lock:
+            due = self.frames_due
+            for seq in [s for s in due if s <= seen]:
+                del due[seq]
+            pending = [s for s, at in due.items() if at <= t_ns]
+        return min(pending) if pending else None
+
     def now(self) -> int | None:
         tick = self._tick
         if tick is None:
@@ -326,12 +336,7 @@ class FrameBarrier(_Barrier):
             self.seen(msg.frame_seq)
 
     def _awaited(self, t_ns: int):
-        due = self.clock.frames_due
-        with self.clock._lock:
-            for seq in [s for s in due if s <= self._seen]:
-                del due[seq]
-            pending = [s for s, at in due.items() if at <= t_ns]
-        return min(pending) if pending else None
+        return self.clock.first_frame_due(t_ns, self._seen)
 
 
 class CommandBarrier(_Barrier):

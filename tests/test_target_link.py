@@ -3,6 +3,8 @@ virtual target-mirror driver (services/links.py), over python-can's in-process v
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import pytest
 
@@ -12,14 +14,21 @@ from services.links import CanPort, SetpointPlayer, TimedSetpoints
 MS = 1_000_000
 
 
+@contextmanager
+def ports(name: str):
+    """The target's and the bench's ends of one in-process virtual CAN bus."""
+    target, bench = CanPort("virtual", f"target-link-{name}"), CanPort("virtual", f"target-link-{name}")
+    try:
+        yield target, bench
+    finally:
+        target.close(), bench.close()
+
+
 @pytest.fixture
 def link(request):
-    channel = f"target-link-{request.node.name}"
-    target, bench = CanPort("virtual", channel), CanPort("virtual", channel)
-    player = SetpointPlayer(target, rate_hz=500, lead_ns=10 * MS)
-    driver = TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS, max_lead_ns=10 * MS)
-    yield player, driver
-    target.close(), bench.close()
+    with ports(request.node.name) as (target, bench):
+        yield (SetpointPlayer(target, rate_hz=500, lead_ns=10 * MS),
+               TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS, max_lead_ns=10 * MS))
 
 
 def block(t0_ns, n=100, dt_ns=200_000, slope=1e-3):
@@ -69,16 +78,12 @@ def test_the_stop_setpoint_follows_the_stream_without_a_repeated_counter(link):
 
 
 def test_any_setpoint_rate_gets_every_slot_of_a_block_interpolated(request):
-    channel = f"target-rate-{request.node.name}"
-    target, bench = CanPort("virtual", channel), CanPort("virtual", channel)
-    try:
+    with ports(request.node.name) as (target, _):
         player = SetpointPlayer(target, rate_hz=400, lead_ns=10_100_000)   # 2.5 ms slots, lead off the grid
         player.send(1000 * MS, block(1010 * MS))                          # 20 ms of 0.2 ms samples
         assert [round(t / 1e6, 1) for t, _, _ in player.queue] == [1010.0, 1012.5, 1015.0, 1017.5,
                                                                    1020.0, 1022.5, 1025.0, 1027.5]
         assert np.allclose([x for _, x, _ in player.queue], [1e-3 * t * 1e-9 for t, _, _ in player.queue])
-    finally:
-        target.close(), bench.close()
 
 
 def test_a_setpoint_far_behind_is_late_and_never_mistaken_for_one_ahead(link):
