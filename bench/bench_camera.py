@@ -23,8 +23,8 @@ except ImportError:  # plain checkout: make the repo root importable
 
 import numpy as np
 
-from drivers.virtual.camera import SyntheticCamera, SyntheticCameraConfig
-from rig.centroid import CentroidConfig, RoiTracker, centroid
+from rig.vision.centroid import CentroidConfig, RoiTracker, centroid
+from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
 
 def _path(i: int) -> tuple[float, float]:

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig.campaign import Campaign, load_campaign, run_campaign
+from rig.campaigns.campaign import Campaign, load_campaign, run_campaign
 
 
 def subset(c: Campaign, groups: list[str] | None) -> Campaign:

@@ -22,11 +22,11 @@ import json
 import tempfile
 from pathlib import Path
 
-from rig.analysis import db
-from rig.config import LOCKSTEPS, load_config
-from rig.distributed import distributed_defaults, run_distributed
-from rig.mcaplog import read_messages
-from rig.trial import prepare, run_trial
+from rig.core.config import LOCKSTEPS, load_config
+from rig.hosts.distributed import distributed_defaults, run_distributed
+from rig.logs.mcap import read_messages
+from rig.runners.trial import prepare, run_trial
+from rig.signals.metrics import db
 
 
 def main() -> None:

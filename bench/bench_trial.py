@@ -16,8 +16,9 @@ import time
 from pathlib import Path
 
 from drivers.virtual import camera as vcam
-from rig.config import load_config
-from rig.trial import prepare, run_trial
+
+from rig.core.config import load_config
+from rig.runners.trial import prepare, run_trial
 
 
 def main() -> None:

@@ -11,12 +11,35 @@ import can
 import numpy as np
 import zenoh
 
-from rig.clock import AnswerGate, BenchClock, CommandBarrier, FrameBarrier, WallClock, follower_clock
-from rig.config import ConfigError, TrialConfig
-from rig.host import ServiceHost
-from rig.topics import BORESIGHT, ESTOP, LINK_DRIVE, LINK_FRAME, LINK_GYRO, LINK_TARGET, RAW_FRAMES, VELOCITY_CMD
-from rig.zenoh_session import SERVICES, make_config, open_session, service_config
-from services.links import CanInput, CanOutput, CanPort, LatestCanOutput, SetpointPlayer, TimedSetpoints
+from drivers.can.links import (
+    CanInput,
+    CanOutput,
+    CanPort,
+    LatestCanOutput,
+    SetpointPlayer,
+    TimedSetpoints,
+)
+from rig.core.config import ConfigError, TrialConfig
+from rig.core.topics import (
+    BORESIGHT,
+    ESTOP,
+    LINK_DRIVE,
+    LINK_FRAME,
+    LINK_GYRO,
+    LINK_TARGET,
+    RAW_FRAMES,
+    VELOCITY_CMD,
+)
+from rig.hosts.clock import (
+    AnswerGate,
+    BenchClock,
+    CommandBarrier,
+    FrameBarrier,
+    WallClock,
+    follower_clock,
+)
+from rig.hosts.host import ServiceHost
+from rig.hosts.session import SERVICES, make_config, open_session, service_config
 
 log = logging.getLogger("rig.services")
 
@@ -66,7 +89,7 @@ def _host(ctx: ServiceContext, node, links=None, tick_hz: float | None = None, *
 
 def _bench(ctx: ServiceContext) -> ServiceHost:
     from drivers.camera.virtual import FramePublisher
-    from drivers.virtual.bench import Bench
+    from rig.nodes.bench import Bench
 
     cfg = ctx.cfg
     if cfg.servo.rate_hz != cfg.services.host_tick_hz:
@@ -132,7 +155,7 @@ def _next_frame(host: ServiceHost) -> tuple[int, int] | None:
 
 
 def _servo(ctx: ServiceContext) -> ServiceHost:
-    from rig.servo import Servo
+    from rig.nodes.servo import Servo
 
     cfg = ctx.cfg
     node = Servo(cfg.servo, cfg.bench.frame_rate_hz, cfg.log)
@@ -176,8 +199,8 @@ def _servo(ctx: ServiceContext) -> ServiceHost:
 
 
 def _target(ctx: ServiceContext) -> ServiceHost:
-    from rig.target import Target
-    from rig.waveforms import WaveformError, make_waveform
+    from rig.nodes.target import Target
+    from rig.signals.waveforms import WaveformError, make_waveform
 
     cfg = ctx.cfg
     try:
@@ -195,7 +218,7 @@ def _target(ctx: ServiceContext) -> ServiceHost:
 
 def _camera(ctx: ServiceContext) -> ServiceHost:
     from drivers.camera import open_camera
-    from rig.camera_node import Camera
+    from rig.nodes.camera import Camera
 
     cfg = ctx.cfg
     s = cfg.services
@@ -216,7 +239,7 @@ def _camera(ctx: ServiceContext) -> ServiceHost:
 
 
 def _controller(ctx: ServiceContext) -> ServiceHost:
-    from rig.control import Controller
+    from rig.nodes.controller import Controller
 
     cfg = ctx.cfg
     node = Controller(cfg.controller, cfg.bench, cfg.log)

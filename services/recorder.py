@@ -23,12 +23,12 @@ from typing import Any
 
 import zenoh
 
-from rig import messages as m
-from rig.clock import follower_clock
-from rig.host import ServiceHost
-from rig.mcaplog import McapRecorder
-from rig.node import Out
-from rig.topics import ALL, ESTOP, EVENTS, RECORDER_CONTROL, STATUS, topic_of_key
+from rig.core import messages as m
+from rig.core.node import Out
+from rig.core.topics import ALL, ESTOP, EVENTS, RECORDER_CONTROL, STATUS, topic_of_key
+from rig.hosts.clock import follower_clock
+from rig.hosts.host import ServiceHost
+from rig.logs.mcap import McapRecorder
 
 RECORDED = ALL + (STATUS, ESTOP)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rig.config import load_config
+from rig.core.config import load_config
 
 
 def trial_cfg(**over):

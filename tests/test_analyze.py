@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from rig import messages as m
-from rig.analyze import analyze_path
-from rig.cli import main
-from rig.mcaplog import McapRecorder
-from rig.sampled import lifted_loop
-from rig.topics import ALL, BORESIGHT, EVENTS, TELEMETRY, TRUTH, VELOCITY_CMD
-from rig.trial import prepare, run_trial
+from rig.analysis.analyze import analyze_path
+from rig.cli.main import main
+from rig.control.sampled import lifted_loop
+from rig.core import messages as m
+from rig.core.topics import ALL, BORESIGHT, EVENTS, TELEMETRY, TRUTH, VELOCITY_CMD
+from rig.logs.mcap import McapRecorder
+from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
 FS = 5000          # truth samples per second

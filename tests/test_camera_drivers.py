@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from drivers.camera import open_camera
-from drivers.virtual.camera import SyntheticCamera, SyntheticCameraConfig
-from rig.centroid import CentroidConfig, RoiTracker
+from rig.vision.centroid import CentroidConfig, RoiTracker
+from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
 
 def test_opencv_driver_reads_a_video_file_and_the_spot_is_found(tmp_path):

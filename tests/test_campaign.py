@@ -9,10 +9,10 @@ import textwrap
 
 import pytest
 
-from rig.campaign import load_campaign
-from rig.cli import main
-from rig.config import ConfigError
-from rig.mcaplog import read_messages
+from rig.campaigns.campaign import load_campaign
+from rig.cli.main import main
+from rig.core.config import ConfigError
+from rig.logs.mcap import read_messages
 
 SMALL = """
 [campaign]

@@ -8,7 +8,13 @@ import random
 import can
 import pytest
 
-from drivers.can.codec import NODE_IDS, STATUS_BASE_ID, CanCodec, CanFrameError, default_dbc_text
+from drivers.can.codec import (
+    NODE_IDS,
+    STATUS_BASE_ID,
+    CanCodec,
+    CanFrameError,
+    default_dbc_text,
+)
 
 EXPECTED_IDS = {
     "MotorCommand": 0x100,

@@ -12,7 +12,12 @@ from __future__ import annotations
 import can
 import pytest
 
-from drivers.can.bus import INTERFACES, CanBusUnavailableError, open_bus, socketcan_available
+from drivers.can.bus import (
+    INTERFACES,
+    CanBusUnavailableError,
+    open_bus,
+    socketcan_available,
+)
 from drivers.can.codec import CanCodec
 
 VCAN = "vcan0"

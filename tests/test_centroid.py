@@ -7,8 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from drivers.virtual.camera import SyntheticCamera, SyntheticCameraConfig
-from rig.centroid import CentroidConfig, CentroidResult, RoiTracker, SpotStatus, centroid
+from rig.vision.centroid import (
+    CentroidConfig,
+    CentroidResult,
+    RoiTracker,
+    SpotStatus,
+    centroid,
+)
+from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
 CFG = CentroidConfig()
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from rig import clock as rc
-from rig.config import ConfigError, load_config
+from rig.core.config import ConfigError, load_config
+from rig.hosts import clock as rc
 
 MS = 1_000_000
 

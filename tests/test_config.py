@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rig.config import ConfigError, load_config, parse_set
+from rig.core.config import ConfigError, load_config, parse_set
 
 
 def test_layers_override_in_order(tmp_path):

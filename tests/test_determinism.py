@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rig.trial import prepare, run_trial
+from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
 

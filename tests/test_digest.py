@@ -9,8 +9,8 @@ from __future__ import annotations
 import hashlib
 import json
 
-from rig.campaign import build_campaign, run_campaign
-from rig.trial import prepare, run_trial
+from rig.campaigns.campaign import build_campaign, run_campaign
+from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
 TRIAL_DIGEST = "26772d4567cbf90a666952dd10faf180abdcddcd16a98101f798d20c6d317e63"
@@ -52,7 +52,7 @@ def index_digest(tmp_path) -> str:
     import tomllib
 
     c = build_campaign(tomllib.loads(CAMPAIGN), "digest", CAMPAIGN)
-    res = run_campaign(c, tmp_path, workers=1)
+    run_campaign(c, tmp_path, workers=1)
     rows = json.loads((tmp_path / "index.json").read_text())["trials"]
     for r in rows:
         r.pop("wall_s", None)

@@ -19,16 +19,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from rig import messages as m
-from rig.analysis import concat_blocks, db
-from rig.config import to_toml
-from rig.distributed import recorder_call, run_distributed, wait_live
-from rig.mcaplog import read_messages
-from rig.supervisor import Supervisor
-from rig.trial import prepare, run_trial
-from rig.zenoh_session import client_config, open_session
+from rig.core import messages as m
+from rig.core.config import to_toml
+from rig.hosts.distributed import recorder_call, run_distributed, wait_live
+from rig.hosts.session import client_config, open_session
+from rig.hosts.supervisor import Supervisor
+from rig.logs.mcap import read_messages
+from rig.runners.trial import prepare, run_trial
+from rig.signals.metrics import concat_blocks, db
 from tests.conftest import trial_cfg
-
 
 
 def free_base_port() -> int:
@@ -235,7 +234,7 @@ def test_nan_and_out_of_limit_commands_never_reach_the_motor(open_rig):
 
 
 def test_garbage_on_every_key_is_counted_and_nothing_crashes(open_rig):
-    from rig.topics import WIRE
+    from rig.core.topics import WIRE
 
     cfg, sup, session, d = open_rig
     rig = cfg.rig_id
@@ -281,7 +280,7 @@ def test_a_service_sends_ready_and_watchdog_to_notify_socket(tmp_path):
 
 
 def test_replay_into_a_live_recorder_gives_the_same_messages(open_rig, tmp_path):
-    from rig.cli import main
+    from rig.cli.main import main
 
     cfg, sup, session, d = open_rig
     if sup.children["recorder"].proc.poll() is not None:
@@ -304,7 +303,7 @@ def test_replay_into_a_live_recorder_gives_the_same_messages(open_rig, tmp_path)
 
 
 def test_rig_status_lists_the_live_services_with_their_figures(open_rig, capsys):
-    from rig.cli import main
+    from rig.cli.main import main
 
     cfg, sup, session, d = open_rig
     rc = main(["status", "--rig", cfg.rig_id, "--json", "--timeout", "3",

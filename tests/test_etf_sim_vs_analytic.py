@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import pytest
 
-from rig.analysis import db, etf
-from rig.config import CONTROLLERS
-from rig.sampled import lifted_loop
-from rig.trial import prepare, run_trial
+from rig.control.sampled import lifted_loop
+from rig.core.config import CONTROLLERS
+from rig.runners.trial import prepare, run_trial
+from rig.signals.metrics import db, etf
 from tests.conftest import trial_cfg
 
 PAIRS = [(0.1, 0.2, 11.0), (0.5, 1.0, 3.0), (2.0, 5.0, 2.0)]
@@ -68,7 +68,7 @@ def test_defaults_reproduce_the_reference_etf_within_one_db(kind):
 
 
 def test_dccc_beats_sp_below_the_crossing_and_loses_above_it():
-    from rig.sampled import crossing_frequency
+    from rig.control.sampled import crossing_frequency
 
     f = crossing_frequency(sine_pair_cfg("dccc", 1, 1, 2), sine_pair_cfg("sp", 1, 1, 2))
     assert f is not None and 1.5 < f < 2.0
@@ -76,7 +76,7 @@ def test_dccc_beats_sp_below_the_crossing_and_loses_above_it():
 
 
 def test_stamp_mode_matches_the_analytic_loop_and_ignores_a_wrong_tau_m():
-    from rig.sampled import lifted_loop
+    from rig.control.sampled import lifted_loop
 
     cfg = sine_pair_cfg("dccc", 0.5, 1.0, 3.0, controller={"delay_source": "stamp", "tau_m_s": 0.01,
                                                            "delay_uncertainty": 1.0})

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from rig.analysis import concat_blocks, dft_bin, whole_period_window
-from rig.mcaplog import read_messages
-from rig.sampled import lifted_loop
-from rig.trial import prepare, run_trial
+from rig.control.sampled import lifted_loop
+from rig.logs.mcap import read_messages
+from rig.runners.trial import prepare, run_trial
+from rig.signals.metrics import concat_blocks, dft_bin, whole_period_window
 from tests.conftest import trial_cfg
 
 

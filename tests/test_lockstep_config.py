@@ -8,9 +8,9 @@ from contextlib import contextmanager
 import pytest
 import zenoh
 
-from rig.clock import CommandBarrier, FrameBarrier
-from rig.distributed import distributed_defaults
-from rig.zenoh_session import make_config
+from rig.hosts.clock import CommandBarrier, FrameBarrier
+from rig.hosts.distributed import distributed_defaults
+from rig.hosts.session import make_config
 from services.build import ServiceContext, build_host
 from tests.conftest import trial_cfg
 from tests.test_can_zenoh_bus import free_port
@@ -62,7 +62,7 @@ def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(sessi
 
 def test_a_virtual_bench_refuses_a_servo_rate_other_than_its_gyro_rate(capsys):
     """One gyro frame per bench wake-up: a velocity loop designed for another rate would be wrong."""
-    from rig.cli import main
+    from rig.cli.main import main
 
     rc = main(["serve", "bench", "--set", "servo.rate_hz=500", "--set", "services.can_interface=virtual",
                "--set", f"services.base_port={free_port()}", "--duration", "1"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rig.trial import prepare, run_trial
+from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
 
@@ -31,8 +31,8 @@ def test_synthetic_frames_track_like_the_ideal_camera_above_the_noise_floor():
 def test_measured_boresight_error_has_the_centroid_noise_floor_and_gives_the_true_etf(tmp_path):
     import numpy as np
 
-    from rig.analysis import db, dft_bin, whole_period_window
-    from rig.mcaplog import read_messages
+    from rig.logs.mcap import read_messages
+    from rig.signals.metrics import db, dft_bin, whole_period_window
 
     cfg = trial_cfg(controller={"kind": "dccc"}, duration_s=6.0, settle_s=2.0, log={"frames": "none"},
                     waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5", "axes": "x"}})

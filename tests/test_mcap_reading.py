@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from rig.mcaplog import McapRecorder, read_messages
-from rig.trial import prepare, run_trial
+from rig.logs.mcap import McapRecorder, read_messages
+from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
 
@@ -49,7 +49,7 @@ def test_recorder_finishes_the_file_even_when_the_run_fails(tmp_path):
 
 
 def test_a_message_stamped_before_the_epoch_is_rejected_and_counted_and_nothing_else_is_lost(tmp_path):
-    from rig import messages as m
+    from rig.core import messages as m
     out = tmp_path / "neg.mcap"
     with McapRecorder(out) as rec:
         rec.put("servo/estop", m.TrialEvent(header=m.header(-3_000_000, 0, "t"), text="early"), log_ns=1000)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from rig import messages as m
+from rig.core import messages as m
 
 
 def sample(cls):

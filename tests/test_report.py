@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from rig.cli import main
+from rig.cli.main import main
 
 CAMPAIGN = """
 [campaign]

@@ -6,11 +6,11 @@ import json
 
 import pytest
 
-from rig.analysis import concat_blocks
-from rig.cli import main
-from rig.mcaplog import read_messages
-from rig.resim import bit_identical
-from rig.trial import prepare, run_trial
+from rig.cli.main import main
+from rig.logs.mcap import read_messages
+from rig.runners.resim import bit_identical
+from rig.runners.trial import prepare, run_trial
+from rig.signals.metrics import concat_blocks
 from tests.conftest import trial_cfg
 
 
@@ -59,7 +59,7 @@ def test_resim_with_another_controller_changes_the_controller_and_nothing_else(r
 
 
 def test_open_loop_replay_of_the_recorded_errors_reproduces_the_recorded_prediction(recorded, capsys):
-    from rig.resim import open_loop
+    from rig.runners.resim import open_loop
 
     rep = open_loop(recorded)
     assert rep.frames >= 99
@@ -73,7 +73,7 @@ def test_open_loop_replay_of_the_recorded_errors_reproduces_the_recorded_predict
 
 
 def test_open_loop_replay_with_other_kalman_noise_values_predicts_differently(recorded):
-    from rig.resim import open_loop
+    from rig.runners.resim import open_loop
 
     # The paper's printed I/J = 100 (see the README): a much slower predictor.
     rep = open_loop(recorded, ["controller.kalman.meas_std=0.1", "controller.kalman.jerk_std=1.0"])
@@ -83,8 +83,8 @@ def test_open_loop_replay_with_other_kalman_noise_values_predicts_differently(re
 
 
 def test_resim_refuses_a_log_without_a_trial_config_and_an_existing_output(recorded, tmp_path, capsys):
-    from rig import messages as m
-    from rig.mcaplog import McapRecorder
+    from rig.core import messages as m
+    from rig.logs.mcap import McapRecorder
 
     bare = tmp_path / "bare.mcap"                    # a valid log, but not a trial's: no trial metadata
     with McapRecorder(bare) as rec:

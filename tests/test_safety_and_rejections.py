@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 
-from rig import messages as m
-from rig.config import BenchConfig, ControllerConfig, LogConfig, ServoConfig
-from rig.control import Controller
-from rig.servo import Servo
-from rig.topics import BORESIGHT, FAULTS, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
+from rig.core import messages as m
+from rig.core.config import BenchConfig, ControllerConfig, LogConfig, ServoConfig
+from rig.core.topics import BORESIGHT, FAULTS, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
+from rig.nodes.controller import Controller
+from rig.nodes.servo import Servo
 
 
 def boresight(seq, ex, ey, status=m.SpotStatus.OK):
@@ -118,8 +118,8 @@ def test_controller_returns_home_when_frames_stop_instead_of_integrating_a_stale
 
 
 def test_servo_limits_rate_and_stops_at_the_angle_limit():
-    from rig.analysis import concat_blocks
-    from rig.topics import MOTOR
+    from rig.core.topics import MOTOR
+    from rig.signals.metrics import concat_blocks
 
     servo = Servo(ServoConfig(rate_limit=0.1, angle_limit=0.001), 50.0, LogConfig())
     outs, t = [], 0

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from rig.node import Out, Scheduler
+from rig.core.node import Out
+from rig.runners.scheduler import Scheduler
 
 
 class Recorder:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.sdnotify import Notifier
+from rig.hosts.sdnotify import Notifier
 
 
 def _recv_all(sock: socket.socket) -> list[bytes]:

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from rig.config import resolve_gains
-from rig.models import design_velocity_loop
-from rig.sampled import lifted_loop
-from rig.trial import prepare, run_trial
+from rig.control.models import design_velocity_loop
+from rig.control.sampled import lifted_loop
+from rig.core.config import resolve_gains
+from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
 
@@ -76,7 +76,7 @@ def test_dccc_stays_stable_with_tau_m_off_by_50_percent(tau_m):
 
 
 def test_trial_refuses_unstable_gains_before_running():
-    from rig.config import ConfigError
+    from rig.core.config import ConfigError
 
     with pytest.raises(ConfigError, match="unstable gains"):
         prepare(trial_cfg(controller={"kind": "sp", "cp": 2500.0}))

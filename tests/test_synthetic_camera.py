@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.virtual.camera import SyntheticCamera, SyntheticCameraConfig
+from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
 
 def make_camera(seed: int = 0, **overrides: object) -> SyntheticCamera:

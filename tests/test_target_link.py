@@ -8,8 +8,8 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from rig import messages as m
-from services.links import CanPort, SetpointPlayer, TimedSetpoints
+from drivers.can.links import CanPort, SetpointPlayer, TimedSetpoints
+from rig.core import messages as m
 
 MS = 1_000_000
 

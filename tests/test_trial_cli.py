@@ -7,10 +7,10 @@ import json
 import pytest
 from mcap.reader import make_reader
 
-from rig import messages as m
-from rig.cli import main
-from rig.mcaplog import read_messages
-from rig.topics import ALL
+from rig.cli.main import main
+from rig.core import messages as m
+from rig.core.topics import ALL
+from rig.logs.mcap import read_messages
 
 
 @pytest.fixture(scope="module")

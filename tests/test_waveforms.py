@@ -10,10 +10,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.waveforms import (
-    MANOEUVRE_X_LEGS, MANOEUVRE_Y_LEGS, WAVEFORMS, Chirp, Constant, CsvPlayback, Manoeuvre,
-    MultiSine, Sine, Steps, Waveform, Waveform2D, WaveformError, make_waveform, parse_angle,
-    parse_duration, parse_frequency, waveform_parameters,
+from rig.signals.waveforms import (
+    MANOEUVRE_X_LEGS,
+    MANOEUVRE_Y_LEGS,
+    WAVEFORMS,
+    Chirp,
+    Constant,
+    CsvPlayback,
+    Manoeuvre,
+    MultiSine,
+    Sine,
+    Steps,
+    Waveform,
+    Waveform2D,
+    WaveformError,
+    make_waveform,
+    parse_angle,
+    parse_duration,
+    parse_frequency,
+    waveform_parameters,
 )
 
 MRAD = 1e-3

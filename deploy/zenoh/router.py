@@ -17,7 +17,7 @@ import threading
 
 import zenoh
 
-from rig.sdnotify import Notifier
+from rig.hosts.sdnotify import Notifier
 
 
 def main(argv: list[str]) -> int:

@@ -16,7 +16,7 @@ import time
 import cv2
 import numpy as np
 
-from drivers.camera.base import RawFrame
+from rig.core.frames import RawFrame
 
 log = logging.getLogger("rig.camera.opencv")
 

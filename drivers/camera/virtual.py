@@ -12,8 +12,8 @@ import logging
 import numpy as np
 import zenoh
 
-from drivers.camera.base import RawFrame
-from rig import messages as m
+from rig.core import messages as m
+from rig.core.frames import RawFrame
 
 log = logging.getLogger("rig.camera.virtual")
 

@@ -1,0 +1,186 @@
+"""CLI commands for campaigns, analysis, reports and re-simulation.
+
+    rig campaign FILE|NAME [-o DIR]     run a campaign (built-in: paper, example) on the virtual rig
+    rig analyze FILE...|DIR [--json]    analyse trial logs (ETF, errors, prediction, timing, drops)
+    rig report DIR [-o OUT]             figures and a self-contained HTML page for a campaign dir
+    rig resim FILE --controller KIND    re-run a logged trial with another controller (or --open-loop)
+
+Exit status: 0 success; 1 a criterion failed or a trial failed (campaign), or a log held nothing
+usable (analyze); 2 a user mistake (bad campaign file, missing file, bad option), one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from rig.core.config import CONTROLLERS, ConfigError
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from rig.campaigns.campaign import load_campaign, print_summary, run_campaign
+
+    campaign = load_campaign(args.file, distributed=args.distributed)
+    if args.list:
+        for t in campaign.trials:
+            extra = " (expected refused)" if t.expect == "refused" else ""
+            print(f"{t.id}  {t.cfg.duration_s:g} s{extra}")
+        print(f"{len(campaign.trials)} trials, {sum(t.cfg.duration_s for t in campaign.trials):g} s simulated, "
+              f"{len(campaign.criteria)} criteria")
+        return 0
+    out = Path(args.out or f"campaign-{campaign.name}")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("--workers must be >= 1")
+
+    def say(line: str) -> None:
+        if not args.quiet:
+            print(line, file=sys.stderr, flush=True)
+
+    result = run_campaign(campaign, out, workers=args.workers, force=args.force,
+                          progress=None if args.quiet else sys.stderr, log=say, distributed=args.distributed)
+    print_summary(result)
+    if result.failures:
+        names = ", ".join(o.spec.id for o in result.failures)
+        print(f"rig: campaign {campaign.name} failed: {len(result.failures)} trial(s) did not pass: {names}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _log_paths(items: list[str]) -> list[Path]:
+    paths: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(p.glob("*.mcap"))
+            if not found:
+                raise ConfigError(f"{p}: no .mcap files in this directory")
+            paths += found
+        elif p.is_file():
+            paths.append(p)
+        else:
+            raise ConfigError(f"no such file or directory: {p}")
+    return paths
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from rig.analysis.analyze import analyze_log, format_sweep, format_trial, sweep
+    from rig.logs.mcap import read_messages
+
+    paths = _log_paths(args.paths)
+    if args.settle is not None and args.settle < 0:
+        raise ConfigError("--settle must be >= 0")
+    results = [analyze_log(read_messages(p), settle_s=args.settle) for p in paths]
+    empty = [a for a in results if not any(a.counts.values())]
+    for a in results:
+        for w in a.warnings:
+            print(f"rig: warning: {a.trial_id}: {w}", file=sys.stderr)
+    curves = sweep(results) if len(results) > 1 else []
+    if args.json:
+        doc = {"trials": [a.to_dict() for a in results], "sweep": [c.to_dict() for c in curves]}
+        print(json.dumps(doc, indent=1, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)))
+    else:
+        for a in results:
+            print(format_trial(a))
+        if curves:
+            print(format_sweep(curves))
+    for a in empty:
+        print(f"rig: error: {a.path}: nothing readable in this log", file=sys.stderr)
+    return 1 if empty else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from rig.analysis.report import build_report
+
+    src = Path(args.dir)
+    if not src.is_dir():
+        raise ConfigError(f"no such directory: {src}")
+    out = Path(args.out or (src / "report"))
+    t0 = time.perf_counter()
+    rep = build_report(src, out, workers=args.workers or os.cpu_count() or 1)
+    for w in rep.warnings:
+        print(f"rig: warning: {w}", file=sys.stderr)
+    print(f"report: {len(rep.figures)} figures, {rep.trials} trials -> {rep.html} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def cmd_resim(args: argparse.Namespace) -> int:
+    from rig.runners import resim
+
+    src = Path(args.file)
+    if not src.is_file():
+        raise ConfigError(f"no such file: {src}")
+    if args.open_loop:
+        rep = resim.open_loop(src, args.set or [])
+        print(resim.format_open_loop(rep))
+        return 0
+    if not args.out:
+        raise ConfigError("resim needs -o NEW.mcap (or --open-loop)")
+    out = Path(args.out)
+    if out.resolve() == src.resolve():
+        raise ConfigError("-o must differ from the input log")
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out} exists (use --force to overwrite)")
+    rep = resim.closed_loop(src, out, args.controller, args.set or [])
+    print(resim.format_closed_loop(rep))
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Register this module's subcommands on the ``rig`` parser."""
+    p = sub.add_parser(
+        "campaign", help="run a campaign of trials (TOML matrix) on the virtual rig, with an index and criteria",
+        description="Expand a campaign file (controllers x waveforms x delay settings x seeds) into trials, run "
+                    "them in parallel on the deterministic virtual rig (one MCAP each), write index.csv and "
+                    "index.json, and check the criteria. Re-running skips complete trials and redoes missing, "
+                    "damaged or changed ones. Exit 1 if a criterion or a trial fails, 2 on a bad campaign file.",
+        epilog="Built-in campaigns: paper (Section VI of the DCCC paper), example (every key, commented).")
+    p.add_argument("file", metavar="FILE", help="campaign TOML file, or the name of a built-in campaign (paper)")
+    p.add_argument("-o", "--out", metavar="DIR", help="output directory (default campaign-<name>/)")
+    p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: number of cores)")
+    p.add_argument("--force", action="store_true", help="redo every trial, complete or not")
+    p.add_argument("--list", action="store_true", help="list the trials and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--distributed", action="store_true", help="run each trial across the live services, on the rig's clock (one at a time; "
+                        "the services are started for each trial)")
+    p.set_defaults(func=cmd_campaign)
+
+    p = sub.add_parser(
+        "analyze", help="analyse trial logs: ETF, RMS/peak error, prediction, latency, drops, faults",
+        description="Analyse MCAP trial logs (read through the mcap library only). A damaged log is analysed as "
+                    "far as it goes, with a warning saying how much is missing.",
+        epilog="Exit status: 0 analysed (warnings on stderr for damaged logs); 1 a log held nothing readable; "
+               "2 no such file / no logs in a directory.")
+    p.add_argument("paths", nargs="+", metavar="FILE|DIR", help="MCAP files, or directories of them")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--settle", type=float, metavar="S", help="analyse after S seconds (default: the trial's settle_s)")
+    p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser(
+        "report", help="figures (PNG) and one self-contained HTML page for a campaign directory",
+        description="Analyse every MCAP in DIR and draw the paper's figures (ETF over the analytic curves, "
+                    "prediction, residuals, manoeuvre), a table of every trial, the campaign's config and "
+                    "provenance.")
+    p.add_argument("dir", metavar="DIR", help="campaign output directory (or any directory of trial logs)")
+    p.add_argument("-o", "--out", metavar="OUT", help="report directory (default DIR/report)")
+    p.add_argument("--workers", type=int, metavar="N", help="analysis processes (default: number of cores)")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "resim", help="re-simulate a logged trial with another controller or settings (or replay the estimator)",
+        description="Closed loop: rerun the recorded trial (its config, waveform and seed from the MCAP metadata) "
+                    "with the controller replaced and any --set overrides, writing a new MCAP. --open-loop: feed "
+                    "the recorded boresight errors and model outputs to a fresh Kalman predictor (with --set "
+                    "controller.kalman.* overrides) and compare its predictions with the recorded rhat and the "
+                    "true target.")
+    p.add_argument("file", metavar="FILE.mcap", help="recorded trial")
+    p.add_argument("--controller", metavar="KIND", choices=CONTROLLERS, help=f"one of {', '.join(CONTROLLERS)}")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (dotted key); repeatable")
+    p.add_argument("-o", "--out", metavar="NEW.mcap", help="output log (closed loop)")
+    p.add_argument("--force", action="store_true", help="overwrite the output log")
+    p.add_argument("--open-loop", action="store_true", help="replay the recorded errors through a fresh estimator")
+    p.set_defaults(func=cmd_resim)

@@ -1,0 +1,258 @@
+"""CLI commands for the distributed rig.
+
+    rig serve NAME    run one service (what a systemd unit starts)
+    rig up            start every service of a rig locally, supervised; Ctrl-C stops them all
+    rig status        list the live services of a rig with rate, jitter and latency
+    rig estop         latch (or --reset) the servo's emergency stop
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from rig.core.config import ConfigError, load_config, parse_set
+
+SERVICE_NAMES = ("bench", "servo", "target", "camera", "controller", "recorder")
+
+
+def _cfg(args):
+    return load_config(args.config, parse_set(args.set or []))
+
+
+def _rig_cfg(args, quiet: bool):
+    """The config of a rig's services: the distributed defaults (a 1 kHz velocity loop closed
+    over CAN, frame delay from the exposure stamps) where the in-process ones were left."""
+    from rig.hosts.distributed import distributed_defaults
+
+    return distributed_defaults(_cfg(args), quiet=quiet)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from rig.hosts.sdnotify import Notifier
+    from services.build import ServiceContext, build_host, open_service_session
+    from services.recorder import build_recorder
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
+                        format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    cfg = _rig_cfg(args, quiet=True)
+    rig_id = args.rig or cfg.rig_id
+    session = open_service_session(args.name, cfg, args.zenoh_config)
+    try:
+        ctx = ServiceContext(args.name, cfg, rig_id, session, args.zenoh_config, Notifier(),
+                             Path(args.out_dir) if args.out_dir else None)
+        host = build_recorder(ctx) if args.name == "recorder" else build_host(ctx)
+        host.install_signal_handlers()
+        logging.getLogger("rig").info("%s of rig %s running", args.name, rig_id)
+        host.run(args.duration)
+    finally:
+        try:
+            session.close()
+        except Exception as exc:  # noqa: BLE001 - a slow peer must not turn a clean stop into a failure
+            logging.getLogger("rig").warning("%s: Zenoh session close: %s", args.name, exc)
+    return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from rig.hosts.supervisor import Supervisor
+
+    cfg = _rig_cfg(args, quiet=False)
+    rig_id = args.rig or cfg.rig_id
+    config = _materialise(cfg, args)
+    names = _services_for(cfg, args.services)
+    sup = Supervisor(names, config, rig_id, args.zenoh_config, Path(args.out_dir) if args.out_dir else None,
+                     Path(args.log_dir) if args.log_dir else None)
+    import signal
+
+    def terminate(signum, frame):  # noqa: ARG001 - SIGTERM stops the rig like Ctrl-C
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, terminate)
+    sup.start()
+    print(f"rig up: rig {rig_id!r} with {', '.join(names)}; Ctrl-C stops all", file=sys.stderr)
+    try:
+        while True:
+            failed = sup.poll()
+            if failed:
+                print(f"rig up: {', '.join(failed)} keep failing; stopping the rig", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        print("rig up: stopping", file=sys.stderr)
+        return 0
+    finally:
+        codes = sup.stop()
+        bad = {k: v for k, v in codes.items() if v not in (0, -15)}
+        if bad:
+            print(f"rig up: exit codes {bad}", file=sys.stderr)
+
+
+def _services_for(cfg, only: str | None) -> list[str]:
+    names = list(SERVICE_NAMES)
+    if cfg.bench.camera.backend == "ideal":
+        names.remove("camera")   # the bench publishes the boresight error itself
+    if only:
+        wanted = [s.strip() for s in only.split(",") if s.strip()]
+        bad = [s for s in wanted if s not in SERVICE_NAMES]
+        if bad:
+            raise ConfigError(f"unknown service {bad[0]!r} (valid: {', '.join(SERVICE_NAMES)})")
+        names = [n for n in names if n in wanted]
+    return names
+
+
+def _materialise(cfg, args) -> Path:
+    """The services read one TOML file: write the resolved config where they can read it."""
+    from rig.core.config import to_toml
+
+    d = Path(args.log_dir or ".rig")
+    d.mkdir(parents=True, exist_ok=True)
+    path = (d / f"{args.rig or cfg.rig_id}.toml").resolve()
+    path.write_text(to_toml(cfg))
+    return path
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from rig.core import messages as m
+    from rig.core.topics import STATUS
+    from rig.hosts.session import client_config, open_session
+
+    cfg = _cfg(args)
+    rig_id = args.rig or cfg.rig_id
+    session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
+    try:
+        sub = session.declare_subscriber(f"rig/{rig_id}/{STATUS.name}", zenoh.handlers.FifoChannel(256))
+        live = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
+                      session.liveliness().get(f"rig/{rig_id}/*", timeout=args.timeout) if r.ok)
+        latest: dict[str, m.ServiceStatus] = {}
+        deadline = time.monotonic() + args.timeout
+        while time.monotonic() < deadline and len(latest) < len(live):
+            s = sub.try_recv()
+            if s is None:
+                time.sleep(0.02)
+                continue
+            try:
+                st = m.decode(m.ServiceStatus, s.payload.to_bytes())
+            except m.DecodeError:
+                continue
+            latest[st.service] = st
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps({name: {"live": True, **({k: getattr(latest[name], k) for k in
+                          ("rate_hz", "jitter_p50_us", "jitter_p99_us", "latency_p50_us", "latency_p99_us",
+                           "on_time", "received", "sent", "undecodable", "rejected", "uptime_s", "state")}
+                          if name in latest else {})} for name in live}, indent=2))
+        return 0 if live else 1
+    if not live:
+        print(f"rig {rig_id!r}: no live services")
+        return 1
+    print(f"rig {rig_id!r}: {len(live)} live service(s)")
+    print(f"  {'service':10} {'rate Hz':>8} {'jitter p50/p99 us':>18} {'latency p50/p99 us':>19} {'on-time':>8} "
+          f"{'rx':>8} {'tx':>8} {'bad':>5} {'up s':>7}")
+    for name in live:
+        st = latest.get(name)
+        if st is None:
+            print(f"  {name:10} (live, no status yet)")
+            continue
+        print(f"  {name:10} {st.rate_hz:8.0f} {st.jitter_p50_us:8.1f}/{st.jitter_p99_us:<9.1f} "
+              f"{st.latency_p50_us:9.1f}/{st.latency_p99_us:<9.1f} {100 * st.on_time:7.1f}% {st.received:8d} "
+              f"{st.sent:8d} {st.undecodable + st.rejected:5d} {st.uptime_s:7.1f}")
+    return 0
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    from rig.core import messages as m
+    from rig.core.topics import ESTOP
+    from rig.hosts.session import client_config, open_session
+
+    cfg = _cfg(args)
+    rig_id = args.rig or cfg.rig_id
+    session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
+    try:
+        time.sleep(0.3)  # let the links to the services come up
+        text = "reset" if args.reset else "stop"
+        msg = m.TrialEvent(header=m.header(time.time_ns(), 0, "operator"), kind=int(m.EventKind.INFO), text=text)
+        session.put(f"rig/{rig_id}/{ESTOP.name}", msg.SerializeToString())
+        time.sleep(0.2)
+    finally:
+        session.close()
+    print(f"rig {rig_id!r}: e-stop {'reset' if args.reset else 'latched'}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from rig.hosts.replay import replay
+    from rig.hosts.session import client_config, open_session
+
+    cfg = _cfg(args)
+    rig_id = args.rig or cfg.rig_id
+    speed = None if args.speed in ("max", "0") else float(args.speed.rstrip("x"))
+    if speed is not None and speed <= 0:
+        raise ConfigError(f"--speed must be > 0 or 'max', got {args.speed!r}")
+    topics = set(args.topics.split(",")) if args.topics else None
+    session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
+    try:
+        time.sleep(0.5)   # let the links to the live services come up before the first put
+        show = None if args.quiet else (lambda n, total: print(f"  {n}/{total} messages", end="\r", file=sys.stderr))
+        res = replay(args.file, session, rig_id, speed, topics, show)
+        time.sleep(0.2)
+    finally:
+        session.close()
+    print(f"replayed {res.messages} messages ({res.log_span_s:.1f} s of log) in {res.wall_s:.1f} s on rig {rig_id!r}"
+          + (f"; {res.skipped} skipped" if res.skipped else ""))
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="rig TOML config (defaults < file < RIG_* env < --set)")
+    p.add_argument("--rig", metavar="ID", help="rig id (default: the config's rig_id, 'sim')")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config (default: peer mode on loopback, explicit endpoints, no multicast)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override, dotted key; repeatable")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="run one service of a rig (what a systemd unit starts)",
+                       description="Run one service as a process: Zenoh session, liveliness token, its node on the "
+                                   "wall clock, READY/watchdog to systemd, clean stop on SIGTERM.")
+    p.add_argument("name", choices=SERVICE_NAMES, help="the service")
+    _common(p)
+    p.add_argument("--out-dir", metavar="DIR", help="recorder: where trial MCAPs go (default services.recorder_dir)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until SIGTERM)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("up", help="start all services of a rig locally (virtual hardware), supervised",
+                       description="Start every service of the rig as its own process on this machine, restart "
+                                   "those that die (a few times), stop all cleanly on Ctrl-C.")
+    _common(p)
+    p.add_argument("--services", metavar="LIST", help="only these services, comma-separated")
+    p.add_argument("--out-dir", metavar="DIR", help="recorder output folder")
+    p.add_argument("--log-dir", metavar="DIR", help="write each service's log to DIR/NAME.log (default: terminal)")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("status", help="list the live services of a rig with rate, jitter and latency")
+    _common(p)
+    p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="how long to listen (default 2)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("replay", help="republish a trial's log over Zenoh on its original keys",
+                       description="Put every message of FILE.mcap, with its original bytes, on its original key "
+                                   "rig/<rig-id>/<topic>, in log-time order, at 1x, Nx or as fast as possible.")
+    p.add_argument("file", metavar="FILE.mcap")
+    _common(p)
+    p.add_argument("--speed", default="1", metavar="N|max", help="1 = real time (default), 10 = ten times, max")
+    p.add_argument("--topics", metavar="LIST", help="only these topics (comma-separated, e.g. camera/boresight)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("estop", help="latch the servo's emergency stop (or --reset it)")
+    _common(p)
+    p.add_argument("--reset", action="store_true", help="release the latched e-stop")
+    p.set_defaults(func=cmd_estop)

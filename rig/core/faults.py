@@ -1,0 +1,50 @@
+"""Counted, logged rejections: every node counts what it refuses and reports it as a Fault.
+
+A fault is published the first time a code fires and then at each power of ten, so a stream of
+bad input is visible in the log without flooding it; :meth:`FaultCounter.summary` publishes the
+final count of every code when the node finishes.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from rig.core import messages as m
+from rig.core.node import Out
+from rig.core.topics import FAULTS
+
+
+class FaultCounter:
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.counts: Counter[str] = Counter()
+        self._seq = 0
+
+    def _msg(self, t_ns: int, code: str, text: str, severity: m.Severity) -> Out:
+        msg = m.Fault(header=m.header(t_ns, self._seq, self.source), code=code, severity=int(severity),
+                      text=text, count=self.counts[code])
+        self._seq += 1
+        return Out(FAULTS.name, msg)
+
+    def record(self, t_ns: int, code: str, text: str, severity: m.Severity = m.Severity.WARNING) -> Out | None:
+        self.counts[code] += 1
+        n = self.counts[code]
+        if n == 1 or _is_power_of_ten(n):
+            return self._msg(t_ns, code, text, severity)
+        return None
+
+    def report(self, outs: list[Out], t_ns: int, code: str, text: str,
+               severity: m.Severity = m.Severity.WARNING) -> None:
+        """Count ``code`` and append its Fault message to ``outs`` when one is due."""
+        f = self.record(t_ns, code, text, severity)
+        if f is not None:
+            outs.append(f)
+
+    def summary(self, t_ns: int) -> list[Out]:
+        return [self._msg(t_ns, code, f"{n} in total", m.Severity.INFO) for code, n in sorted(self.counts.items())]
+
+
+def _is_power_of_ten(n: int) -> bool:
+    while n % 10 == 0 and n > 1:
+        n //= 10
+    return n == 1

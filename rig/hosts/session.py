@@ -1,0 +1,88 @@
+"""Zenoh sessions of a rig: one function builds every Config (file + overrides), scouting off.
+
+The shipped default (``rig/zenoh/default.json5``) is peer mode with multicast scouting disabled.
+On one machine each service listens on its own loopback port of a fixed plan
+(``base_port + index``) and connects to every other service's port, so the services form a full
+mesh of direct peer links with explicit endpoints (no router hop, no scouting). A lab deployment
+passes its own file (``--zenoh-config``, e.g. ``deploy/zenoh/host-a.json5``).
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Iterable
+
+import zenoh
+
+from rig.core.config import ConfigError
+
+SERVICES = ("bench", "servo", "target", "camera", "controller", "recorder")
+BASE_PORT = 7447
+
+
+def default_config_text() -> str:
+    return resources.files("rig").joinpath("zenoh/default.json5").read_text()
+
+
+def endpoint(service_or_index: str | int, base_port: int = BASE_PORT, host: str = "127.0.0.1") -> str:
+    i = SERVICES.index(service_or_index) if isinstance(service_or_index, str) else service_or_index
+    return f"tcp/{host}:{base_port + i}"
+
+
+def make_config(path: str | Path | None = None, *, mode: str | None = None, listen: Iterable[str] | None = None,
+                connect: Iterable[str] | None = None, overrides: Iterable[str] = ()) -> zenoh.Config:
+    """A zenoh.Config from a JSON5 file (default: the shipped one) plus explicit overrides.
+
+    ``overrides`` are ``KEY:VALUE`` strings (JSON5 values) like zenoh's own ``--cfg``. Multicast
+    scouting is forced off unless the file itself turns it on (a lab's deliberate choice).
+    """
+    try:
+        text = Path(path).read_text() if path is not None else default_config_text()
+    except OSError as exc:
+        raise ConfigError(f"zenoh config {path}: {exc.strerror}") from None
+    try:
+        conf = zenoh.Config.from_json5(text)
+    except Exception as exc:  # zenoh raises its own error type for bad keys/values
+        raise ConfigError(f"zenoh config {path or 'default'}: {exc}") from None
+    try:
+        if "multicast" not in text:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+        if mode is not None:
+            conf.insert_json5("mode", json.dumps(mode))
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect is not None:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        for item in overrides:
+            key, _, value = item.partition(":")
+            conf.insert_json5(key, value)
+    except Exception as exc:
+        raise ConfigError(f"zenoh config override: {exc}") from None
+    return conf
+
+
+def service_config(service: str, path: str | Path | None = None, base_port: int = BASE_PORT,
+                   peers: Iterable[str] = SERVICES, overrides: Iterable[str] = ()) -> zenoh.Config:
+    """The config of one service: the file if given, else the default mesh on loopback."""
+    if path is not None:
+        return make_config(path, overrides=overrides)
+    others = [endpoint(s, base_port) for s in peers if s != service]
+    listen = [endpoint(service, base_port)] if service in SERVICES else []
+    return make_config(None, listen=listen, connect=others, overrides=overrides)
+
+
+def client_config(path: str | Path | None = None, base_port: int = BASE_PORT,
+                  overrides: Iterable[str] = ()) -> zenoh.Config:
+    """A tool's session (rig status, rig trial --distributed, tests): connects to every service."""
+    if path is not None:
+        return make_config(path, overrides=overrides)
+    return make_config(None, listen=[], connect=[endpoint(s, base_port) for s in SERVICES], overrides=overrides)
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise ConfigError(f"cannot open a Zenoh session: {exc} (set RUST_LOG=warn for Zenoh's own log)") from None

@@ -1,0 +1,165 @@
+"""The virtual bench: the paper's plant and delays as one node, a full peer of the real bench.
+
+Two axes, each: tracking mirror G_v of eq. (26) (ZOH-exact at the physics rate, driven by the
+held drive), a gyro on its rate (noise, bias, quantisation), a target mirror with its own
+dynamics, and optics that map the line-of-sight error (target - mirror, rad) to pixels.
+
+The CCD: a frame is exposed every 1/frame_rate (snapshot or averaged over ``exposure_s``),
+stamped at mid-exposure and delivered ``frame_delay_s`` (+ optional Gaussian jitter) later,
+either as a rendered 640x480 mono8 image (``camera.backend = "synthetic"``, for the camera
+node's centroiding) or as the exact boresight error (``"ideal"``, no pixels and no noise:
+what the ETF checks use so that they see the loop and not the sensor).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rig.control.lti import DiscreteSS, FloatStepper, _compile_output
+from rig.control.models import discretize_plant, target_mirror_ss
+from rig.core import messages as m
+from rig.core.config import BenchConfig, LogConfig
+from rig.core.frames import RawFrame
+from rig.core.node import Out
+from rig.core.topics import (
+    BORESIGHT,
+    LINK_DRIVE,
+    LINK_FRAME,
+    LINK_GYRO,
+    LINK_TARGET,
+    TRUTH,
+)
+from rig.vision.optics import Optics
+from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
+
+_DRIVE, _TARGET, _GYRO = LINK_DRIVE.name, LINK_TARGET.name, LINK_GYRO.name
+
+
+class Bench:
+    name = "bench"
+    subscriptions = (LINK_DRIVE.name, LINK_TARGET.name)
+
+    def __init__(self, cfg: BenchConfig, log: LogConfig, rng: np.random.Generator, source: str = "bench") -> None:
+        self.cfg = cfg
+        self.source = source
+        self.period_ns = round(1e9 / cfg.physics_rate_hz)
+        dt = self.period_ns * 1e-9
+        plant, c_rate = discretize_plant(dt)
+        self.plant = [FloatStepper(plant) for _ in range(2)]
+        self._angle = _compile_output(tuple(float(v) for v in plant.C[0]), 0.0)
+        self._rate = _compile_output(tuple(float(v) for v in c_rate[0]), 0.0)
+        A, B, C = target_mirror_ss(cfg.target_bandwidth_hz)
+        tm = DiscreteSS.from_continuous_ss(A, B, C, np.zeros((1, 1)), dt, "zoh")
+        self.target = [FloatStepper(tm) for _ in range(2)]
+        self.frame_ns = round(1e9 / cfg.frame_rate_hz)
+        self.delay_ns = round(cfg.frame_delay_s * 1e9)
+        self.jitter_ns = cfg.frame_jitter_s * 1e9
+        self.exposure_ns = round(cfg.exposure_s * 1e9)
+        self.exposure_ticks = max(1, round(self.exposure_ns / self.period_ns)) if self.exposure_ns else 1
+        self.rng = rng
+        cam = cfg.camera
+        self.optics = Optics(cam.width, cam.height, cam.urad_per_px)
+        self.camera = None
+        if cam.backend == "synthetic":
+            self.camera = SyntheticCamera(SyntheticCameraConfig(
+                width=cam.width, height=cam.height, spot_sigma_px=cam.spot_sigma_px, spot_peak=cam.spot_peak,
+                background=cam.background, read_noise_sigma=cam.read_noise_sigma, shot_noise=cam.shot_noise),
+                rng)
+        self.drive = (0.0, 0.0)
+        self.target_cmd = (0.0, 0.0)
+        self._setpoints = None            # the target-mirror driver's sample buffer (last block)
+        self._noisy_gyro = bool(cfg.gyro_noise or cfg.gyro_bias or cfg.gyro_lsb)
+        self.frame_seq = 0
+        self.last_frame: tuple[int, int] | None = None    # (seq, delivery time) of the newest frame
+        self._acc = [0.0, 0.0]
+        self._acc_n = 0
+        self._started = False
+        block = max(1, round(log.block_s * cfg.physics_rate_hz))
+        self.truth = m.BlockBuilder(m.BenchTruthBlock, source, self.period_ns, block)
+
+    # -- physics ------------------------------------------------------------------------
+    def _advance(self) -> None:
+        for a in range(2):
+            self.plant[a].advance(self.drive[a])
+            self.target[a].advance(self.target_cmd[a])
+
+    def _angles(self) -> tuple[float, float, float, float, float, float]:
+        """(target_x, target_y, mirror_x, mirror_y, rate_x, rate_y) now."""
+        px, py = self.plant[0].x, self.plant[1].x
+        return (self.target[0].output(0.0), self.target[1].output(0.0), self._angle(px, 0.0),
+                self._angle(py, 0.0), self._rate(px, 0.0), self._rate(py, 0.0))
+
+    def _gyro(self, rate: float) -> float:
+        cfg = self.cfg
+        g = rate + cfg.gyro_bias
+        if cfg.gyro_noise:
+            g += cfg.gyro_noise * float(self.rng.standard_normal())
+        if cfg.gyro_lsb:
+            g = round(g / cfg.gyro_lsb) * cfg.gyro_lsb
+        return g
+
+    # -- node ---------------------------------------------------------------------------
+    def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
+        # The drive the servo computed at t - dt acts over [t - dt, t] (ZOH, no extra delay); the
+        # target setpoint of t - dt is held over the same tick, and the new one read afterwards.
+        drive = inbox[_DRIVE]
+        if drive:
+            self.drive = drive[-1]
+        if self._started:
+            self._advance()
+        self._started = True
+        for sp in inbox[_TARGET]:
+            if isinstance(sp, tuple):      # a single setpoint (a CAN frame): held until the next one
+                self._setpoints = None
+                self.target_cmd = sp
+            else:                          # a block: played sample by sample
+                self._setpoints = (sp.t0_ns, sp.dt_ns, sp.x, sp.y)
+        if self._setpoints is not None:
+            t0, dts, xs, ys = self._setpoints
+            i = (t_ns - t0) // dts
+            if 0 <= i < len(xs):           # past the end of the buffer: hold the last setpoint
+                self.target_cmd = (xs[i], ys[i])
+        tx, ty, yx, yy, wx, wy = self._angles()
+        if self._noisy_gyro:
+            outs = [Out(_GYRO, (self._gyro(wx), self._gyro(wy)))]
+        else:
+            outs = [Out(_GYRO, (wx, wy))]
+        block = self.truth.add(t_ns, tx, ty, yx, yy)
+        if block is not None:
+            outs.append(Out(TRUTH.name, block))
+        self._expose(t_ns, tx - yx, ty - yy, outs)
+        return outs
+
+    def _expose(self, t_ns: int, ex: float, ey: float, outs: list[Out]) -> None:
+        phase = t_ns % self.frame_ns
+        # The exposure is the `exposure_ticks` physics ticks that end at the frame instant.
+        if phase == 0 or phase > self.frame_ns - self.exposure_ticks * self.period_ns:
+            self._acc[0] += ex
+            self._acc[1] += ey
+            self._acc_n += 1
+        if phase != 0 or self._acc_n == 0:
+            return
+        ex, ey = self._acc[0] / self._acc_n, self._acc[1] / self._acc_n
+        stamp = t_ns - ((self._acc_n - 1) * self.period_ns) // 2     # mid-exposure
+        self._acc = [0.0, 0.0]
+        self._acc_n = 0
+        delay = self.delay_ns
+        if self.jitter_ns:
+            delay += round(self.jitter_ns * float(self.rng.standard_normal()))
+        deliver = max(t_ns, stamp + delay)
+        seq = self.frame_seq
+        self.frame_seq += 1
+        self.last_frame = (seq, deliver)
+        if self.camera is None:
+            cx, cy = self.optics.to_px(ex, ey)
+            msg = m.BoresightError(header=m.header(stamp, seq, self.source + ".ideal_camera"), ex=ex, ey=ey,
+                                   cx=cx, cy=cy, status=int(m.SpotStatus.OK), frame_seq=seq, available_ns=deliver)
+            outs.append(Out(BORESIGHT.name, msg, deliver))
+        else:
+            cx, cy = self.optics.to_px(ex, ey)
+            image = self.camera.render(cx, cy)
+            outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, image), deliver))
+
+    def finish(self, t_ns: int) -> list[Out]:
+        block = self.truth.flush()
+        return [Out(TRUTH.name, block)] if block is not None else []

@@ -1,0 +1,220 @@
+"""The DCCC controller family as one pure node: dual loop (1), SP (2), SP+TP, SP+VFF, DCCC (4).
+
+Per control tick (rate independent of the camera's; the CCD error is held between frames):
+
+* y_m   = (1/s) u, the Smith-predictor model, integrated exactly for the held command;
+* ymd   = y_m(t - tau_m), interpolated linearly in the tick history: y_m is piecewise linear
+          for a held u, so a fractional delay is exact, not rounded to ticks;
+* r     = e_held + ymd, the reconstructed past trajectory of eq. (3);
+* Kalman Q (see :mod:`rig.kalman`) updated with r at each frame, at the estimated exposure time
+  t_arrival - tau_m, and predicted to the present at every tick;
+* u     = C_p (ref - y_m) + F(vel), where
+
+  ========  ===============  ================================
+  kind      ref              vel (fed forward through F)
+  ========  ===============  ================================
+  dual      (u = C_p e_held, no model)
+  sp        r                -
+  sp_tp     Q r (predicted)  -
+  sp_vff    r                Kalman velocity at the frame time
+  dccc      Q r (predicted)  Kalman velocity predicted to now
+  ========  ===============  ================================
+
+This is the structure whose ETF is eq. (4) (with Q = 1 it reduces to SP, eq. 2), derived in the
+README. Derivation note: (4) follows from u = (C_p + F s) Q r - C_p y_m; the "F s Q r" term is
+the velocity of the predicted trajectory, which the filter supplies directly as its state.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from rig.control.blocks import DelayTaps, feedforward_filter
+from rig.control.kalman import TrajectoryPredictor
+from rig.control.lti import FloatStepper
+from rig.core import messages as m
+from rig.core.config import (
+    BenchConfig,
+    ControllerConfig,
+    Gains,
+    LogConfig,
+    resolve_gains,
+)
+from rig.core.faults import FaultCounter
+from rig.core.node import Out
+from rig.core.topics import BORESIGHT, TELEMETRY, VELOCITY_CMD
+
+AXES = 2
+
+
+class Controller:
+    """The controller node (both axes). Inputs: boresight errors. Outputs: velocity commands."""
+
+    name = "controller"
+    subscriptions = (BORESIGHT.name,)
+
+    def __init__(self, cfg: ControllerConfig, bench: BenchConfig, log: LogConfig, source: str = "controller") -> None:
+        self.cfg = cfg
+        self.gains: Gains = resolve_gains(cfg, bench)
+        self.source = source
+        self.period_ns = round(1e9 / cfg.rate_hz)
+        self.dt = self.period_ns * 1e-9
+        self.tau_m_ns = round(cfg.tau_m_s * 1e9)
+        self.taps = DelayTaps.of(cfg.tau_m_s, self.dt)
+        self.kind = cfg.kind
+        self.every_tick = cfg.kalman.propagate == "tick"
+        frame_T = 1.0 / bench.frame_rate_hz
+        self.kalman = [TrajectoryPredictor(cfg.kalman, frame_T) for _ in range(AXES)]
+        self.ff = ([FloatStepper(feedforward_filter(self.gains.ff_T_s, self.dt)) for _ in range(AXES)]
+                   if cfg.uses_feedforward else None)
+        self.by_stamp = cfg.delay_source == "stamp"
+        self.delay_ns = self.tau_m_ns          # the delay in use: tau_m, or the last frame's measured one
+        self.max_delay_ns = round(cfg.max_delay_s * 1e9)
+        depth = self.taps.q + 2
+        if self.by_stamp:
+            depth = max(depth, self.max_delay_ns // self.period_ns + 2)
+        self.ym = [0.0] * AXES
+        self.hist = [deque([0.0] * depth, maxlen=depth) for _ in range(AXES)]  # hist[0] = y_m now
+        self.e_held = [0.0] * AXES
+        self.frame_seq = 0
+        self.frame_available_ns = 0
+        self.have_frame = False
+        self.last_frame_ns = 0
+        self.last_stamp_ns = -1
+        self.stale = False
+        self.stale_ns = round(cfg.frame_timeout_frames / bench.frame_rate_hz * 1e9)
+        self.seq = 0
+        self.faults = FaultCounter(source)
+        self.saturated = False
+        block = max(1, round(log.block_s * cfg.rate_hz))
+        self.telemetry = m.BlockBuilder(m.ControllerTelemetryBlock, source, self.period_ns, block)
+
+    def _delayed(self, axis: int) -> float:
+        h, tp = self.hist[axis], self.taps
+        return tp.w0 * h[tp.q] + (tp.w1 * h[tp.q + 1] if tp.w1 else 0.0)
+
+    def _accept(self, t_ns: int, msg, outs: list[Out]) -> None:
+        if self.have_frame and msg.header.stamp_ns <= self.last_stamp_ns:
+            self.faults.report(outs, t_ns, "frame_out_of_order", f"frame {msg.frame_seq} is not newer than the last one")
+            return
+        if msg.status != m.SpotStatus.OK:
+            try:
+                what = m.SpotStatus(msg.status).name
+            except ValueError:
+                what = f"status {msg.status}"
+            self.faults.report(outs, t_ns, "target_lost", f"frame {msg.frame_seq}: {what}")
+            return
+        if not m.all_finite(msg.ex, msg.ey):
+            self.faults.report(outs, t_ns, "boresight_not_finite", f"frame {msg.frame_seq}: ex={msg.ex} ey={msg.ey}",
+                                   m.Severity.ERROR)
+            return
+        if self.by_stamp:
+            # The frame says when it was exposed: that is the measurement time, and the model output
+            # to add is the one of that instant, however late the frame came.
+            d = t_ns - msg.header.stamp_ns
+            if d < 0 or d > self.max_delay_ns:
+                self.faults.report(outs, t_ns, "frame_delay_out_of_range", f"frame {msg.frame_seq}: delay {d / 1e6:.1f} ms",
+                                       m.Severity.WARNING)
+                d = min(max(d, 0), self.max_delay_ns)
+            self.delay_ns = d
+            self.taps = DelayTaps.of_ns(d, self.period_ns)
+        t_meas = t_ns - self.delay_ns
+        if self.stale:  # re-acquired after a loss: the filter starts afresh from this frame
+            for kf in self.kalman:
+                kf.initialised = False
+        for a, e in enumerate((msg.ex, msg.ey)):
+            self.e_held[a] = e
+            if self.cfg.uses_prediction or self.cfg.uses_feedforward:
+                self.kalman[a].update(e + self._delayed(a), t_meas)
+        self.frame_seq = msg.frame_seq
+        self.frame_available_ns = msg.available_ns
+        self.have_frame = True
+        self.last_frame_ns = t_ns
+        self.last_stamp_ns = msg.header.stamp_ns
+        if self.stale:
+            self.stale = False
+            self.faults.report(outs, t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)
+
+    def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
+        outs: list[Out] = []
+        for msg in inbox[BORESIGHT.name]:
+            self._accept(t_ns, msg, outs)
+        if self.have_frame and not self.stale and t_ns - self.last_frame_ns > self.stale_ns:
+            # Target lost (or the camera stopped): a held error would be integrated without end.
+            # Stop correcting: e = 0, no prediction, no feedforward, until a frame comes back.
+            self.stale = True
+            self.e_held = [0.0] * AXES
+            if self.ff is not None:
+                for st in self.ff:
+                    st.reset()
+            self.faults.report(outs, t_ns, "frames_stale", f"no usable frame for {self.stale_ns / 1e6:.0f} ms: "
+                                   "holding the mirror", m.Severity.ERROR)
+        stale = self.stale
+        cp = self.gains.cp
+        limit = self.cfg.velocity_limit
+        kind = self.kind
+        sample: list[float] = []
+        u_out = [0.0] * AXES
+        clipped = False
+        for a in range(AXES):
+            e = self.e_held[a]
+            ymd = self._delayed(a)
+            r = e + ymd
+            ym = self.ym[a]
+            kf = self.kalman[a]
+            rhat = r
+            vhat = ff = 0.0
+            if kind == "dual":
+                u = cp * e
+            else:
+                t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
+                if kind in ("sp_tp", "dccc") and kf.initialised and not stale:
+                    rhat = kf.position_at(t_pred)
+                if stale:
+                    # Target lost: bring the mirror slowly back to its home (boresight 0), where the
+                    # spot is expected to reappear, instead of holding it wherever the loss left it.
+                    rhat = 0.0
+                    u = self.cfg.home_gain * (0.0 - ym)
+                else:
+                    u = cp * (rhat - ym)
+                if self.ff is not None:
+                    if kf.initialised and not stale:
+                        vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
+                    ff = self.ff[a].step(vhat)
+                    u += ff
+            if u > limit or u < -limit:
+                u = limit if u > 0 else -limit
+                clipped = True
+            u_out[a] = u
+            # Model 1/s with the held command: exact integration over the tick.
+            self.ym[a] = ym + u * self.dt
+            self.hist[a].appendleft(self.ym[a])
+            sample += (u, ym, ymd, e, r, rhat, vhat, ff)
+        if clipped and not self.saturated:
+            self.faults.report(outs, t_ns, "velocity_limited", f"velocity command clamped to +-{limit:g} rad/s")
+        self.saturated = clipped
+        cmd = m.VelocityCommand(header=m.Header(stamp_ns=t_ns, seq=self.seq, source=self.source),
+                                vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq,
+                                frame_available_ns=self.frame_available_ns)
+        self.seq += 1
+        outs.append(Out(VELOCITY_CMD.name, cmd))
+        # Telemetry signals are interleaved per axis in TELEMETRY_SIGNALS order (x, y pairs).
+        block = self.telemetry.add(t_ns, *_interleave(sample))
+        if block is not None:
+            outs.append(Out(TELEMETRY.name, block))
+        return outs
+
+    def finish(self, t_ns: int) -> list[Out]:
+        outs = []
+        block = self.telemetry.flush()
+        if block is not None:
+            outs.append(Out(TELEMETRY.name, block))
+        return outs + self.faults.summary(t_ns)
+
+
+_PER_AXIS = 8
+
+
+def _interleave(sample: list[float]) -> list[float]:
+    """[x0..x7, y0..y7] -> [x0, y0, x1, y1, ...] to match TELEMETRY_SIGNALS."""
+    return [v for pair in zip(sample[:_PER_AXIS], sample[_PER_AXIS:]) for v in pair]

@@ -1,0 +1,128 @@
+"""The deterministic multi-rate scheduler: the in-process host of a graph of pure nodes.
+
+The :class:`Scheduler` advances a simulated clock in integer nanoseconds at the base rate (the
+fastest node's rate; every other rate divides it). At each instant the due nodes run in the
+order they were added, and every message published is visible to the nodes that run after it,
+at that instant or later. A node may publish with a later ``deliver_ns`` (a camera's readout
+delay): the scheduler holds the message until then. Same nodes, same seeds -> same messages.
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+from rig.core.node import Node, Out
+
+Tap = Callable[[int, str, Any], None]
+
+
+@dataclass
+class _Slot:
+    node: Node
+    every: int
+    inbox: dict[str, list[Any]] = field(default_factory=dict)
+
+
+class Scheduler:
+    """Deterministic in-process host for a graph of nodes on a simulated clock."""
+
+    def __init__(self, base_period_ns: int) -> None:
+        if base_period_ns <= 0:
+            raise ValueError("base period must be > 0 ns")
+        self.base_period_ns = base_period_ns
+        self._slots: list[_Slot] = []
+        self._subs: dict[str, list[_Slot]] = {}
+        self._pending: list[tuple[int, int, str, Any]] = []
+        self._order = 0
+        self._taps: list[tuple[Tap, frozenset[str] | None]] = []
+        self.t_ns = 0
+        self.tick = 0
+        self.step_seconds: dict[str, float] | None = None   # per-node CPU time, when profiling
+
+    def profile(self) -> None:
+        """Measure the time spent in each node's step (for benchmarks; costs ~0.2 us a step)."""
+        self.step_seconds = {slot.node.name: 0.0 for slot in self._slots}
+
+    def add(self, node: Node) -> None:
+        # period 0: event-driven, the node runs at any instant where it has new input.
+        every, rem = divmod(node.period_ns, self.base_period_ns)
+        if rem or (every < 1 and node.period_ns != 0):
+            raise ValueError(f"{node.name}: period {node.period_ns} ns is not a multiple of the base "
+                             f"period {self.base_period_ns} ns")
+        slot = _Slot(node, every, {t: [] for t in node.subscriptions})
+        self._slots.append(slot)
+        for topic in node.subscriptions:
+            self._subs.setdefault(topic, []).append(slot)
+
+    def tap(self, fn: Tap, topics: Iterable[str] | None = None) -> None:
+        """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``, optionally
+        only on ``topics``."""
+        self._taps.append((fn, frozenset(topics) if topics is not None else None))
+
+    def _deliver(self, t_ns: int, topic: str, msg: Any) -> None:
+        for fn, only in self._taps:
+            if only is None or topic in only:
+                fn(t_ns, topic, msg)
+        for slot in self._subs.get(topic, ()):
+            slot.inbox[topic].append(msg)
+
+    def _publish(self, t_ns: int, outs: Iterable[Out]) -> None:
+        for out in outs:
+            if out.deliver_ns is not None and out.deliver_ns > t_ns:
+                self._order += 1
+                heapq.heappush(self._pending, (out.deliver_ns, self._order, out.topic, out.msg))
+            else:
+                self._deliver(t_ns, out.topic, out.msg)
+
+    def run_until(self, end_ns: int, progress: Callable[[int], None] | None = None,
+                  progress_every: int = 0) -> None:
+        """Run every instant t with t < end_ns."""
+        pending = self._pending
+        slots = self._slots
+        while self.t_ns < end_ns:
+            t = self.t_ns
+            while pending and pending[0][0] <= t:
+                _, _, topic, msg = heapq.heappop(pending)
+                self._deliver(t, topic, msg)
+            tick = self.tick
+            for slot in slots:
+                every = slot.every
+                if (every and tick % every == 0) or (not every and any(slot.inbox.values())):
+                    inbox = slot.inbox
+                    if self.step_seconds is None:
+                        outs = slot.node.step(t, inbox)
+                    else:
+                        t0 = time.perf_counter()
+                        outs = slot.node.step(t, inbox)
+                        self.step_seconds[slot.node.name] += time.perf_counter() - t0
+                    for lst in inbox.values():
+                        lst.clear()
+                    if outs:
+                        self._publish(t, outs)
+            self.tick = tick + 1
+            self.t_ns = self.tick * self.base_period_ns
+            if progress is not None and progress_every and self.tick % progress_every == 0:
+                progress(self.t_ns)
+
+    def finish(self) -> None:
+        """End of run at the current time: deliver what is in flight, let event-driven nodes handle
+        it (a frame read out at the last instant is still centroided), then let every node flush
+        (partial blocks, safe commands). Nothing published is lost."""
+        t = self.t_ns
+        while self._pending:
+            _, _, topic, msg = heapq.heappop(self._pending)
+            self._deliver(t, topic, msg)
+        for slot in self._slots:
+            if slot.every == 0 and any(slot.inbox.values()):
+                outs = slot.node.step(t, slot.inbox)
+                for lst in slot.inbox.values():
+                    lst.clear()
+                self._publish(t, outs or [])
+        for slot in self._slots:
+            self._publish(t, slot.node.finish(t))
+        while self._pending:
+            _, _, topic, msg = heapq.heappop(self._pending)
+            self._deliver(t, topic, msg)
