@@ -48,10 +48,9 @@ def test_answer_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_
     assert g.gave_up == 1
 
 
-def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back(monkeypatch):
+def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back():
     wall = {"t": 0}
-    monkeypatch.setattr(rc.time, "time_ns", lambda: wall["t"])
-    c = rc.FollowedClock(max_ahead_ns=1 * MS)
+    c = rc.FollowedClock(max_ahead_ns=1 * MS, wall=lambda: wall["t"])
     assert c.now() is None
     c.on_tick(500 * MS, paused_ns=7 * MS)
     wall["t"] = 400_000

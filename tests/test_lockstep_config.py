@@ -8,10 +8,10 @@ from contextlib import contextmanager
 import pytest
 import zenoh
 
-from rig.hosts.clock import CommandBarrier, FrameBarrier
+from rig.hosts.clock import CommandBarrier, FrameBarrier, WallClock
 from rig.hosts.distributed import distributed_defaults
 from rig.hosts.session import make_config
-from services.build import ServiceContext, build_host
+from services import ServiceContext, build_host
 from tests.conftest import trial_cfg
 from tests.test_can_zenoh_bus import free_port
 
@@ -45,16 +45,16 @@ def test_lockstep_setting_selects_the_bench_gates_and_the_barriers_of_controller
         clock = h["bench"].clock
         assert [g.name for g in clock.gates] == gates
         assert clock.step_ns == (None if lockstep == "off" else 1_000_000)   # whole servo periods
-        assert isinstance(h["controller"].barrier, FrameBarrier) == barriers
-        assert isinstance(h["servo"].barrier, CommandBarrier) == barriers
-        assert (h["bench"].announce is not None) == barriers
+        assert isinstance(h["controller"].core.barrier, FrameBarrier) == barriers
+        assert isinstance(h["servo"].core.barrier, CommandBarrier) == barriers
+        assert (clock.announce is not None) == barriers
         assert h["controller"].clock.max_ahead_ns == (0 if barriers else 1_000_000)
 
 
 def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(session):
     with hosts(session, clock="wall") as h:
-        assert not hasattr(h["bench"].clock, "gates") and h["controller"].barrier is None
-        assert h["servo"].barrier is None
+        assert isinstance(h["bench"].clock, WallClock) and h["controller"].core.barrier is None
+        assert h["servo"].core.barrier is None
         assert h["target"].links["link/target"].lead_ns == 0 and h["target"].node.lead_ns == 0
     with hosts(session) as h:
         assert h["target"].links["link/target"].lead_ns == 50_000_000 == h["target"].node.lead_ns

@@ -9,7 +9,7 @@ import pytest
 
 from rig.control.models import design_velocity_loop
 from rig.control.sampled import lifted_loop
-from rig.core.config import resolve_gains
+from rig.control.gains import gains_of
 from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
@@ -17,15 +17,15 @@ from tests.conftest import trial_cfg
 def test_autotune_gives_the_papers_gains_for_50_percent_uncertainty():
     sp = trial_cfg(controller={"kind": "sp"})
     dccc = trial_cfg(controller={"kind": "dccc"})
-    assert resolve_gains(sp.controller, sp.bench).cp == pytest.approx(100.0)
-    g = resolve_gains(dccc.controller, dccc.bench)
+    assert gains_of(sp.controller, sp.bench.frame_rate_hz).cp == pytest.approx(100.0)
+    g = gains_of(dccc.controller, dccc.bench.frame_rate_hz)
     assert g.cp == pytest.approx(50.0) and 1.0 / g.ff_T_s == pytest.approx(50.0)
     assert not g.warnings
 
 
 def test_gains_breaking_condition_22_are_warned_about():
     cfg = trial_cfg(controller={"kind": "dccc", "cp": 80.0, "ff_T_s": 0.02})
-    warnings = resolve_gains(cfg.controller, cfg.bench).warnings
+    warnings = gains_of(cfg.controller, cfg.bench.frame_rate_hz).warnings
     assert any("(22)" in w for w in warnings)
 
 
@@ -66,7 +66,7 @@ def test_dccc_stays_stable_with_tau_m_off_by_50_percent(tau_m):
     cfg = trial_cfg(controller={"kind": "dccc", "tau_m_s": tau_m, "delay_uncertainty": 0.010 / tau_m},
                     bench={"camera": {"backend": "ideal"}}, duration_s=6.0, settle_s=1.0,
                     waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "1"}})
-    assert resolve_gains(cfg.controller, cfg.bench).cp == pytest.approx(50.0)
+    assert gains_of(cfg.controller, cfg.bench.frame_rate_hz).cp == pytest.approx(50.0)
     assert lifted_loop(cfg).stable
     res = run_trial(prepare(cfg))
     tr = res.truth

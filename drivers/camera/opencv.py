@@ -17,11 +17,14 @@ import cv2
 import numpy as np
 
 from rig.core.frames import RawFrame
+from rig.core.node import Link
 
 log = logging.getLogger("rig.camera.opencv")
 
 
-class OpenCvCamera:
+class OpenCvCamera(Link):
+    rejected = 0   # OpenCV hands over decoded images: nothing to refuse
+
     def __init__(self, device: str = "0", fps: float | None = None, exposure: float | None = None,
                  loop: bool = False) -> None:
         src = int(device) if str(device).isdigit() else str(device)
@@ -87,9 +90,6 @@ class OpenCvCamera:
                 out.append(self.frames.get_nowait())
             except queue.Empty:
                 return out
-
-    def send(self, now_ns: int, msg) -> None:
-        raise TypeError("a camera is an input")
 
     def close(self) -> None:
         self._stop.set()

@@ -14,11 +14,14 @@ import zenoh
 
 from rig.core import messages as m
 from rig.core.frames import RawFrame
+from rig.core.node import Link
 
 log = logging.getLogger("rig.camera.virtual")
 
 
-class VirtualCamera:
+class VirtualCamera(Link):
+    dropped = 0    # the bench publishes in the background; its own drops are counted there
+
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
         self.key = key
@@ -44,23 +47,17 @@ class VirtualCamera:
             out.append(RawFrame(msg.header.stamp_ns, msg.header.seq, msg.exposure_ns, img))
             self.frames += 1
 
-    def send(self, now_ns: int, msg) -> None:
-        raise TypeError("a camera is an input")
-
     def close(self) -> None:
         self.sub.undeclare()
 
 
-class FramePublisher:
+class FramePublisher(Link):
     """Bench side of the virtual camera: publishes each RawFrame as a full CameraFrame, through
     ``put(data)`` (the host's background publisher, so a slow camera never stalls the physics)."""
 
     def __init__(self, put, source: str = "bench.camera") -> None:
         self.put = put
         self.source = source
-
-    def poll(self, now_ns: int) -> list:
-        return []
 
     def send(self, now_ns: int, raw: RawFrame) -> None:
         h, w = raw.image.shape
@@ -69,6 +66,3 @@ class FramePublisher:
         msg.timestamp.FromNanoseconds(raw.stamp_ns)
         msg.header.stamp_ns, msg.header.seq, msg.header.source = raw.stamp_ns, raw.seq, self.source
         self.put(msg.SerializeToString())
-
-    def close(self) -> None:
-        pass

@@ -22,6 +22,7 @@ import numpy as np
 
 from drivers.can.bus import open_bus
 from drivers.can.codec import CanCodec, CanFrameError
+from rig.core.node import Link
 
 log = logging.getLogger("rig.links")
 
@@ -123,7 +124,7 @@ class CanPort:
             self.bus.shutdown()
 
 
-class CanInput:
+class CanInput(Link):
     """A link topic fed by one CAN message: each frame becomes an (x, y) tuple for the node."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False,
@@ -151,14 +152,11 @@ class CanInput:
             self.on_receive()
         return out
 
-    def send(self, now_ns: int, msg: Any) -> None:
-        raise TypeError(f"{self.name} is an input link")
-
     def close(self) -> None:
         self.port.close()
 
 
-class CanOutput:
+class CanOutput(Link):
     """A link topic sent as one CAN message; ``every`` decimates (e.g. a 5 kHz gyro to a 1 kHz bus)."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], every: int = 1, limit: float = math.inf,
@@ -167,9 +165,6 @@ class CanOutput:
         self.limit = limit
         self.extra = extra or {}   # the message's other signals (e.g. enable, status), fixed
         self._n = 0
-
-    def poll(self, now_ns: int) -> list[Any]:
-        return []
 
     def send(self, now_ns: int, msg: Any) -> None:
         self._n += 1
@@ -204,7 +199,7 @@ class LatestCanOutput(CanOutput):
                 self.on_sent(time.time_ns())
 
 
-class SetpointPlayer:
+class SetpointPlayer(Link):
     """Target service: streams a TargetSetpointBlock to the target-mirror driver as CAN frames,
     one per ``1/rate_hz`` slot of the rig's clock, each ``lead_ns`` before its slot's time (the
     host polls it every tick). The frame's rolling counter is the slot number mod 256, so it
@@ -264,7 +259,7 @@ class SetpointSamples:
     y: list[float]
 
 
-class TimedSetpoints:
+class TimedSetpoints(Link):
     """Bench side of the target mirror's CAN link, like a drive in CANopen's interpolated position
     mode: it buffers the setpoints (each one's time from its slot counter, see
     :class:`SetpointPlayer`) and hands the bench node, at every poll, the setpoints of the coming
@@ -317,9 +312,6 @@ class TimedSetpoints:
         tk = np.fromiter(self.t, np.int64, len(self.t))
         return [SetpointSamples(int(t0), self.dt_ns, np.interp(ts, tk, np.fromiter(self.x, float, len(self.x))).tolist(),
                                 np.interp(ts, tk, np.fromiter(self.y, float, len(self.y))).tolist())]
-
-    def send(self, now_ns: int, msg: Any) -> None:
-        raise TypeError("TargetSetpoint is an input link")
 
     def close(self) -> None:
         self.port.close()

@@ -171,19 +171,19 @@ def _distributed_trial(args, prep, out, show) -> int:
 def cmd_design(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from rig.control.models import design_velocity_loop
     from rig.control.sampled import lifted_loop
-    from rig.core.config import resolve_gains
+    from rig.nodes.design import design
 
     cfg = _load_trial_config(args)
-    g = resolve_gains(cfg.controller, cfg.bench)
+    d = design(cfg)
+    g = d.gains
     print(f"controller {cfg.controller.kind} at {cfg.controller.rate_hz:g} Hz: C_p = {g.cp:g}"
           + (f", F = 1/(1 + {g.ff_T_s:g} s)" if g.ff_T_s else "")
           + f"{' (auto-tuned, Section V)' if g.auto else ''}; dtau = {cfg.controller.dtau * 1e3:g} ms")
     for w in g.warnings:
         print(f"  warning: {w}")
-    print("  " + design_velocity_loop(cfg.servo.rate_hz, cfg.servo.crossover_hz).summary())
-    loop = lifted_loop(cfg)
+    print("  " + d.velocity_loop.summary())
+    loop = lifted_loop(cfg, g)
     print(f"  sampled loop: spectral radius {loop.spectral_radius:.4f} ({'stable' if loop.stable else 'UNSTABLE'})")
     freqs = [float(x) for x in args.freqs.split(",")]
     e = loop.etf(freqs)

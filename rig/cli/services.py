@@ -16,8 +16,7 @@ import time
 from pathlib import Path
 
 from rig.core.config import ConfigError, load_config, parse_set
-
-SERVICE_NAMES = ("bench", "servo", "target", "camera", "controller", "recorder")
+from rig.nodes.graph import NAMES as SERVICE_NAMES
 
 
 def _cfg(args):
@@ -26,26 +25,30 @@ def _cfg(args):
 
 def _rig_cfg(args, quiet: bool):
     """The config of a rig's services: the distributed defaults (a 1 kHz velocity loop closed
-    over CAN, frame delay from the exposure stamps) where the in-process ones were left."""
+    over CAN, frame delay from the exposure stamps) where the in-process ones were left; the
+    driver names checked against the registries."""
+    from drivers import check_names
     from rig.hosts.distributed import distributed_defaults
 
-    return distributed_defaults(_cfg(args), quiet=quiet)
+    cfg = distributed_defaults(_cfg(args), quiet=quiet)
+    check_names(cfg.services)
+    return cfg
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from rig.hosts.sdnotify import Notifier
-    from services.build import ServiceContext, build_host, open_service_session
-    from services.recorder import build_recorder
+    from rig.hosts.session import open_session, service_config
+    from services import ServiceContext, build_host
 
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     cfg = _rig_cfg(args, quiet=True)
     rig_id = args.rig or cfg.rig_id
-    session = open_service_session(args.name, cfg, args.zenoh_config)
+    session = open_session(service_config(args.name, args.zenoh_config, cfg.services.base_port))
     try:
         ctx = ServiceContext(args.name, cfg, rig_id, session, args.zenoh_config, Notifier(),
                              Path(args.out_dir) if args.out_dir else None)
-        host = build_recorder(ctx) if args.name == "recorder" else build_host(ctx)
+        host = build_host(ctx)
         host.install_signal_handlers()
         logging.getLogger("rig").info("%s of rig %s running", args.name, rig_id)
         host.run(args.duration)
@@ -91,16 +94,15 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def _services_for(cfg, only: str | None) -> list[str]:
-    names = list(SERVICE_NAMES)
-    if cfg.bench.camera.backend == "ideal":
-        names.remove("camera")   # the bench publishes the boresight error itself
+    from rig.nodes.graph import services_for
+
+    wanted = None
     if only:
         wanted = [s.strip() for s in only.split(",") if s.strip()]
         bad = [s for s in wanted if s not in SERVICE_NAMES]
         if bad:
             raise ConfigError(f"unknown service {bad[0]!r} (valid: {', '.join(SERVICE_NAMES)})")
-        names = [n for n in names if n in wanted]
-    return names
+    return services_for(cfg, wanted)
 
 
 def _materialise(cfg, args) -> Path:
@@ -118,16 +120,16 @@ def cmd_status(args: argparse.Namespace) -> int:
     import zenoh
 
     from rig.core import messages as m
-    from rig.core.topics import STATUS
+    from rig.core.topics import STATUS, key, liveliness_key, service_of_token
     from rig.hosts.session import client_config, open_session
 
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
     try:
-        sub = session.declare_subscriber(f"rig/{rig_id}/{STATUS.name}", zenoh.handlers.FifoChannel(256))
-        live = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
-                      session.liveliness().get(f"rig/{rig_id}/*", timeout=args.timeout) if r.ok)
+        sub = session.declare_subscriber(key(rig_id, STATUS), zenoh.handlers.FifoChannel(256))
+        live = sorted(service_of_token(str(r.ok.key_expr)) for r in
+                      session.liveliness().get(liveliness_key(rig_id), timeout=args.timeout) if r.ok)
         latest: dict[str, m.ServiceStatus] = {}
         deadline = time.monotonic() + args.timeout
         while time.monotonic() < deadline and len(latest) < len(live):
@@ -167,7 +169,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_estop(args: argparse.Namespace) -> int:
     from rig.core import messages as m
-    from rig.core.topics import ESTOP
+    from rig.core.topics import ESTOP, key
     from rig.hosts.session import client_config, open_session
 
     cfg = _cfg(args)
@@ -177,7 +179,7 @@ def cmd_estop(args: argparse.Namespace) -> int:
         time.sleep(0.3)  # let the links to the services come up
         text = "reset" if args.reset else "stop"
         msg = m.TrialEvent(header=m.header(time.time_ns(), 0, "operator"), kind=int(m.EventKind.INFO), text=text)
-        session.put(f"rig/{rig_id}/{ESTOP.name}", msg.SerializeToString())
+        session.put(key(rig_id, ESTOP), msg.SerializeToString())
         time.sleep(0.2)
     finally:
         session.close()

@@ -25,9 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from rig.control.blocks import DelayTaps, feedforward_filter
+from rig.control.gains import Gains, gains_of
 from rig.control.kalman import steady_state, transition
 from rig.control.models import design_velocity_loop, discretize_plant
-from rig.core.config import TrialConfig, resolve_gains
+from rig.core.config import TrialConfig
 
 
 @dataclass(frozen=True)
@@ -119,8 +120,9 @@ def _matvec(A: np.ndarray, xs: list[np.ndarray]) -> list[np.ndarray]:
     return [sum(A[i, j] * xs[j] for j in range(len(xs))) for i in range(A.shape[0])]
 
 
-def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
-    """Build Phi, Gamma of one frame period for ``cfg`` (one axis, linear, ideal camera)."""
+def lifted_loop(cfg: TrialConfig, gains: Gains | None = None) -> LiftedLoop:
+    """Build Phi, Gamma of one frame period for ``cfg`` (one axis, linear, ideal camera); ``gains``
+    those of the rig's design (resolved from ``cfg`` when not given)."""
     b, c, s = cfg.bench, cfg.controller, cfg.servo
     dt_ns = round(1e9 / b.physics_rate_hz)
     dt = dt_ns * 1e-9
@@ -128,7 +130,7 @@ def lifted_loop(cfg: TrialConfig) -> LiftedLoop:
     nc = round(b.physics_rate_hz / c.rate_hz)
     ns = round(b.physics_rate_hz / s.rate_hz)   # servo ticks every ns physics ticks, drive held between
     dtc = nc * dt
-    gains = resolve_gains(c, b)
+    gains = gains if gains is not None else gains_of(c, b.frame_rate_hz)
     kind = c.kind
 
     plant, c_rate = discretize_plant(dt)

@@ -149,12 +149,15 @@ class LogConfig:
 
 
 LOCKSTEPS = ("loop", "servo", "off")
+DEFAULT_BASE_PORT = 7447                 # Zenoh's own default port: the first service of the plan
 
 
 @dataclass(frozen=True)
 class ServicesConfig:
     """How the services of a distributed rig reach their hardware (ignored in-process)."""
 
+    # Driver backends by name; the names are checked against the driver registries
+    # (drivers.check_names) by the commands that open them.
     can_interface: str = "zenoh"         # socketcan (lab) | zenoh (across processes) | virtual (one process)
     can_channel: str = "pts0"            # vcan0 / can0 for socketcan; the bus name for zenoh
     camera_driver: str = "virtual"       # virtual (frames from the bench process) | opencv
@@ -169,7 +172,7 @@ class ServicesConfig:
     target_lead_s: float | None = None
     host_tick_hz: float = 1000.0         # how often service hosts wake up
     recorder_dir: str = "recordings"     # where the recorder writes one MCAP per trial
-    base_port: int = 7447                # default loopback port plan (rig/zenoh_session.py)
+    base_port: int = DEFAULT_BASE_PORT   # default loopback port plan (rig/hosts/session.py)
     # Whose time the services run on (rig/clock.py): "bench" = the virtual bench's clock, which
     # pauses through VM stalls and waits for the servo (virtual hardware); "wall" = real hardware.
     clock: str = "bench"
@@ -309,8 +312,17 @@ def build(cls: type, data: Mapping, where: str) -> Any:
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(hints[name], value, f"{where}{name}")
-    obj = cls(**kwargs)
+    obj = _normalised(cls(**kwargs))
     _validate(obj, where)
+    return obj
+
+
+def _normalised(obj: Any) -> Any:
+    """Aliases resolved and automatic values filled in, as a new frozen object."""
+    if isinstance(obj, ControllerConfig) and obj.kind in CONTROLLER_ALIASES:
+        return dataclasses.replace(obj, kind=CONTROLLER_ALIASES[obj.kind])
+    if isinstance(obj, TrialConfig) and obj.settle_s is None and obj.duration_s > 0:
+        return dataclasses.replace(obj, settle_s=min(2.0, obj.duration_s / 4.0))
     return obj
 
 
@@ -360,10 +372,8 @@ def _positive(obj: Any, where: str, *names: str, allow_zero: bool = False) -> No
 
 def _validate(obj: Any, where: str) -> None:
     if isinstance(obj, ControllerConfig):
-        kind = CONTROLLER_ALIASES.get(obj.kind, obj.kind)
-        if kind not in CONTROLLERS:
+        if obj.kind not in CONTROLLERS:
             raise ConfigError(f"unknown controller {obj.kind!r} (valid: {', '.join(CONTROLLERS)})")
-        object.__setattr__(obj, "kind", kind)
         _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit", "frame_timeout_frames")
         _at_most(obj, where, tau_m_s=1.0, max_delay_s=2.0)
         if obj.frame_timeout_frames <= 1.0:
@@ -393,10 +403,6 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s",
                   "rate_limit", "angle_limit")
     elif isinstance(obj, ServicesConfig):
-        if obj.can_interface not in ("socketcan", "zenoh", "virtual"):
-            raise ConfigError(f"unknown CAN interface {obj.can_interface!r} (valid: socketcan, zenoh, virtual)")
-        if obj.camera_driver not in ("virtual", "opencv"):
-            raise ConfigError(f"unknown camera driver {obj.camera_driver!r} (valid: virtual, opencv)")
         if obj.clock not in ("bench", "wall"):
             raise ConfigError(f"unknown services.clock {obj.clock!r} (valid: bench = the virtual bench's time, "
                               "wall = real hardware)")
@@ -420,8 +426,6 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "settle_s", "seed", allow_zero=True)
         if not obj.rig_id or any(c in obj.rig_id for c in "/*?#$ ") or obj.rig_id.startswith("@"):
             raise ConfigError(f"rig_id must be one Zenoh key segment (no / * ? # $ or spaces), got {obj.rig_id!r}")
-        if obj.settle_s is None:
-            object.__setattr__(obj, "settle_s", min(2.0, obj.duration_s / 4.0))
         if obj.settle_s >= obj.duration_s:
             raise ConfigError(f"settle_s ({obj.settle_s:g}) must be shorter than duration_s ({obj.duration_s:g})")
         _check_rates(obj)
@@ -460,48 +464,6 @@ def _check_rates(cfg: TrialConfig) -> None:
 
 def as_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
-
-
-# ----------------------------------------------------------------------------- derived design
-
-@dataclass(frozen=True)
-class Gains:
-    """Resolved controller gains and the Section V check."""
-
-    cp: float
-    ff_T_s: float | None
-    auto: bool
-    warnings: tuple[str, ...]
-
-
-def resolve_gains(c: ControllerConfig, bench: BenchConfig) -> Gains:
-    """Auto-tune by Section V: SP k = 1/dtau; with feedforward k = 1/T = 1/(2 dtau).
-
-    The dual loop has no model, so its gain comes from the delay alone: C_p = 0.5/(tau_m + T_f/2)
-    gives about 60 deg of phase margin on 1/s with the delay and the frame hold.
-    """
-    warnings: list[str] = []
-    dtau = c.dtau
-    auto = c.cp is None
-    if c.kind == "dual":
-        cp = c.cp if c.cp is not None else 0.5 / (c.tau_m_s + 0.5 / bench.frame_rate_hz)
-        return Gains(cp, None, auto, ())
-    if c.uses_feedforward:
-        cp = c.cp if c.cp is not None else 1.0 / (2.0 * dtau)
-        T = c.ff_T_s if c.ff_T_s is not None else 2.0 * dtau
-        auto = auto and c.ff_T_s is None
-        if cp + 1.0 / T > 1.0 / dtau * (1 + 1e-9):
-            warnings.append(f"k + 1/T = {cp + 1 / T:.1f} exceeds 1/dtau = {1 / dtau:.1f}: the stability "
-                            f"condition (22) for a {100 * c.delay_uncertainty:.0f}% delay uncertainty is broken")
-    else:
-        cp = c.cp if c.cp is not None else 1.0 / dtau
-        T = None
-        if cp > 1.0 / dtau * (1 + 1e-9):
-            warnings.append(f"C_p = {cp:.1f} exceeds 1/dtau = {1 / dtau:.1f}: the SP stability condition "
-                            f"(22 with 1/T -> 0) for a {100 * c.delay_uncertainty:.0f}% delay uncertainty is broken")
-    if cp / c.rate_hz > 0.5:
-        warnings.append(f"C_p T = {cp / c.rate_hz:.2f} at the {c.rate_hz:g} Hz controller rate: raise controller.rate_hz")
-    return Gains(cp, T, auto, tuple(warnings))
 
 
 def to_toml(cfg: Any) -> str:

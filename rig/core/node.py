@@ -35,9 +35,26 @@ class Node(Protocol):
         ...
 
 
-class Link(Protocol):
-    """A driver-side connection for one link topic (CAN bus, camera, ...) in a service host."""
+class Link:
+    """A driver-side connection for one link topic (CAN bus, camera, ...) in a service host.
 
-    def poll(self, now_ns: int) -> list[Any]: ...
-    def send(self, now_ns: int, msg: Any) -> None: ...
-    def close(self) -> None: ...
+    The host polls every link at each wake-up (``poll``: what arrived; output links are polled too,
+    they pace what they send), hands it the node's outputs on its topic (``send``), lets it wake
+    the host when input arrives (``wake_on``, for a sensor-triggered service) and tells it when the
+    wake-up's steps are done (``after_steps``: a link that sends only the newest sample of a
+    wake-up sends it then). A backend overrides what it does; the rest are no-ops."""
+
+    def poll(self, now_ns: int) -> list[Any]:
+        return []
+
+    def send(self, now_ns: int, msg: Any) -> None:
+        raise TypeError(f"{type(self).__name__} is an input link")
+
+    def wake_on(self, event: Any) -> None:
+        """``event.set()`` when input arrives (a threading.Event of the host)."""
+
+    def after_steps(self, now_ns: int) -> None:
+        """The node's steps of this wake-up are done."""
+
+    def close(self) -> None:
+        """Release the device (the host calls it once, at shutdown)."""

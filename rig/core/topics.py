@@ -1,7 +1,8 @@
 """Every topic of a rig, written down in one place.
 
-A topic is ``<service>/<name>``. On Zenoh its key expression is ``rig/<rig-id>/<service>/<name>``;
-in MCAP its channel is ``/<service>/<name>``. Topics marked ``link`` are the in-process stand-ins
+A topic is ``<service>/<name>``. On Zenoh its key expression is ``rig/<rig-id>/<service>/<name>``
+(:func:`key`, the one place the key scheme is written; a service's liveliness token is
+:func:`liveliness_key`); in MCAP its channel is ``/<service>/<name>``. Topics marked ``link`` are the in-process stand-ins
 for CAN-level links between the bench and the servo/target drivers (plain tuples, one sample per
 physics tick); they are not messages of the schema and are logged through the blocks their
 consumers publish.
@@ -23,9 +24,6 @@ class Topic:
     @property
     def link(self) -> bool:
         return self.cls is None
-
-    def key(self, rig_id: str) -> str:
-        return f"rig/{rig_id}/{self.name}"
 
     @property
     def channel(self) -> str:
@@ -60,7 +58,33 @@ WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP, CLOCK)
 WIRE = {t.name: t for t in ALL + WIRE_ONLY}
 
 
-def topic_of_key(key: str, rig_id: str) -> Topic | None:
+# Control-path topics go first in Zenoh's queues; camera frames (300 KB each) last, from a
+# background thread (they must never back-pressure the control tick).
+REALTIME = frozenset({BORESIGHT.name, VELOCITY_CMD.name, ESTOP.name, EVENTS.name})
+BULK = frozenset({CAMERA_FRAME.name, RAW_FRAMES.name})
+
+
+def prefix(rig_id: str) -> str:
+    """Every key of rig ``rig_id`` starts with this."""
+    return f"rig/{rig_id}/"
+
+
+def key(rig_id: str, topic: "Topic | str") -> str:
+    """The Zenoh key of ``topic`` (a Topic or its name, or ``RECORDER_CONTROL``) on rig ``rig_id``."""
+    return prefix(rig_id) + (topic.name if isinstance(topic, Topic) else topic)
+
+
+def liveliness_key(rig_id: str, service: str = "*") -> str:
+    """The liveliness token of ``service`` of rig ``rig_id`` (``*``: every service's)."""
+    return prefix(rig_id) + service
+
+
+def service_of_token(token_key: str) -> str:
+    """The service a liveliness token key names."""
+    return token_key.rsplit("/", 1)[-1]
+
+
+def topic_of_key(k: str, rig_id: str) -> Topic | None:
     """The topic of a Zenoh key ``rig/<rig-id>/<service>/<name>``, or None."""
-    prefix = f"rig/{rig_id}/"
-    return WIRE.get(key[len(prefix):]) if key.startswith(prefix) else None
+    p = prefix(rig_id)
+    return WIRE.get(k[len(p):]) if k.startswith(p) else None

@@ -41,11 +41,23 @@ CLOCKS = ("wall", "bench")
 
 
 class WallClock:
-    kind = "wall"
-    master = False
+    """Real hardware: the node's time is the wall clock (CLOCK_REALTIME, NTP/PTP across hosts)."""
+
+    def __init__(self, wall=time.time_ns) -> None:
+        self.wall = wall
+
+    def attach(self, transport, wake, on_bad) -> None:
+        """Nothing to follow."""
+
+    def wake_time(self, wall_ns: int, read) -> int:
+        read(wall_ns)
+        return wall_ns
+
+    def after_wake(self, now_ns: int, wall_ns: int, stepped: bool, early: bool):
+        return None
 
     def now(self) -> int | None:
-        return time.time_ns()
+        return self.wall()
 
     def to_wall(self, t_ns: int) -> int:
         return t_ns
@@ -94,11 +106,13 @@ class BenchClock:
     then runs at most as fast as the wall clock (slower on late wake-ups: ``behind_ms``).
     """
 
-    kind = "bench"
-    master = True
-
-    def __init__(self, max_gap_ns: int = 5_000_000, gates=(), step_ns: int | None = None) -> None:
+    def __init__(self, max_gap_ns: int = 5_000_000, gates=(), step_ns: int | None = None, announce=None,
+                 source: str = "bench", wall=time.time_ns) -> None:
         self.max_gap_ns = max_gap_ns
+        self.announce = announce    # () -> (seq, delivery time) of the next frame, for the ticks (lockstep "loop")
+        self.source = source
+        self.wall = wall
+        self._seq = 0
         self.gates = tuple(gates)
         self.step_ns = step_ns
         self.paused_ns = 0
@@ -129,6 +143,31 @@ class BenchClock:
         self._history.add(self._t, self.paused_ns)
         return self._t
 
+    # -- as the bench host's Timebase: it makes the rig's time and publishes it --------------
+    def attach(self, transport, wake, on_bad) -> None:
+        """The master follows nobody."""
+
+    def wake_time(self, wall_ns: int, read) -> int:
+        # Inputs first: the lockstep gates decide on what has arrived by now (the servo's answer
+        # to the last gyro sample), not on what came a wake-up ago.
+        read(self._t)
+        return self.advance(wall_ns)
+
+    def after_wake(self, now_ns: int, wall_ns: int, stepped: bool, early: bool):
+        """The tick of this wake-up: after the steps (a sample sent after it finds its instant
+        known), and also while holding (followers still learn the bench is alive)."""
+        if not stepped and early:
+            return None
+        from rig.core import messages as m
+
+        tick = m.BenchClock(header=m.header(now_ns, self._seq, self.source), wall_ns=wall_ns,
+                            paused_ns=self.paused_ns)
+        nxt = self.announce() if self.announce is not None else None
+        if nxt is not None:
+            tick.next_frame_seq, tick.next_frame_ns = nxt
+        self._seq += 1
+        return tick
+
     def _holding(self, wall_ns: int, dt: int) -> bool:
         for gate in self.gates:
             if not gate(wall_ns):
@@ -140,7 +179,7 @@ class BenchClock:
     def now(self) -> int | None:
         if self._t is None:
             return None
-        return self._t if self.step_ns is not None else time.time_ns() - self.paused_ns
+        return self._t if self.step_ns is not None else self.wall() - self.paused_ns
 
     def to_wall(self, t_ns: int) -> int:
         return self._history.to_wall(t_ns)
@@ -161,11 +200,9 @@ class FollowedClock:
     most ``max_ahead_ns`` (so a stalled bench stops everybody's time a few ms later), never
     going backwards. ``now()`` is None until the first tick."""
 
-    kind = "bench"
-    master = False
-
-    def __init__(self, max_ahead_ns: int = 2_500_000) -> None:
+    def __init__(self, max_ahead_ns: int = 2_500_000, wall=time.time_ns) -> None:
         self.max_ahead_ns = max_ahead_ns
+        self.wall = wall
         self._tick: tuple[int, int] | None = None   # (bench time, local wall time at arrival)
         self._last = 0
         self.ticks = 0
@@ -178,7 +215,7 @@ class FollowedClock:
         """From the clock subscription (Zenoh's thread). ``next_frame``: (seq, delivery time) of
         the next frame the bench will deliver."""
         with self._lock:
-            self._tick = (bench_ns, time.time_ns())
+            self._tick = (bench_ns, self.wall())
             self.ticks += 1
             self.paused_ns = paused_ns
             self._history.add(bench_ns, paused_ns)
@@ -201,7 +238,7 @@ class FollowedClock:
         tick = self._tick
         if tick is None:
             return None
-        t = tick[0] + min(max(time.time_ns() - tick[1], 0), self.max_ahead_ns)
+        t = tick[0] + min(max(self.wall() - tick[1], 0), self.max_ahead_ns)
         if t < self._last:
             return self._last
         self._last = t
@@ -213,6 +250,23 @@ class FollowedClock:
 
     def status(self) -> dict:
         return {"clock": "bench", "clock_ticks": self.ticks, "paused_ms": self.paused_ns / 1e6}
+
+    # -- as a follower host's Timebase -------------------------------------------------------
+    def attach(self, transport, wake, on_bad) -> None:
+        """Ticks update this clock on the transport's thread (a few us); they wake only a node in
+        lockstep (``wake``: a barrier), which may step as soon as the bench's time has moved."""
+        from rig.core.topics import CLOCK
+
+        transport.subscribe(CLOCK.name, tick_handler(self, on_bad, wake))
+
+    def wake_time(self, wall_ns: int, read) -> int | None:
+        # What arrives between node steps waits in the inbox for the next step: nothing is lost.
+        now = self.now()
+        read(now)
+        return now
+
+    def after_wake(self, now_ns: int, wall_ns: int, stepped: bool, early: bool):
+        return None
 
 
 class AnswerGate:
@@ -383,17 +437,18 @@ def follower_clock(cfg) -> WallClock | FollowedClock:
 
 
 def tick_handler(clock: FollowedClock, on_bad=None, wake: threading.Event | None = None):
-    """A Zenoh callback feeding ``bench/clock`` ticks to ``clock``; ``on_bad(exc)`` for a payload
-    that does not decode (counted by the caller, never raised on Zenoh's thread); ``wake`` is set
-    at each tick (a node in lockstep steps as soon as the bench's time has passed its instant)."""
+    """A transport callback ``(key, payload)`` feeding ``bench/clock`` ticks to ``clock``;
+    ``on_bad(key, exc)`` for a payload that does not decode (counted by the caller, never raised on
+    the receive thread); ``wake`` is set at each tick (a node in lockstep steps as soon as the
+    bench's time has passed its instant)."""
     from rig.core import messages as m
 
-    def on_tick(sample) -> None:
+    def on_tick(key: str, payload: bytes) -> None:
         try:
-            tick = m.decode(m.BenchClock, sample.payload.to_bytes())
+            tick = m.decode(m.BenchClock, payload)
         except m.DecodeError as exc:
             if on_bad is not None:
-                on_bad(exc)
+                on_bad(key, exc)
             return
         clock.on_tick(tick.header.stamp_ns, tick.paused_ns,
                       (tick.next_frame_seq, tick.next_frame_ns) if tick.next_frame_ns else None)

@@ -25,16 +25,24 @@ from typing import Callable
 
 import zenoh
 
+from drivers import check_names
 from rig.core import messages as m
 from rig.core.config import ConfigError, to_toml
-from rig.core.topics import CLOCK, EVENTS, RECORDER_CONTROL
-from rig.hosts.clock import follower_clock, tick_handler
+from rig.core.topics import (
+    CLOCK,
+    EVENTS,
+    RECORDER_CONTROL,
+    key,
+    liveliness_key,
+    service_of_token,
+)
+from rig.hosts.clock import follower_clock
+from rig.hosts.host import ZenohTransport
 from rig.hosts.session import client_config, open_session
 from rig.logs.mcap import read_messages
+from rig.nodes.graph import services_for
 from rig.runners.trial import PreparedTrial, trial_metadata
 from rig.signals.metrics import Signals, TrialMetrics, concat_blocks, trial_metrics
-
-SERVICE_ORDER = ("recorder", "bench", "servo", "target", "camera", "controller")
 
 
 @dataclass
@@ -47,16 +55,12 @@ class DistributedResult:
     origin_ns: int
 
 
-def services_for(cfg) -> list[str]:
-    return [s for s in SERVICE_ORDER if not (s == "camera" and cfg.bench.camera.backend == "ideal")]
-
-
 def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float) -> None:
     deadline = time.monotonic() + timeout
     missing = set(names)
     while time.monotonic() < deadline:
-        live = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
-                session.liveliness().get(f"rig/{rig_id}/*", timeout=1.0) if r.ok}
+        live = {service_of_token(str(r.ok.key_expr)) for r in
+                session.liveliness().get(liveliness_key(rig_id), timeout=1.0) if r.ok}
         missing = set(names) - live
         if not missing:
             return
@@ -68,14 +72,14 @@ def wait_clock(clock, rig_id: str, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while clock.now() is None:
         if time.monotonic() > deadline:
-            raise ConfigError(f"no bench clock on rig/{rig_id}/{CLOCK.name} after {timeout:g} s (services.clock = "
+            raise ConfigError(f"no bench clock on {key(rig_id, CLOCK)} after {timeout:g} s (services.clock = "
                               "'bench' needs the bench service; on real hardware set services.clock = 'wall')")
         time.sleep(0.05)
 
 
 def recorder_call(session: zenoh.Session, rig_id: str, cmd: str, payload: dict | None = None,
                   timeout: float = 10.0) -> dict:
-    replies = session.get(f"rig/{rig_id}/{RECORDER_CONTROL}?cmd={cmd}",
+    replies = session.get(f"{key(rig_id, RECORDER_CONTROL)}?cmd={cmd}",
                           payload=json.dumps(payload or {}).encode(), timeout=timeout)
     for r in replies:
         if r.ok is not None:
@@ -96,6 +100,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     from rig.hosts.supervisor import Supervisor
 
     cfg = prep.cfg
+    check_names(cfg.services)
     rig_id = cfg.rig_id
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -114,8 +119,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup.start()
         session = open_session(client_config(zenoh_config, cfg.services.base_port))
         clock = follower_clock(cfg)
-        if clock.kind == "bench":   # the trial's times are the virtual bench's (rig/clock.py)
-            session.declare_subscriber(f"rig/{rig_id}/{CLOCK.name}", tick_handler(clock))
+        # The trial's times are the rig's clock (the virtual bench's follows its ticks).
+        clock.attach(ZenohTransport(session, rig_id), None, None)
         wait_live(session, rig_id, names, timeout=30.0)
         wait_clock(clock, rig_id, timeout=10.0)
         meta = trial_metadata(prep)
@@ -127,7 +132,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         if attach:   # the recorder writes into its own folder; read it from there (same machine or share)
             out = Path(started["file"])
         time.sleep(0.5)   # let every loop run before the target moves
-        pub = session.declare_publisher(f"rig/{rig_id}/{EVENTS.name}", congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = session.declare_publisher(key(rig_id, EVENTS), congestion_control=zenoh.CongestionControl.BLOCK)
         origin, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
                                                                          "seed": cfg.seed}, clock.now())
         pub.put(data)
@@ -159,7 +164,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         if session is not None:
             if recording:  # interrupted: stop the target and finish the file anyway, best effort
                 try:
-                    session.put(f"rig/{rig_id}/{EVENTS.name}",
+                    session.put(key(rig_id, EVENTS),
                                 _event(m.EventKind.TRIAL_STOP, 1, "trial aborted", {}, (clock and clock.now()) or time.time_ns())[1])
                     recorder_call(session, rig_id, "stop", timeout=3.0)
                 except Exception:  # noqa: BLE001 - already failing; the original error is what counts

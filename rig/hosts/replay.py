@@ -17,7 +17,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from rig.core.config import ConfigError
-from rig.core.topics import WIRE
+from rig.core.topics import WIRE, key
 
 
 @dataclass
@@ -64,7 +64,7 @@ def replay(path: str | Path, session: zenoh.Session, rig_id: str, speed: float |
                     time.sleep(delay)
             pub = pubs.get(topic)
             if pub is None:
-                pub = session.declare_publisher(f"rig/{rig_id}/{topic}", congestion_control=zenoh.CongestionControl.BLOCK,
+                pub = session.declare_publisher(key(rig_id, topic), congestion_control=zenoh.CongestionControl.BLOCK,
                                                 reliability=zenoh.Reliability.RELIABLE)
                 pubs[topic] = pub
             pub.put(message.data)

@@ -16,10 +16,12 @@ from typing import Iterable
 
 import zenoh
 
+from rig.core.config import DEFAULT_BASE_PORT as BASE_PORT
 from rig.core.config import ConfigError
+from rig.nodes.graph import CAN_MEMBERS
+from rig.nodes.graph import NAMES as SERVICES
 
-SERVICES = ("bench", "servo", "target", "camera", "controller", "recorder")
-BASE_PORT = 7447
+CAN_PORT_OFFSET = 20   # the CAN-over-Zenoh bus of the default loopback rig: its own port plan
 
 
 def default_config_text() -> str:
@@ -71,6 +73,12 @@ def service_config(service: str, path: str | Path | None = None, base_port: int 
     others = [endpoint(s, base_port) for s in peers if s != service]
     listen = [endpoint(service, base_port)] if service in SERVICES else []
     return make_config(None, listen=listen, connect=others, overrides=overrides)
+
+
+def can_bus_config(service: str, base_port: int = BASE_PORT) -> zenoh.Config:
+    """The default loopback CAN-over-Zenoh bus of a service: its own mesh of the CAN members on
+    ``base_port + 20 + index`` (the CAN traffic stays off the rig's data sessions)."""
+    return service_config(service, None, base_port + CAN_PORT_OFFSET, CAN_MEMBERS)
 
 
 def client_config(path: str | Path | None = None, base_port: int = BASE_PORT,

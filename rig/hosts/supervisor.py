@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-STOP_ORDER = ("controller", "target", "camera", "servo", "bench", "recorder")
+from rig.nodes.graph import STOP_ORDER
 
 
 def _die_with_parent() -> None:

@@ -30,16 +30,11 @@ from __future__ import annotations
 from collections import deque
 
 from rig.control.blocks import DelayTaps, feedforward_filter
+from rig.control.gains import Gains, gains_of
 from rig.control.kalman import TrajectoryPredictor
 from rig.control.lti import FloatStepper
 from rig.core import messages as m
-from rig.core.config import (
-    BenchConfig,
-    ControllerConfig,
-    Gains,
-    LogConfig,
-    resolve_gains,
-)
+from rig.core.config import BenchConfig, ControllerConfig, LogConfig
 from rig.core.faults import FaultCounter
 from rig.core.node import Out
 from rig.core.topics import BORESIGHT, TELEMETRY, VELOCITY_CMD
@@ -53,9 +48,11 @@ class Controller:
     name = "controller"
     subscriptions = (BORESIGHT.name,)
 
-    def __init__(self, cfg: ControllerConfig, bench: BenchConfig, log: LogConfig, source: str = "controller") -> None:
+    def __init__(self, cfg: ControllerConfig, bench: BenchConfig, log: LogConfig, gains: Gains | None = None,
+                 source: str = "controller") -> None:
+        """``gains``: the rig's design (rig.nodes.design); resolved from ``cfg`` when not given."""
         self.cfg = cfg
-        self.gains: Gains = resolve_gains(cfg, bench)
+        self.gains: Gains = gains if gains is not None else gains_of(cfg, bench.frame_rate_hz)
         self.source = source
         self.period_ns = round(1e9 / cfg.rate_hz)
         self.dt = self.period_ns * 1e-9

@@ -23,9 +23,11 @@ class Servo:
     name = "servo"
     subscriptions = (LINK_GYRO.name, VELOCITY_CMD.name, ESTOP.name)
 
-    def __init__(self, cfg: ServoConfig, frame_rate_hz: float, log: LogConfig, source: str = "servo") -> None:
+    def __init__(self, cfg: ServoConfig, frame_rate_hz: float, log: LogConfig, design: VelocityLoopDesign | None = None,
+                 source: str = "servo") -> None:
+        """``design``: C_v of the rig's design (rig.nodes.design); designed from ``cfg`` when not given."""
         self.cfg = cfg
-        self.design: VelocityLoopDesign = design_velocity_loop(cfg.rate_hz, cfg.crossover_hz)
+        self.design: VelocityLoopDesign = design or design_velocity_loop(cfg.rate_hz, cfg.crossover_hz)
         self.cv = [FloatStepper(self.design.controller) for _ in range(2)]
         self.period_ns = round(1e9 / cfg.rate_hz)
         self.timeout_ns = round(cfg.cmd_timeout_frames / frame_rate_hz * 1e9)

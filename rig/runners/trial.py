@@ -22,29 +22,35 @@ from typing import Callable
 
 import numpy as np
 
-from rig.control.models import design_velocity_loop
 from rig.control.sampled import lifted_loop
 from rig.core import messages as m
-from rig.core.config import ConfigError, TrialConfig, as_dict, resolve_gains
+from rig.core.config import ConfigError, TrialConfig, as_dict
 from rig.core.topics import ALL, BY_NAME, EVENTS, TRUTH
 from rig.logs.mcap import McapRecorder
-from rig.nodes.bench import Bench
-from rig.nodes.camera import Camera
-from rig.nodes.controller import Controller
-from rig.nodes.servo import Servo
-from rig.nodes.target import Target
+from rig.nodes.design import RigDesign, design
+from rig.nodes.graph import in_process_nodes
 from rig.runners.scheduler import Scheduler
 from rig.signals.metrics import Signals, TrialMetrics, concat_blocks, trial_metrics
-from rig.signals.waveforms import WaveformError, make_waveform
 
 
 @dataclass(frozen=True)
 class PreparedTrial:
-    cfg: TrialConfig
-    waveform: object
-    warnings: tuple[str, ...]
+    """A trial that may run: its design (waveform, gains, C_v) and the sampled loop's stability."""
+
+    design: RigDesign
     spectral_radius: float
-    velocity_loop: str
+
+    @property
+    def cfg(self) -> TrialConfig:
+        return self.design.cfg
+
+    @property
+    def waveform(self):
+        return self.design.waveform
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        return self.design.gains.warnings
 
 
 @dataclass
@@ -86,39 +92,21 @@ def git_revision() -> str:
 
 def prepare(cfg: TrialConfig) -> PreparedTrial:
     """Validate waveform, gains and stability; raise ConfigError with a one-line reason."""
-    try:
-        waveform = make_waveform(cfg.waveform.name, **dict(cfg.waveform.params))
-    except WaveformError as exc:
-        raise ConfigError(f"waveform: {exc}") from None
-    gains = resolve_gains(cfg.controller, cfg.bench)
-    vl = design_velocity_loop(cfg.servo.rate_hz, cfg.servo.crossover_hz)
-    if not vl.stable:
-        raise ConfigError(f"velocity loop unstable at {cfg.servo.rate_hz:g} Hz: {vl.summary()}")
-    loop = lifted_loop(cfg)
+    d = design(cfg)
+    gains = d.gains
+    loop = lifted_loop(cfg, gains)
     if not loop.stable:
         raise ConfigError(f"unstable gains: {cfg.controller.kind} with C_p={gains.cp:g}"
                           + (f", T={gains.ff_T_s:g} s" if gains.ff_T_s else "")
                           + f" at {cfg.controller.rate_hz:g} Hz has a closed-loop pole at |z|="
                           f"{loop.spectral_radius:.4f} >= 1 (tau={cfg.bench.frame_delay_s:g} s, "
                           f"tau_m={cfg.controller.tau_m_s:g} s)")
-    return PreparedTrial(cfg, waveform, gains.warnings, loop.spectral_radius, vl.summary())
-
-
-def build_nodes(cfg: TrialConfig, waveform) -> list:
-    seeds = np.random.SeedSequence(cfg.seed).spawn(2)
-    bench = Bench(cfg.bench, cfg.log, np.random.default_rng(seeds[0]))
-    # The target runs first so that the block it publishes at t is in the driver's buffer at t.
-    nodes = [Target(waveform, cfg.bench.physics_rate_hz, cfg.log.block_s), bench]
-    if cfg.bench.camera.backend == "synthetic":
-        nodes.append(Camera(cfg.bench.camera, cfg.log, period_ns=0))
-    nodes.append(Controller(cfg.controller, cfg.bench, cfg.log))
-    nodes.append(Servo(cfg.servo, cfg.bench.frame_rate_hz, cfg.log))
-    return nodes
+    return PreparedTrial(d, loop.spectral_radius)
 
 
 def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
     cfg = prep.cfg
-    gains = resolve_gains(cfg.controller, cfg.bench)
+    gains = prep.design.gains
     return {
         "trial": {
             "config_json": json.dumps(as_dict(cfg), sort_keys=True, default=str),
@@ -142,7 +130,7 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
             "ff_T_s": "" if gains.ff_T_s is None else f"{gains.ff_T_s:.12g}",
             "auto_tuned": str(gains.auto),
             "warnings": json.dumps(list(prep.warnings)),
-            "velocity_loop": prep.velocity_loop,
+            "velocity_loop": prep.design.velocity_loop.summary(),
             "loop_spectral_radius": f"{prep.spectral_radius:.6f}",
         },
     }
@@ -156,7 +144,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
     """
     cfg = prep.cfg
-    nodes = build_nodes(cfg, prep.waveform)
+    nodes = in_process_nodes(prep.design)
     sched = Scheduler(round(1e9 / cfg.bench.physics_rate_hz))
     for node in nodes:
         sched.add(node)

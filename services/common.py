@@ -1,0 +1,70 @@
+"""What every service builder shares: its context, the rig's CAN bus, and the host around a node."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from drivers import check_names
+from drivers.can.links import CanPort
+from rig.core.config import ConfigError, TrialConfig
+from rig.core.node import Link, Node
+from rig.hosts.clock import follower_clock
+from rig.hosts.core import Barrier, HostCore, plan_for
+from rig.hosts.host import Probes, ServiceHost, ZenohTransport
+from rig.hosts.session import can_bus_config, make_config
+from rig.nodes.design import RigDesign, design
+
+
+@dataclass
+class ServiceContext:
+    name: str
+    cfg: TrialConfig
+    rig_id: str
+    session: object                       # zenoh.Session
+    zenoh_config_path: str | None
+    notifier: object | None
+    out_dir: Path | None = None
+    _design: RigDesign | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        check_names(self.cfg.services)
+
+    @property
+    def design(self) -> RigDesign:
+        """The rig's design (waveform, gains, C_v), computed once."""
+        if self._design is None:
+            self._design = design(self.cfg)
+        return self._design
+
+
+def can_port(ctx: ServiceContext) -> CanPort:
+    """The service's end of the rig's CAN bus (``services.can_interface``)."""
+    s = ctx.cfg.services
+    kwargs: dict = {}
+    if s.can_interface == "zenoh":
+        kwargs["zenoh_config"] = (make_config(ctx.zenoh_config_path) if ctx.zenoh_config_path
+                                  else can_bus_config(ctx.name, s.base_port))
+    try:
+        return CanPort(s.can_interface, s.can_channel, **kwargs)
+    except (OSError, ValueError, can.CanError) as exc:
+        raise ConfigError(f"{ctx.name}: cannot open CAN bus {s.can_interface}:{s.can_channel}: {exc}") from None
+
+
+def core(node: Node, barrier: Barrier | None = None, *, trigger: str | None = None, urgent: tuple[str, ...] = (),
+         trigger_timeout_s: float = 0.01, max_catchup_s: float = 1.0) -> HostCore:
+    """``node`` with its step plan: on ``trigger`` if given, else periodic, else on input."""
+    plan = plan_for(node, trigger, urgent, round(trigger_timeout_s * 1e9), round(max_catchup_s * 1e9))
+    return HostCore(node, plan, barrier)
+
+
+def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Link] | None = None, *, clock=None,
+         tick_hz: float | None = None, probes: Probes | None = None) -> ServiceHost:
+    """The service's host: its node (or a prepared core), the rig's clock (a follower of the
+    bench's unless given) and the service's Zenoh transport."""
+    c = node_or_core if isinstance(node_or_core, HostCore) else core(node_or_core)
+    return ServiceHost(ctx.name, c, clock if clock is not None else follower_clock(ctx.cfg),
+                       ZenohTransport(ctx.session, ctx.rig_id), tick_hz or ctx.cfg.services.host_tick_hz,
+                       links or {}, ctx.notifier, probes)

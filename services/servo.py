@@ -1,0 +1,55 @@
+"""The servo service: gyro and motor drivers over CAN around the velocity loop C_v and its safety
+rules (command timeout ramp, limits, latched e-stop). It runs on each gyro frame, like a
+sensor-triggered drive: C_v's sample period is the gyro's, and no tick is spent waiting."""
+
+from __future__ import annotations
+
+import time
+
+from drivers.can.links import CanInput, CanOutput
+from rig.core.config import ConfigError
+from rig.core.topics import ESTOP, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
+from rig.hosts.clock import CommandBarrier, follower_clock
+from rig.hosts.host import Probes, ServiceHost
+from rig.nodes.graph import service_node
+from services.common import ServiceContext, can_port, core, host
+
+
+def build(ctx: ServiceContext) -> ServiceHost:
+    cfg = ctx.cfg
+    node = service_node(ctx.design, "servo")
+    port = can_port(ctx)
+    lo, hi = port.codec.signal_range("MotorCommand", "drive_x")
+    if cfg.servo.drive_limit > min(-lo, hi):
+        port.close()
+        raise ConfigError(f"servo.drive_limit {cfg.servo.drive_limit:g} exceeds the MotorCommand frame's range "
+                          f"+-{min(-lo, hi):g} (drivers/can/pts.dbc)")
+    gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True)
+    links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: CanOutput(port, "MotorCommand", ("drive_x", "drive_y"),
+                                                             limit=cfg.servo.drive_limit, extra={"enable": 1})}
+    half_period_s = 0.5 / cfg.servo.rate_hz
+
+    def answered_in_time() -> bool:
+        # On time: this cycle's gyro frame was answered within half a period of being sent.
+        return time.time() - gyro.last_sent_s < half_period_s
+
+    last_frame = {"seq": None}
+
+    def latency(topic, msg):
+        # Frame-to-command: the frame reached the camera service -> the first command computed from
+        # it reached the servo (later commands reuse the same frame and say nothing about latency).
+        if topic == VELOCITY_CMD.name and msg.frame_available_ns and msg.frame_seq != last_frame["seq"]:
+            last_frame["seq"] = msg.frame_seq
+            return msg.frame_available_ns
+        return None
+
+    clock = follower_clock(cfg)
+    # Lockstep "loop": a gyro sample waits for the velocity command of its instant.
+    barrier = (CommandBarrier(clock, round(1e9 / cfg.controller.rate_hz))
+               if cfg.services.clock == "bench" and cfg.services.lockstep == "loop" else None)
+    c = core(node, barrier, trigger=LINK_GYRO.name, urgent=(ESTOP.name,), trigger_timeout_s=5.0 / cfg.servo.rate_hz)
+    probes = Probes(latency=latency, on_time=answered_in_time,
+                    status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
+                                    "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
+                                    "timed_out": node.timed_out, "estopped": node.estopped})
+    return host(ctx, c, links, clock=clock, probes=probes)

@@ -1,0 +1,19 @@
+"""The target service: the waveform -> the target mirror's setpoints over CAN, each sent ahead of
+its time (``services.target_lead_s``), and the commanded trajectory for the log."""
+
+from __future__ import annotations
+
+from drivers.can.links import SetpointPlayer
+from rig.core.topics import LINK_TARGET
+from rig.hosts.host import Probes, ServiceHost
+from rig.nodes.graph import service_node
+from services.common import ServiceContext, can_port, host
+
+
+def build(ctx: ServiceContext) -> ServiceHost:
+    s = ctx.cfg.services
+    node = service_node(ctx.design, "target")
+    player = SetpointPlayer(can_port(ctx), s.target_can_rate_hz, lead_ns=s.target_lead_ns)
+    # It wakes as often as it sends setpoints, no more: CPU is shared with five other services.
+    return host(ctx, node, {LINK_TARGET.name: player}, tick_hz=s.target_can_rate_hz,
+                probes=Probes(status=lambda: {"armed": node.armed}))
