@@ -1,10 +1,34 @@
-"""Shared fixtures: small trial configs on the virtual bench."""
+"""Shared fixtures (small trial configs on the virtual bench) and the suite's hygiene rules.
+
+Markers: ``zenoh`` marks the multi-process tests (they open Zenoh sessions or start service
+processes); ``./scripts/test -m "not zenoh"`` runs every single-process test. A test module that
+leaves a child process running or a Zenoh session open fails (checked when the module ends, so a
+module-scoped fixture may share one session between its tests).
+"""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
+import zenoh
 
 from rig.core.config import load_config
+
+ZENOH_FILES = {"test_can_zenoh_bus.py", "test_distributed.py", "test_lockstep_config.py", "test_zenoh_acl.py"}
+
+_sessions: list = []
+_real_open = zenoh.open
+
+
+def _tracked_open(*args, **kwargs):
+    s = _real_open(*args, **kwargs)
+    _sessions.append(s)
+    return s
+
+
+zenoh.open = _tracked_open   # every session the tests (or the code under test) open in this process
 
 
 def trial_cfg(**over):
@@ -15,3 +39,47 @@ def trial_cfg(**over):
 @pytest.fixture
 def make_cfg():
     return trial_cfg
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "zenoh: opens Zenoh sessions or starts service processes (multi-process)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if Path(str(item.fspath)).name in ZENOH_FILES:
+            item.add_marker(pytest.mark.zenoh)
+
+
+def _children() -> set[int]:
+    """Live (not zombie) processes whose parent is this test process."""
+    me, out = os.getpid(), set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == me and fields[0] != "Z":
+            out.add(int(d.name))
+    return out
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _leaves_nothing_behind(request):
+    before = _children()
+    n_sessions = len(_sessions)
+    yield
+    left = _children() - before
+    open_sessions = [s for s in _sessions[n_sessions:] if not s.is_closed()]
+    del _sessions[n_sessions:]
+    problems = []
+    if left:
+        problems.append(f"child processes still running: {sorted(left)}")
+    if open_sessions:
+        problems.append(f"{len(open_sessions)} Zenoh session(s) left open")
+        for s in open_sessions:
+            s.close()
+    if problems:
+        pytest.fail(f"{request.module.__name__} left behind: " + "; ".join(problems), pytrace=False)

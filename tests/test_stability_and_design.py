@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from rig.control.gains import gains_of
 from rig.control.models import design_velocity_loop
 from rig.control.sampled import lifted_loop
-from rig.control.gains import gains_of
 from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 

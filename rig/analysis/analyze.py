@@ -45,14 +45,14 @@ from typing import Any, Iterable
 import numpy as np
 
 from rig.core import messages as m
+from rig.core.config import loop_part
 from rig.core.topics import BORESIGHT, EVENTS, FAULTS, TELEMETRY, TRUTH, VELOCITY_CMD
 from rig.logs.mcap import LogContents, read_messages
-from rig.signals.metrics import Signals, concat_blocks, db, dft_bin, whole_period_window
+from rig.signals.metrics import Signals, concat_blocks, db, dft_bin, rms_peak, whole_period_window
 
 AXES = ("x", "y")
 COHERENCE_MIN = 0.9
 # Keys of a trial config that do not change the loop (its ETF): a sweep groups trials without them.
-NON_LOOP_KEYS = ("waveform", "duration_s", "settle_s", "seed", "log", "rig_id")
 
 
 # ----------------------------------------------------------------------------- result objects
@@ -501,8 +501,7 @@ def _analyze_axis(ax: str, truth: Signals, tel: Signals, settle_s: float, stim: 
         res.points.append(point)
     es = e[sel_rms]
     if es.size:
-        res.rms = float(np.sqrt(np.mean(es * es)))
-        res.peak = float(np.max(np.abs(es)))
+        res.rms, res.peak = rms_peak(es)
     if have_tel:
         st = tel.t >= settle_s
         if np.any(st):
@@ -633,7 +632,7 @@ def _traces(truth: Signals, tel: Signals) -> Traces:
 
 def loop_config(config: dict | None) -> dict:
     """The parts of a trial config that set the loop (and so its ETF)."""
-    return {k: v for k, v in (config or {}).items() if k not in NON_LOOP_KEYS}
+    return loop_part(config)
 
 
 @dataclass

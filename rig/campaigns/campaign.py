@@ -70,6 +70,7 @@ from rig.core.config import (
     TrialConfig,
     as_dict,
     load_config,
+    loop_part,
     merge,
 )
 from rig.signals.waveforms import WaveformError, make_waveform
@@ -461,7 +462,7 @@ def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None
         t.cfg = cfg
         t.config_json = json.dumps(as_dict(cfg), sort_keys=True, default=str)
         t.axis_freqs = {"x": list(wf.x.frequencies()), "y": list(wf.y.frequencies())}
-        loop = {k: v for k, v in as_dict(cfg).items() if k not in ("waveform", "duration_s", "settle_s", "seed", "log")}
+        loop = loop_part(as_dict(cfg))
         key = json.dumps(loop, sort_keys=True, default=str)
         if key not in verdicts:
             try:

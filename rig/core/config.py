@@ -466,6 +466,16 @@ def as_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# Top-level keys that do not change the closed loop (its ETF): the stimulus, how long, which noise
+# draw, what is logged, which rig. Trials that differ only in these share one loop.
+NOT_THE_LOOP = ("waveform", "duration_s", "settle_s", "seed", "log", "rig_id")
+
+
+def loop_part(config: Mapping | None) -> dict:
+    """The part of a config (as a dict) that defines the closed loop."""
+    return {k: v for k, v in (config or {}).items() if k not in NOT_THE_LOOP}
+
+
 def to_toml(cfg: Any) -> str:
     """Serialise a config (dataclass or nested dict) as TOML, so that it can be handed to services."""
     data = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else dict(cfg)

@@ -45,14 +45,14 @@ _ONE, _REP = _F.LABEL_OPTIONAL, _F.LABEL_REPEATED
 
 
 class SpotStatus(enum.IntEnum):
-    """Why a boresight error is (or is not) usable; mirrors ``rig.centroid.SpotStatus``."""
+    """Why a boresight error is (or is not) usable (the centroiding's verdict, rig.vision.centroid)."""
 
     OK = 0
     NO_SPOT = 1
     SATURATED = 2
     MULTIPLE_BLOBS = 3
-    EDGE = 4
-    BAD_FRAME = 5
+    EDGE = 4            # the spot touches the frame border (or is larger than the window): biased centroid
+    BAD_FRAME = 5       # not a non-empty 2-D uint8/uint16 array, or ROI off the frame
 
 
 class EventKind(enum.IntEnum):

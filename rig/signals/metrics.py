@@ -79,6 +79,13 @@ def etf(t: np.ndarray, r: np.ndarray, e: np.ndarray, freq: float, settle_s: floa
     return dft_bin(t[sel], e[sel], freq) / dft_bin(t[sel], r[sel], freq)
 
 
+def rms_peak(e: np.ndarray) -> tuple[float, float]:
+    """RMS and peak |e| of an error signal (NaN for an empty one)."""
+    if not e.size:
+        return float("nan"), float("nan")
+    return float(np.sqrt(np.mean(e * e))), float(np.max(np.abs(e)))
+
+
 def db(x: complex | float) -> float:
     return 20.0 * math.log10(max(abs(x), 1e-300))
 
@@ -99,8 +106,7 @@ def trial_metrics(truth: Signals, freq: float | None, settle_s: float) -> TrialM
         r = truth[f"target_{ax}"]
         e = r - truth[f"mirror_{ax}"]
         es = e[sel]
-        rms = float(np.sqrt(np.mean(es * es))) if es.size else float("nan")
-        peak = float(np.max(np.abs(es))) if es.size else float("nan")
+        rms, peak = rms_peak(es)
         etf_db = phase = None
         if freq and np.any(np.abs(r[sel]) > 0):
             h = dft_bin(t[sel], es, freq) / dft_bin(t[sel], r[sel], freq)

@@ -33,12 +33,13 @@ the full frame, and ROIs are given as full-frame (x0, y0, w, h).
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from rig.core import messages as m
 
 __all__ = ["SpotStatus", "CentroidConfig", "CentroidResult", "centroid", "RoiTracker"]
 
@@ -51,14 +52,8 @@ _IQR_TO_SIGMA = 1.0 / 1.3489795
 _MIN_NOISE_DN = 0.5
 _NAN = float("nan")
 
-
-class SpotStatus(enum.IntEnum):
-    OK = 0
-    NO_SPOT = 1
-    SATURATED = 2
-    MULTIPLE_BLOBS = 3
-    EDGE = 4  # the spot touches the frame border (or is larger than the window): biased centroid
-    BAD_FRAME = 5  # not a non-empty 2-D uint8/uint16 array, or ROI off the frame
+# The one status enum of the schema: BoresightError.status carries it as is.
+SpotStatus = m.SpotStatus
 
 
 @dataclass(frozen=True)
