@@ -5,22 +5,31 @@ from __future__ import annotations
 
 from drivers.camera.virtual import FramePublisher
 from drivers.can.links import CanInput, LatestCanOutput, TimedSetpoints
+from rig.core import messages as m
 from rig.core.config import ConfigError
 from rig.core.topics import (
     BORESIGHT,
+    EVENTS,
     LINK_DRIVE,
     LINK_FRAME,
     LINK_GYRO,
     LINK_TARGET,
     RAW_FRAMES,
 )
-from rig.hosts.clock import AnswerGate, BenchClock, WallClock
-from rig.hosts.core import HostCore
+from rig.hosts.clock import (
+    AnswerGate,
+    BenchClock,
+    CoverageGate,
+    Peers,
+    RunGate,
+    WallClock,
+)
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, can_port, core, host
+from services.common import ServiceContext, can_port, core, host, trial_world
 
 MAX_GAP_NS = 5_000_000     # away longer than this (descheduled): the plant pauses with the process
+TICK_EVERY_NS = 10_000_000  # exact lockstep: a clock tick every 10 ms of virtual time (and at each frame)
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
@@ -33,52 +42,68 @@ def build(ctx: ServiceContext) -> ServiceHost:
     node = service_node(ctx.design, "bench")
     port = can_port(ctx)
     lockstep = s.lockstep if s.clock == "bench" else "off"
+    exact = s.exact
+    period_ns = round(1e9 / s.host_tick_hz)
+    peers = Peers()
     # The plant takes no step while the last gyro sample is unanswered by a motor command (no
-    # grace: one step per answer, also on wake-ups that come back to back after a late one):
-    # in-process, the drive computed from gyro(t) acts over [t, t + T].
-    servo_gate = AnswerGate("servo", grace_ns=0) if lockstep in ("servo", "loop") else None
-    c = core(node, max_catchup_s=MAX_GAP_NS / 1e9)
+    # grace: one step per answer): in-process, the drive computed from gyro(t) acts over [t, t + T].
+    servo_gate = AnswerGate("servo", grace_ns=0, peers=peers) if lockstep in ("servo", "loop") else None
+    target = TimedSetpoints(port, s.target_can_rate_hz, node.period_ns, horizon_ns=2 * period_ns,
+                            max_lead_ns=s.target_lead_ns)
+    gates: list = [servo_gate] if servo_gate else []
+    run = None
+    coverage = None
+    if exact:
+        # Exact lockstep: the target's setpoints must cover the period the plant steps over, and
+        # a trial's services hold at t = 0 until TRIAL_START and stop at its end.
+        coverage = CoverageGate("target", target.covered_until, peers)
+        gates.append(coverage)
+        if s.mode == "trial":
+            run = RunGate(round(cfg.duration_s * 1e9))
+            gates.insert(0, run)
+    # Frames (and the ideal camera's boresight errors) travel at once in exact lockstep, carrying
+    # the instant they become available; the receivers release them then.
+    early = frozenset({LINK_FRAME.name, BORESIGHT.name}) if exact else frozenset()
+    c = core(node, coverage, max_catchup_s=MAX_GAP_NS / 1e9, early=early, from_zero=trial_world(ctx))
     if s.clock == "bench":
         # In lockstep, one wake-up period of virtual time per wake-up (= the servo's period: one
-        # gyro sample each); with "loop", each tick announces the next frame (the controller's
-        # barrier waits for it).
-        clock = BenchClock(max_gap_ns=MAX_GAP_NS, gates=(servo_gate,) if servo_gate else (),
-                           step_ns=round(1e9 / s.host_tick_hz) if lockstep != "off" else None,
-                           announce=(lambda: next_frame(c)) if lockstep == "loop" else None)
+        # gyro sample each); with "loop", ticks announce each frame and the horizon before which
+        # no other can come (the controller's barrier).
+        clock = BenchClock(max_gap_ns=MAX_GAP_NS, gates=gates, step_ns=period_ns if lockstep != "off" else None,
+                           announce=(lambda: node.last_frame) if exact else None,
+                           horizon=node.delivery_horizon if exact else None,
+                           tick_every_ns=TICK_EVERY_NS if exact else None,
+                           start=run.started.is_set if run is not None else None)
     else:
         clock = WallClock()
-    target = TimedSetpoints(port, s.target_can_rate_hz, node.period_ns, horizon_ns=2 * round(1e9 / s.host_tick_hz),
-                            max_lead_ns=s.target_lead_ns)
+    gyro = LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
+                           on_sent=servo_gate.sent if servo_gate else None,
+                           period_ns=period_ns if exact else None)
     links = {
         LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y"),
                                   on_receive=servo_gate.answered if servo_gate else None),
         # Timed setpoints, interpolated to the physics rate: the in-process trial's sample-by-sample play.
         LINK_TARGET.name: target,
         # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
-        LINK_GYRO.name: LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
-                                        on_sent=servo_gate.sent if servo_gate else None),
-        LINK_FRAME.name: FramePublisher(lambda data: h.bulk(RAW_FRAMES.name, data)),
+        LINK_GYRO.name: gyro,
+        LINK_FRAME.name: FramePublisher(lambda data: h.bulk(RAW_FRAMES.name, data), timed=exact),
     }
     probes = Probes(status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
                                     "can_rejected": dict(port.codec.rejected), "lockstep": lockstep,
                                     "target_setpoints": target.received, "target_setpoints_late": target.late})
-    h = host(ctx, c, links, clock=clock, probes=probes)
+    h = host(ctx, c, links, clock=clock, probes=probes, peers=peers)
+    if run is not None:
+        h.transport.subscribe(EVENTS.name, _on_start(run))
     return h
 
 
-def next_frame(c: HostCore) -> tuple[int, int] | None:
-    """(seq, delivery time) of the next frame the bench holds for delivery: the controller's
-    barrier waits for it (rig.hosts.clock.FrameBarrier)."""
-    best = None
-    for deliver_ns, out in c.pending():
-        if out.topic == LINK_FRAME.name:
-            seq = out.msg.seq
-        elif out.topic == BORESIGHT.name:
-            seq = out.msg.frame_seq
-        else:
-            continue
-        if best is None or deliver_ns < best[1]:
-            best = (seq, deliver_ns)
-    # None pending (a frame delivered in the wake-up that made it): the last one, which a
-    # controller that has seen it ignores.
-    return best or c.node.last_frame
+def _on_start(run: RunGate):
+    """TRIAL_START on trial/events opens the trial's window of virtual time."""
+    def on_event(key: str, payload: bytes) -> None:
+        try:
+            ev = m.decode(m.TrialEvent, payload)
+        except m.DecodeError:
+            return
+        if ev.kind == m.EventKind.TRIAL_START:
+            run.start()
+    return on_event

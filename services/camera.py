@@ -8,7 +8,7 @@ from rig.core.config import ConfigError
 from rig.core.topics import LINK_FRAME, RAW_FRAMES, key
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, host
+from services.common import ServiceContext, core, host
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
@@ -25,5 +25,8 @@ def build(ctx: ServiceContext) -> ServiceHost:
     except (OSError, ValueError) as exc:
         raise ConfigError(f"camera: {exc}") from None
     node = service_node(ctx.design, "camera")
-    return host(ctx, node, {LINK_FRAME.name: driver},
+    # In exact lockstep the bench's frames come ahead of their time: each is centroided at the
+    # instant it becomes available (its boresight error carries that instant), one step per frame.
+    c = core(node, trigger=LINK_FRAME.name, time_of=lambda raw: raw.available_ns) if s.exact else core(node)
+    return host(ctx, c, {LINK_FRAME.name: driver},
                 probes=Probes(status=lambda: {"rejected": driver.rejected, "faults": dict(node.faults.counts)}))

@@ -11,7 +11,8 @@ from drivers import check_names
 from drivers.can.links import CanPort
 from rig.core.config import ConfigError, TrialConfig
 from rig.core.node import Link, Node
-from rig.hosts.clock import follower_clock
+from rig.core.topics import CLOCK
+from rig.hosts.clock import Peers, follower_clock
 from rig.hosts.core import Barrier, HostCore, plan_for
 from rig.hosts.host import Probes, ServiceHost, ZenohTransport
 from rig.hosts.session import can_bus_config, make_config
@@ -54,17 +55,29 @@ def can_port(ctx: ServiceContext) -> CanPort:
 
 
 def core(node: Node, barrier: Barrier | None = None, *, trigger: str | None = None, urgent: tuple[str, ...] = (),
-         trigger_timeout_s: float = 0.01, max_catchup_s: float = 1.0) -> HostCore:
-    """``node`` with its step plan: on ``trigger`` if given, else periodic, else on input."""
-    plan = plan_for(node, trigger, urgent, round(trigger_timeout_s * 1e9), round(max_catchup_s * 1e9))
-    return HostCore(node, plan, barrier)
+         trigger_timeout_s: float = 0.01, max_catchup_s: float = 1.0, time_of=None, release=None,
+         early: frozenset[str] = frozenset(), from_zero: bool = False) -> HostCore:
+    """``node`` with its step plan (on ``trigger`` if given, else periodic, else on input), its
+    timed inputs (``release``) and early outputs (see :class:`rig.hosts.core.HostCore`).
+    ``from_zero``: a periodic node's first step is at t = 0 (a trial's world starts there)."""
+    plan = plan_for(node, trigger, urgent, round(trigger_timeout_s * 1e9), round(max_catchup_s * 1e9), time_of,
+                    0 if from_zero else None)
+    return HostCore(node, plan, barrier, release=release, early=early)
+
+
+def trial_world(ctx: ServiceContext) -> bool:
+    """Services started for one trial in exact lockstep: every node starts at t = 0, as in-process."""
+    s = ctx.cfg.services
+    return s.exact and s.mode == "trial"
 
 
 def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Link] | None = None, *, clock=None,
-         tick_hz: float | None = None, probes: Probes | None = None) -> ServiceHost:
+         tick_hz: float | None = None, probes: Probes | None = None, peers: Peers | None = None) -> ServiceHost:
     """The service's host: its node (or a prepared core), the rig's clock (a follower of the
-    bench's unless given) and the service's Zenoh transport."""
-    c = node_or_core if isinstance(node_or_core, HostCore) else core(node_or_core)
-    return ServiceHost(ctx.name, c, clock if clock is not None else follower_clock(ctx.cfg),
-                       ZenohTransport(ctx.session, ctx.rig_id), tick_hz or ctx.cfg.services.host_tick_hz,
-                       links or {}, ctx.notifier, probes)
+    bench's unless given), the service's Zenoh transport (in exact lockstep nothing is dropped,
+    not even a clock tick) and the peers it watches."""
+    c = node_or_core if isinstance(node_or_core, HostCore) else core(node_or_core, from_zero=trial_world(ctx))
+    transport = ZenohTransport(ctx.session, ctx.rig_id, frozenset() if ctx.cfg.services.exact else frozenset({CLOCK.name}))
+    return ServiceHost(ctx.name, c, clock if clock is not None else follower_clock(ctx.cfg, ctx.name),
+                       transport, tick_hz or ctx.cfg.services.host_tick_hz, links or {}, ctx.notifier, probes,
+                       peers=peers)

@@ -1,24 +1,35 @@
-"""The controller service: the DCCC family at its configured rate, on the rig's clock."""
+"""The controller service: the DCCC family at its configured rate, on the rig's clock.
+
+In exact lockstep it runs ahead of the bench as far as it knows its inputs (every frame available
+by then is in, and no other can come before the bench's horizon): its commands reach the servo
+before the servo needs them, and the boresight errors, which travel ahead of their time, are
+released to the node at the instant each frame becomes available."""
 
 from __future__ import annotations
 
 from rig.core.topics import BORESIGHT
-from rig.hosts.clock import FrameBarrier, follower_clock
+from rig.hosts.clock import FrameBarrier, Peers, follower_clock
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, core, host
+from services.common import ServiceContext, core, host, trial_world
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = service_node(ctx.design, "controller")
-    clock = follower_clock(cfg)
-    # Lockstep "loop": no step past a frame's delivery before the frame's measurement is in.
-    barrier = FrameBarrier(clock) if cfg.services.clock == "bench" and cfg.services.lockstep == "loop" else None
+    clock = follower_clock(cfg, "controller")
+    peers = Peers()
+    if cfg.services.exact:
+        # The boresight errors come from the camera service, or from the bench with the ideal camera.
+        source = "camera" if cfg.bench.camera.backend == "synthetic" else "bench"
+        c = core(node, FrameBarrier(clock, peers, source), release={BORESIGHT.name: lambda msg: msg.available_ns},
+                 from_zero=trial_world(ctx))
+    else:
+        c = core(node)
 
     def latency(topic, msg):
         return msg.available_ns if topic == BORESIGHT.name and msg.available_ns else None
 
     probes = Probes(latency=latency, status=lambda: {"rejected": sum(node.faults.counts.values()),
                                                      "faults": dict(node.faults.counts), "cp": node.gains.cp})
-    return host(ctx, core(node, barrier), clock=clock, probes=probes)
+    return host(ctx, c, clock=clock, probes=probes, peers=peers)

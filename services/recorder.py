@@ -18,8 +18,8 @@ import zenoh
 
 from rig.core.node import Link
 from rig.core.topics import ALL, RECORDER_CONTROL, key
-from rig.hosts.clock import follower_clock
-from rig.hosts.host import Probes, ServiceHost
+from rig.hosts.clock import WallClock, follower_clock
+from rig.hosts.host import Probes, ServiceHost, ZenohTransport
 from rig.logs.mcap import McapRecorder
 from rig.nodes.recorder import CONTROL, MCAP, RAW, RECORDED, RecorderNode, json_object
 from services.common import ServiceContext, host
@@ -133,9 +133,15 @@ def build(ctx: ServiceContext) -> ServiceHost:
     out_dir = Path(ctx.out_dir or ctx.cfg.services.recorder_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     node = RecorderNode(ctx.rig_id, out_dir, round(1e9 / TICK_HZ), ctx.cfg.log.compression)
-    clock = follower_clock(ctx.cfg)
+    # Log times are the rig's clock; the recorder itself steps on the wall clock, so that it answers
+    # its control queries whatever the rig's time does (a trial's world holds at t = 0 until the
+    # recorder has opened the file).
+    rig_time = follower_clock(ctx.cfg, "recorder")
+    rig_time.attach(ZenohTransport(ctx.session, ctx.rig_id), None, None)
     mcap = McapLink()
-    links = {RAW: RawTap(ctx.session, ctx.rig_id, clock), CONTROL: ControlLink(ctx.session, ctx.rig_id), MCAP: mcap}
+    links = {RAW: RawTap(ctx.session, ctx.rig_id, rig_time), CONTROL: ControlLink(ctx.session, ctx.rig_id),
+             MCAP: mcap}
     probes = Probes(status=lambda: {"recording": str(node.path) if node.path else None, "written": node.written,
-                                    "file_errors": mcap.errors, "rejected": sum(node.undecodable.values())})
-    return host(ctx, node, links, clock=clock, tick_hz=TICK_HZ, probes=probes)
+                                    "file_errors": mcap.errors, "rejected": sum(node.undecodable.values()),
+                                    **rig_time.status()})
+    return host(ctx, node, links, clock=WallClock(), tick_hz=TICK_HZ, probes=probes)

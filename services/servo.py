@@ -1,6 +1,10 @@
 """The servo service: gyro and motor drivers over CAN around the velocity loop C_v and its safety
 rules (command timeout ramp, limits, latched e-stop). It runs on each gyro frame, like a
-sensor-triggered drive: C_v's sample period is the gyro's, and no tick is spent waiting."""
+sensor-triggered drive: C_v's sample period is the gyro's, and no tick is spent waiting.
+
+In exact lockstep a gyro frame's CAN counter names its period on the bench's clock, the step is at
+that instant, the velocity commands (sent ahead by the controller) are released at their stamps,
+and the motor frame answers with the gyro frame's counter."""
 
 from __future__ import annotations
 
@@ -9,10 +13,22 @@ import time
 from drivers.can.links import CanInput, CanOutput
 from rig.core.config import ConfigError
 from rig.core.topics import ESTOP, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
-from rig.hosts.clock import CommandBarrier, follower_clock
+from rig.hosts.clock import CommandBarrier, FollowedClock, Peers, follower_clock
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
 from services.common import ServiceContext, can_port, core, host
+
+
+def counter_instant(clock: FollowedClock, period_ns: int):
+    """The instant of a sample whose 8-bit counter is its period mod 256, from the newest bench
+    tick known (at most 255 periods behind it; None before the first tick)."""
+    def instant(sample) -> int | None:
+        t = clock.tick_time()
+        if t is None:
+            return None
+        k = t // period_ns
+        return (k + ((sample.counter - k) & 0xFF)) * period_ns
+    return instant
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
@@ -24,9 +40,11 @@ def build(ctx: ServiceContext) -> ServiceHost:
         port.close()
         raise ConfigError(f"servo.drive_limit {cfg.servo.drive_limit:g} exceeds the MotorCommand frame's range "
                           f"+-{min(-lo, hi):g} (drivers/can/pts.dbc)")
+    exact = cfg.services.exact
     gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True)
-    links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: CanOutput(port, "MotorCommand", ("drive_x", "drive_y"),
-                                                             limit=cfg.servo.drive_limit, extra={"enable": 1})}
+    drive = CanOutput(port, "MotorCommand", ("drive_x", "drive_y"), limit=cfg.servo.drive_limit, extra={"enable": 1},
+                      counter=(lambda: gyro.last_counter or 0) if exact else None)
+    links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: drive}
     half_period_s = 0.5 / cfg.servo.rate_hz
 
     def answered_in_time() -> bool:
@@ -43,13 +61,17 @@ def build(ctx: ServiceContext) -> ServiceHost:
             return msg.frame_available_ns
         return None
 
-    clock = follower_clock(cfg)
-    # Lockstep "loop": a gyro sample waits for the velocity command of its instant.
-    barrier = (CommandBarrier(clock, round(1e9 / cfg.controller.rate_hz))
-               if cfg.services.clock == "bench" and cfg.services.lockstep == "loop" else None)
-    c = core(node, barrier, trigger=LINK_GYRO.name, urgent=(ESTOP.name,), trigger_timeout_s=5.0 / cfg.servo.rate_hz)
+    clock = follower_clock(cfg, "servo")
+    peers = Peers()
+    if exact:
+        barrier = CommandBarrier(round(1e9 / cfg.controller.rate_hz), peers)
+        c = core(node, barrier, trigger=LINK_GYRO.name, urgent=(ESTOP.name,),
+                 time_of=counter_instant(clock, round(1e9 / cfg.servo.rate_hz)),
+                 release={VELOCITY_CMD.name: lambda msg: msg.header.stamp_ns})
+    else:
+        c = core(node, trigger=LINK_GYRO.name, urgent=(ESTOP.name,), trigger_timeout_s=5.0 / cfg.servo.rate_hz)
     probes = Probes(latency=latency, on_time=answered_in_time,
                     status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                     "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
                                     "timed_out": node.timed_out, "estopped": node.estopped})
-    return host(ctx, c, links, clock=clock, probes=probes)
+    return host(ctx, c, links, clock=clock, probes=probes, peers=peers)

@@ -13,7 +13,10 @@ from services.common import ServiceContext, can_port, host
 def build(ctx: ServiceContext) -> ServiceHost:
     s = ctx.cfg.services
     node = service_node(ctx.design, "target")
-    player = SetpointPlayer(can_port(ctx), s.target_can_rate_hz, lead_ns=s.target_lead_ns)
+    # In exact lockstep the target's clock runs the lead ahead of the bench's: each setpoint goes
+    # out when its slot comes on that clock, every one of them (the bench waits for them).
+    player = SetpointPlayer(can_port(ctx), s.target_can_rate_hz, lead_ns=0 if s.exact else s.target_lead_ns,
+                            catch_up=s.exact)
     # It wakes as often as it sends setpoints, no more: CPU is shared with five other services.
     return host(ctx, node, {LINK_TARGET.name: player}, tick_hz=s.target_can_rate_hz,
                 probes=Probes(status=lambda: {"armed": node.armed}))

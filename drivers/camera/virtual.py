@@ -44,7 +44,7 @@ class VirtualCamera(Link):
                     log.warning("rejected frame on %s (%d so far): %s", self.key, self.rejected, exc)
                 continue
             img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
-            out.append(RawFrame(msg.header.stamp_ns, msg.header.seq, msg.exposure_ns, img))
+            out.append(RawFrame(msg.header.stamp_ns, msg.header.seq, msg.exposure_ns, img, msg.available_ns))
             self.frames += 1
 
     def close(self) -> None:
@@ -55,14 +55,18 @@ class FramePublisher(Link):
     """Bench side of the virtual camera: publishes each RawFrame as a full CameraFrame, through
     ``put(data)`` (the host's background publisher, so a slow camera never stalls the physics)."""
 
-    def __init__(self, put, source: str = "bench.camera") -> None:
+    def __init__(self, put, source: str = "bench.camera", timed: bool = False) -> None:
         self.put = put
         self.source = source
+        # timed (exact lockstep): the frame goes out at exposure, carrying the instant it becomes
+        # available on the bench's clock; otherwise it goes out at that instant and is available on arrival.
+        self.timed = timed
 
     def send(self, now_ns: int, raw: RawFrame) -> None:
         h, w = raw.image.shape
         msg = m.CameraFrame(frame_id="ccd", width=w, height=h, encoding="mono8", step=w, data=raw.image.tobytes(),
-                            sensor_width=w, sensor_height=h, exposure_ns=raw.exposure_ns)
+                            sensor_width=w, sensor_height=h, exposure_ns=raw.exposure_ns,
+                            available_ns=raw.available_ns if self.timed else 0)
         msg.timestamp.FromNanoseconds(raw.stamp_ns)
         msg.header.stamp_ns, msg.header.seq, msg.header.source = raw.stamp_ns, raw.seq, self.source
         self.put(msg.SerializeToString())

@@ -124,16 +124,46 @@ class CanPort:
             self.bus.shutdown()
 
 
+class Sample(tuple):
+    """An (x, y) sample from a CAN frame, unpacking like a tuple, with the frame's rolling
+    ``counter`` (in lockstep the sample's period on the bench's clock, mod 256)."""
+
+    __slots__ = ()
+
+    def __new__(cls, x: float, y: float, counter: int = 0) -> "Sample":
+        return super().__new__(cls, (x, y, counter))
+
+    def __iter__(self):
+        return iter(tuple.__getitem__(self, slice(0, 2)))
+
+    def __len__(self) -> int:
+        return 2
+
+    def __getitem__(self, i):
+        return tuple.__getitem__(self, slice(0, 2))[i]
+
+    def __eq__(self, other) -> bool:
+        return tuple(self) == tuple(other)
+
+    __hash__ = tuple.__hash__
+
+    @property
+    def counter(self) -> int:
+        return tuple.__getitem__(self, 2)
+
+
 class CanInput(Link):
-    """A link topic fed by one CAN message: each frame becomes an (x, y) tuple for the node."""
+    """A link topic fed by one CAN message: each frame becomes an (x, y) :class:`Sample`."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False,
                  on_receive=None) -> None:
         self.port, self.name, self.fields = port, name, fields
-        self.on_receive = on_receive   # called when frames came (the bench's lockstep with the servo)
+        # called with the newest frame's counter when frames came (the bench's lockstep with the servo)
+        self.on_receive = on_receive
         self.queue = port.want(name)
         self.received = 0
         self.last_sent_s = 0.0          # the newest frame's send time (the sender's clock)
+        self.last_counter: int | None = None
         self.wake = wake
 
     def wake_on(self, event: threading.Event) -> None:
@@ -145,11 +175,13 @@ class CanInput(Link):
         out = []
         while self.queue:
             sig, ts = self.queue.popleft()
-            out.append((float(sig[self.fields[0]]), float(sig[self.fields[1]])))
+            c = int(sig.get("counter", 0))
+            out.append(Sample(float(sig[self.fields[0]]), float(sig[self.fields[1]]), c))
             self.last_sent_s = ts
+            self.last_counter = c
         self.received += len(out)
         if out and self.on_receive is not None:
-            self.on_receive()
+            self.on_receive(self.last_counter)
         return out
 
     def close(self) -> None:
@@ -160,19 +192,26 @@ class CanOutput(Link):
     """A link topic sent as one CAN message; ``every`` decimates (e.g. a 5 kHz gyro to a 1 kHz bus)."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], every: int = 1, limit: float = math.inf,
-                 extra: dict | None = None):
+                 extra: dict | None = None, counter=None):
         self.port, self.name, self.fields, self.every = port, name, fields, max(1, every)
         self.limit = limit
         self.extra = extra or {}   # the message's other signals (e.g. enable, status), fixed
+        # () -> the counter to send (an answer carries the counter of the sample it answers);
+        # None: the codec's rolling counter.
+        self.counter = counter
         self._n = 0
 
     def send(self, now_ns: int, msg: Any) -> None:
         self._n += 1
         if (self._n - 1) % self.every:
             return
+        self._put(msg, self.counter() if self.counter is not None else None)
+
+    def _put(self, msg: Any, counter: int | None) -> None:
         a, b = msg
         lim = self.limit
-        self.port.send(self.name, **self.extra,
+        extra = self.extra if counter is None else {**self.extra, "counter": counter & 0xFF}
+        self.port.send(self.name, **extra,
                        **{self.fields[0]: min(max(a, -lim), lim), self.fields[1]: min(max(b, -lim), lim)})
 
     def close(self) -> None:
@@ -183,10 +222,13 @@ class LatestCanOutput(CanOutput):
     """Sends only the newest value of each wake-up, after the node's steps: a 5 kHz physics node
     stepped in batches hands the servo its freshest gyro sample, not the oldest of the batch."""
 
-    def __init__(self, *args, on_sent=None, **kwargs) -> None:
+    def __init__(self, *args, on_sent=None, period_ns: int | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._latest = None
-        self.on_sent = on_sent   # called with the wall time of each frame sent
+        self.on_sent = on_sent   # called with the wall time and the counter of each frame sent
+        # With a period (lockstep), the counter is the sample's period on the rig's clock mod 256:
+        # the receiver knows the instant it stands for.
+        self.period_ns = period_ns
 
     def send(self, now_ns: int, msg: Any) -> None:
         self._latest = msg
@@ -194,9 +236,10 @@ class LatestCanOutput(CanOutput):
     def after_steps(self, now_ns: int) -> None:
         if self._latest is not None:
             msg, self._latest = self._latest, None
-            CanOutput.send(self, now_ns, msg)
+            counter = (now_ns // self.period_ns) & 0xFF if self.period_ns else None
+            self._put(msg, counter)
             if self.on_sent is not None:
-                self.on_sent(time.time_ns())
+                self.on_sent(time.time_ns(), counter)
 
 
 class SetpointPlayer(Link):
@@ -206,23 +249,30 @@ class SetpointPlayer(Link):
     still steps by one per frame and a driver that buffers can tell each setpoint's time
     (:class:`TimedSetpoints`); one that plays on arrival sees an ordinary setpoint stream."""
 
-    def __init__(self, port: CanPort, rate_hz: float, lead_ns: int = 0) -> None:
+    def __init__(self, port: CanPort, rate_hz: float, lead_ns: int = 0, catch_up: bool = False) -> None:
         self.port = port
         self.period_ns = round(1e9 / rate_hz)
         self.lead_ns = lead_ns
+        # catch_up (lockstep): every setpoint is sent, also after a stall of this process (the
+        # bench waits for them); otherwise (real time) only the newest of those already due.
+        self.catch_up = catch_up
         self.queue: deque[tuple[int, float, float]] = deque()
-        self._last_sent = -1
+        self._last_sent: int | None = None   # the newest slot sent (None: none yet)
 
     def send(self, now_ns: int, block: Any) -> None:
         if isinstance(block, tuple):       # a single setpoint (e.g. back to zero at the end): next
             self.queue.clear()
-            t = max(now_ns // self.period_ns * self.period_ns + self.lead_ns, self._last_sent + self.period_ns)
+            t = now_ns // self.period_ns * self.period_ns + self.lead_ns
+            if self._last_sent is not None:
+                t = max(t, self._last_sent + self.period_ns)
             self.queue.append((t, *block))
             return
         t = block.t0_ns + np.arange(len(block.x), dtype=np.int64) * block.dt_ns
         p = self.period_ns
         after = self.queue[-1][0] if self.queue else self._last_sent
-        first = max(-(-int(t[0]) // p) * p, after + p)
+        first = -(-int(t[0]) // p) * p                      # the first slot the block covers
+        if after is not None:
+            first = max(first, after + p)
         slots = np.arange(first, int(t[-1]) + 1, p, dtype=np.int64)   # the slots the block covers
         if len(slots):
             xs, ys = np.interp(slots, t, block.x), np.interp(slots, t, block.y)
@@ -235,11 +285,11 @@ class SetpointPlayer(Link):
         due = []
         while self.queue and self.queue[0][0] - self.lead_ns <= now_ns:
             due.append(self.queue.popleft())
-        # After a stall, setpoints already past are not worth a frame: the newest due one is.
-        fresh = [d for d in due if d[0] >= now_ns - self.period_ns] or due[-1:]
+        # After a stall, setpoints already past are not worth a frame in real time: the newest is.
+        fresh = due if self.catch_up else [d for d in due if d[0] >= now_ns - self.period_ns] or due[-1:]
         for ti, x, y in fresh:
             counter = (ti // self.period_ns) & 0xFF
-            if counter == (self._last_sent // self.period_ns) & 0xFF:
+            if self._last_sent is not None and counter == (self._last_sent // self.period_ns) & 0xFF:
                 continue   # a pause of exactly k x 256 slots: the receiver would refuse a repeated counter
             self.port.send("TargetSetpoint", x=x, y=y, counter=counter)
             self._last_sent = ti
@@ -281,6 +331,10 @@ class TimedSetpoints(Link):
         self.y: deque[float] = deque()
         self.received = 0
         self.late = 0
+
+    def covered_until(self) -> int | None:
+        """The newest setpoint's instant (the bench's lockstep waits until it covers a period)."""
+        return self.t[-1] if self.t else None
 
     def _slot_time(self, counter: int, now_ns: int) -> int:
         top = now_ns // self.period_ns + self.ahead_slots

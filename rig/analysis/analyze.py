@@ -48,7 +48,14 @@ from rig.core import messages as m
 from rig.core.config import loop_part
 from rig.core.topics import BORESIGHT, EVENTS, FAULTS, TELEMETRY, TRUTH, VELOCITY_CMD
 from rig.logs.mcap import LogContents, read_messages
-from rig.signals.metrics import Signals, concat_blocks, db, dft_bin, rms_peak, whole_period_window
+from rig.signals.metrics import (
+    Signals,
+    concat_blocks,
+    db,
+    dft_bin,
+    rms_peak,
+    whole_period_window,
+)
 
 AXES = ("x", "y")
 COHERENCE_MIN = 0.9

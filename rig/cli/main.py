@@ -162,9 +162,13 @@ def _distributed_trial(args, prep, out, show) -> int:
     s = cfg.services
     timing = ("in real time" if s.clock == "wall" or s.lockstep == "off"
               else f"on the bench's clock in lockstep ({s.lockstep}), {res.wall_s:.1f} s of wall time in all")
-    print(f"trial (distributed): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s {timing}, "
-          f"{rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {out}")
-    _print_metrics(res.metrics, cfg.settle_s)
+    print(f"trial (distributed, rig {res.rig_id}): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s "
+          f"{timing}, {rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {res.out}")
+    if res.metrics is not None:
+        _print_metrics(res.metrics, cfg.settle_s)
+    if not res.completed:
+        print(f"rig: trial aborted: {res.reason}", file=sys.stderr)
+        return 3
     return 0
 
 

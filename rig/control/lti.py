@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.signal as sig
 
 
 @dataclass(frozen=True)
@@ -30,6 +29,8 @@ class DiscreteSS:
 
     @staticmethod
     def from_continuous_ss(A, B, C, D, dt: float, method: str = "zoh") -> "DiscreteSS":
+        import scipy.signal as sig  # imported when first needed: it costs seconds at a service's start
+
         Ad, Bd, Cd, Dd, _ = sig.cont2discrete((np.atleast_2d(A), np.atleast_2d(B), np.atleast_2d(C),
                                                np.atleast_2d(D)), dt, method=method)
         return DiscreteSS(np.asarray(Ad, float), np.asarray(Bd, float).reshape(-1, 1),
@@ -37,6 +38,8 @@ class DiscreteSS:
 
     @staticmethod
     def from_continuous_tf(num, den, dt: float, method: str = "bilinear") -> "DiscreteSS":
+        import scipy.signal as sig
+
         A, B, C, D = sig.tf2ss(num, den)
         if A.size == 0:  # a pure gain
             return DiscreteSS(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)),

@@ -181,6 +181,16 @@ class ServicesConfig:
     # "servo" = the servo's answer to each gyro sample only (frame-to-command latency as the machine
     # makes it), "off" = nothing but the bench's own stalls.
     lockstep: str = "loop"
+    # "rig": a standing rig (rig up) that runs trials as they come (TRIAL_START arms the target);
+    # "trial": services started for one trial (rig trial --distributed): on the bench's clock the
+    # world holds at t = 0 until TRIAL_START, plays the waveform from t = 0 and stops at
+    # duration_s, as the in-process trial does.
+    mode: str = "rig"
+
+    @property
+    def exact(self) -> bool:
+        """Exact lockstep of the whole loop on the virtual bench's clock."""
+        return self.clock == "bench" and self.lockstep == "loop"
 
     @property
     def target_lead_ns(self) -> int:
@@ -406,6 +416,9 @@ def _validate(obj: Any, where: str) -> None:
         if obj.clock not in ("bench", "wall"):
             raise ConfigError(f"unknown services.clock {obj.clock!r} (valid: bench = the virtual bench's time, "
                               "wall = real hardware)")
+        if obj.mode not in ("rig", "trial"):
+            raise ConfigError(f"unknown services.mode {obj.mode!r} (valid: rig = a standing rig, trial = services "
+                              "started for one trial)")
         if obj.lockstep not in LOCKSTEPS:
             raise ConfigError(f"unknown services.lockstep {obj.lockstep!r} (valid: loop = wait for the servo and "
                               "the controller, servo = for the servo only, off)")

@@ -13,3 +13,4 @@ class RawFrame:
     seq: int
     exposure_ns: int
     image: np.ndarray    # (H, W) uint8
+    available_ns: int = 0   # when the frame is available to the camera node (0: when it arrives)

@@ -152,10 +152,14 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         _hdr(),                                   # stamp_ns: the virtual bench's time now
         ("wall_ns", 2, _INT64, _ONE, None),       # the bench's wall clock at that moment
         ("paused_ns", 3, _INT64, _ONE, None),     # total pause so far: wall = stamp + paused
-        # The next camera frame the bench will deliver (lockstep "loop": the controller waits for
-        # it before stepping past its delivery); next_frame_ns = 0: none pending.
+        # The newest camera frame the bench exposed and the instant it becomes available to the
+        # camera (lockstep "loop": the controller waits for it before stepping past that instant);
+        # next_frame_ns = 0: none.
         ("next_frame_seq", 4, _UINT64, _ONE, None),
         ("next_frame_ns", 5, _INT64, _ONE, None),
+        ("epoch", 6, _UINT64, _ONE, None),        # one per bench start: followers reset on a new one
+        # No frame not announced yet becomes available before this instant (0: unknown).
+        ("horizon_ns", 7, _INT64, _ONE, None),
     ],
     "Fault": [
         _hdr(),
@@ -181,6 +185,9 @@ _RAW_IMAGE: list[tuple] = [
     ("sensor_width", 103, _UINT32, _ONE, None),
     ("sensor_height", 104, _UINT32, _ONE, None),
     ("exposure_ns", 105, _INT64, _ONE, None),
+    # When the frame becomes available to the camera (the virtual bench sends frames ahead of that
+    # instant, on its clock); 0: when it arrives.
+    ("available_ns", 106, _INT64, _ONE, None),
 ]
 
 _ENUMS = {"SpotStatus": SpotStatus, "EventKind": EventKind, "Severity": Severity}

@@ -1,33 +1,37 @@
 """Clocks of a distributed rig: the wall clock, or the virtual bench's clock (``services.clock``).
 
-Nodes never read a clock; their host passes them the time. Which time, is the rig's choice:
+Nodes never read a clock; their host passes them the time. Which time is the rig's choice:
 
 * ``wall`` (real hardware in the lab): CLOCK_REALTIME, the same across processes (NTP/PTP
   across hosts). The plant runs whatever the software does.
 * ``bench`` (virtual hardware): the virtual bench's time, like ROS's ``/clock`` with
-  ``use_sim_time`` or PX4's lockstep SITL. The bench runs its physics on the wall clock but
-  *pauses* it (:class:`BenchClock`) whenever its own process was descheduled for longer than a
-  few ms: a virtual plant that ran on alone through a VM hiccup would open the loop in a way no
-  lab bench ever does. It publishes its time on ``bench/clock`` at every wake-up, with the next
-  camera frame it will deliver; every other service and the trial runner follow it
-  (:class:`FollowedClock`), so that a held bench freezes the whole virtual world, target
-  waveform and command timeouts included.
+  ``use_sim_time`` or PX4's lockstep SITL. The bench host makes it (:class:`BenchClock`) and
+  publishes it on ``bench/clock``; every other service follows it (:class:`FollowedClock`). The
+  bench *pauses* whenever its own process was descheduled for longer than a few ms: a virtual
+  plant that ran on alone through a VM hiccup would open the loop in a way no lab bench does.
 
 ``services.lockstep`` says what else the bench's time waits for:
 
-* ``servo``: the servo's answer to each gyro sample (:class:`AnswerGate`), and the clock
-  advances in whole servo periods (the gyro is sampled, the drive held, on the servo's grid).
-* ``loop`` (the default): that, and a conservative barrier at each node that closes the outer
-  loop, as in parallel discrete-event simulation: the controller does not step past a frame's
-  delivery before the frame's measurement is in (:class:`FrameBarrier`), the servo does not
-  close C_v on a gyro sample before that instant's velocity command is in
-  (:class:`CommandBarrier`), and no follower runs ahead of the bench (what a node waits for has
-  then always been sent: no deadlock). The virtual world then sees exactly the in-process
-  trial's timing, however slow or stalling the machine; it runs slower than real time instead.
-* ``off``: nothing; the clock follows the wall between the bench's own stalls.
+* ``loop`` (the default): exact lockstep, a conservative parallel discrete-event simulation.
+  Every input a step uses is waited for by its simulated instant, never by a wall-clock timeout:
+  the bench advances one servo period only once the servo has answered the last gyro sample
+  (:class:`AnswerGate`) and the target's setpoints cover the period (:class:`CoverageGate`); the
+  controller steps at ``t`` only once every frame delivered by ``t`` is in
+  (:class:`FrameBarrier`, fed by the frames the bench announces in its ticks and the horizon
+  before which no other frame can come); the servo closes C_v on a gyro sample (whose instant its
+  CAN counter gives) only with the velocity command of that instant (:class:`CommandBarrier`).
+  Inputs travel ahead of their time (frames at exposure, commands as soon as computed) and are
+  released to a node at their instant (:class:`rig.hosts.core.HostCore`), so the only round trip
+  each servo period is gyro -> drive. The virtual world then has the same timing whatever the
+  machine does; the figures are byte-identical from run to run.
+* ``servo``: only the servo's answer; the clock steps whole servo periods.
+* ``off``: nothing but the bench's own stalls.
 
-Latency, jitter and on-time figures are always measured on the wall clock (what the machine
-did); :meth:`to_wall` turns a bench-clock stamp back into wall time through the pause history.
+A peer that is alive but slow is waited for; a peer whose liveliness token is gone is lost
+(:class:`Peers`): what waited for it stops waiting (the nodes' own rules make the rig safe) and
+the trial runner ends the trial. Latency, jitter and on-time figures are always measured on the
+wall clock (what the machine did); :meth:`to_wall` turns a bench-clock stamp back into wall
+time through the pause history.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ import bisect
 import threading
 import time
 from array import array
+from collections import Counter
+from typing import Callable
 
 CLOCKS = ("wall", "bench")
 
@@ -66,6 +72,38 @@ class WallClock:
         return {"clock": "wall"}
 
 
+class Peers:
+    """Which services of the rig are alive, from their liveliness tokens (the transport calls
+    :meth:`on_change` on its thread). A service is lost when its token goes: counted, noted with
+    the wall time, and reported to ``on_lost`` (the host turns it into a Fault)."""
+
+    def __init__(self, on_lost: Callable[[str], None] | None = None) -> None:
+        self._alive: set[str] = set()
+        self.seen: set[str] = set()
+        self.lost: Counter[str] = Counter()
+        self.on_lost = on_lost
+        self._lock = threading.Lock()
+
+    def on_change(self, service: str, alive: bool) -> None:
+        with self._lock:
+            was = service in self._alive
+            if alive:
+                self._alive.add(service)
+                self.seen.add(service)
+            else:
+                self._alive.discard(service)
+        if was and not alive:
+            self.lost[service] += 1
+            if self.on_lost is not None:
+                self.on_lost(service)
+
+    def alive(self, service: str) -> bool:
+        return service in self._alive
+
+    def status(self) -> dict:
+        return {"peers_alive": sorted(self._alive), "peers_lost": dict(self.lost)}
+
+
 class _PauseHistory:
     """(virtual time, cumulative pause) at each new virtual time (each bench wake-up that
     advanced): wall = virtual + the pause then. A virtual instant the bench held at maps to when it
@@ -92,29 +130,144 @@ class _PauseHistory:
         return t_ns + self.paused[max(i, 0)]
 
 
+# ----------------------------------------------------------------------------- the bench's gates
+
+class _Gate:
+    """A condition the bench's time waits on before it advances to ``t_next`` (``gate(t_next,
+    wall)``: True = may advance). It counts the wake-ups it held and for how long."""
+
+    name = "gate"
+
+    def __init__(self) -> None:
+        self.holds = 0
+        self.hold_ns = 0
+
+    def status(self) -> dict:
+        return {f"{self.name}_holds": self.holds, f"{self.name}_hold_ms": self.hold_ns / 1e6}
+
+
+class AnswerGate(_Gate):
+    """The bench's lockstep with the servo, like PX4's lockstep SITL waiting for the actuator
+    outputs of each sensor sample: closed (the plant holds) once a gyro sample has gone unanswered
+    for more than ``grace_ns`` (0 in lockstep: one sample outstanding at a time). While the servo
+    is alive it is waited for, however long; once its token is gone (``peers``) the plant runs on
+    without it (the bench's motor watchdog cuts the drive), counted in ``ran_without``. The CAN
+    links call :meth:`sent` and :meth:`answered` (with the sample's counter: a stale answer from
+    before a restart does not count)."""
+
+    def __init__(self, name: str = "servo", grace_ns: int = 0, peers: Peers | None = None) -> None:
+        super().__init__()
+        self.name = name
+        self.grace_ns = grace_ns
+        self.peers = peers
+        self._waiting_since: int | None = None
+        self._counter: int | None = None
+        self.ran_without = 0
+
+    def sent(self, wall_ns: int, counter: int | None = None) -> None:
+        if self._waiting_since is None:
+            self._waiting_since = wall_ns
+            self._counter = counter
+
+    def answered(self, counter: int | None = None) -> None:
+        if counter is None or self._counter is None or counter == self._counter:
+            self._waiting_since = None
+
+    def __call__(self, t_next: int, wall_ns: int) -> bool:
+        since = self._waiting_since
+        if since is None or wall_ns - since <= self.grace_ns:
+            return True
+        if self.peers is not None and not self.peers.alive(self.name):
+            self.ran_without += 1
+            return True
+        return False
+
+    def status(self) -> dict:
+        return {**super().status(), f"{self.name}_ran_without": self.ran_without}
+
+
+class CoverageGate(_Gate):
+    """The bench waits until a stream covers the time it advances to: ``covered()`` is the newest
+    instant the stream holds (the target's setpoints, sent ahead of their time). Not while its
+    sender is lost (``peers``): the mirror then holds the last setpoint."""
+
+    def __init__(self, name: str, covered: Callable[[], int | None], peers: Peers | None = None) -> None:
+        super().__init__()
+        self.name = name
+        self.covered = covered
+        self.peers = peers
+
+    def __call__(self, t_next: int, wall_ns: int) -> bool:
+        c = self.covered()
+        if c is not None and c >= t_next:
+            return True
+        return self.peers is not None and not self.peers.alive(self.name)
+
+    # As the bench node's barrier too: its very first step (t = 0) also waits for the stream.
+    def may_step(self, t_ns: int, wall_ns: int) -> bool:
+        return self(t_ns, wall_ns)
+
+    def on_input(self, topic: str, msg) -> None:
+        """The stream is read by its link, not as inputs."""
+
+    def stepped(self, t_ns: int) -> None:
+        """Nothing to note."""
+
+
+class RunGate(_Gate):
+    """A trial's window of virtual time: closed until the trial starts (``start()``, on
+    TRIAL_START), and at ``end_ns`` (the trial's duration): the world holds at t = 0 until every
+    service is up and the recorder listens, and stops where the in-process trial stops."""
+
+    name = "run"
+
+    def __init__(self, end_ns: int | None = None) -> None:
+        super().__init__()
+        self.end_ns = end_ns
+        self.started = threading.Event()
+
+    def start(self) -> None:
+        self.started.set()
+
+    def __call__(self, t_next: int, wall_ns: int) -> bool:
+        return self.started.is_set() and (self.end_ns is None or t_next <= self.end_ns)
+
+
 class BenchClock:
     """The virtual bench's clock: wall time minus every pause.
 
     The bench host calls :meth:`advance` once per wake-up. The elapsed wall time counts as
     virtual time unless the process was away for more than ``max_gap_ns`` (it was descheduled:
-    the plant pauses with it) or one of ``gates`` is closed (the loop has not answered a sample:
-    the plant waits for it, the hold counted against that gate).
+    the plant pauses with it) or one of ``gates`` is closed (the plant waits for it, the hold
+    counted against that gate).
 
     With ``step_ns`` (lockstep), a wake-up that advances advances by exactly one step, whatever
-    the wall clock did, from a time on the step's grid: the gyro is sampled and the drive held on
-    the servo's period as in-process, never on the jitter of a VM's wake-ups. The virtual world
-    then runs at most as fast as the wall clock (slower on late wake-ups: ``behind_ms``).
+    the wall clock did, from t = 0: the gyro is sampled and the drive held on the servo's period
+    as in-process, never on the jitter of a VM's wake-ups. The virtual world then runs at most as
+    fast as the wall clock (slower on late wake-ups: ``behind_ms``).
+
+    Ticks (:meth:`after_wake`): every ``tick_every_ns`` of virtual time and whenever a frame was
+    exposed (``announce()``: its seq and the instant it becomes available; ``horizon()``: before
+    when no frame not yet announced can become available), and every ``idle_tick_ns`` of wall time
+    while holding. Without ``tick_every_ns``: every wake-up (followers extrapolate between ticks).
     """
 
     def __init__(self, max_gap_ns: int = 5_000_000, gates=(), step_ns: int | None = None, announce=None,
-                 source: str = "bench", wall=time.time_ns) -> None:
+                 horizon=None, tick_every_ns: int | None = None, idle_tick_ns: int = 50_000_000,
+                 source: str = "bench", wall=time.time_ns, epoch: int | None = None, start=None) -> None:
         self.max_gap_ns = max_gap_ns
-        self.announce = announce    # () -> (seq, delivery time) of the next frame, for the ticks (lockstep "loop")
-        self.source = source
-        self.wall = wall
-        self._seq = 0
+        # start() -> bool: the bench's time begins (at 0) only once it is true (a trial's world
+        # begins at TRIAL_START: nothing, not even the first frame, happens before)
+        self.start = start
         self.gates = tuple(gates)
         self.step_ns = step_ns
+        self.announce = announce
+        self.horizon = horizon
+        self.tick_every_ns = tick_every_ns
+        self.idle_tick_ns = idle_tick_ns
+        self.source = source
+        self.wall = wall
+        self.epoch = epoch if epoch is not None else wall()   # a restarted bench is a new time base
         self.paused_ns = 0
         self.stalls = 0            # pauses because this process was away
         self.stall_ns = 0
@@ -122,55 +275,38 @@ class BenchClock:
         self._t: int | None = None
         self._last_wall: int | None = None
         self._history = _PauseHistory()
+        self._seq = 0
+        self._last_tick_t: int | None = None
+        self._last_tick_wall = 0
+        self._announced: int | None = None
 
-    def advance(self, wall_ns: int) -> int:
+    def advance(self, wall_ns: int) -> int | None:
         if self._t is None:
-            self._t = wall_ns if self.step_ns is None else wall_ns // self.step_ns * self.step_ns
+            if self.start is not None:
+                # The world begins at 0 once the trial starts.
+                if not self.start():
+                    return None
+            self._t = 0 if self.step_ns is not None else wall_ns
         else:
             dt = wall_ns - self._last_wall
+            nxt = self._t + (self.step_ns if self.step_ns is not None else dt)
             if dt > self.max_gap_ns:
                 self.stalls += 1
                 self.stall_ns += dt
-            elif self._holding(wall_ns, dt):
+            elif self._holding(nxt, wall_ns, dt):
                 pass
-            elif self.step_ns is None:
-                self._t += dt
             else:
-                self._t += self.step_ns
-                self.behind_ns += max(dt - self.step_ns, 0)
+                if self.step_ns is not None:
+                    self.behind_ns += max(dt - self.step_ns, 0)
+                self._t = nxt
         self._last_wall = wall_ns
         self.paused_ns = wall_ns - self._t
         self._history.add(self._t, self.paused_ns)
         return self._t
 
-    # -- as the bench host's Timebase: it makes the rig's time and publishes it --------------
-    def attach(self, transport, wake, on_bad) -> None:
-        """The master follows nobody."""
-
-    def wake_time(self, wall_ns: int, read) -> int:
-        # Inputs first: the lockstep gates decide on what has arrived by now (the servo's answer
-        # to the last gyro sample), not on what came a wake-up ago.
-        read(self._t)
-        return self.advance(wall_ns)
-
-    def after_wake(self, now_ns: int, wall_ns: int, stepped: bool, early: bool):
-        """The tick of this wake-up: after the steps (a sample sent after it finds its instant
-        known), and also while holding (followers still learn the bench is alive)."""
-        if not stepped and early:
-            return None
-        from rig.core import messages as m
-
-        tick = m.BenchClock(header=m.header(now_ns, self._seq, self.source), wall_ns=wall_ns,
-                            paused_ns=self.paused_ns)
-        nxt = self.announce() if self.announce is not None else None
-        if nxt is not None:
-            tick.next_frame_seq, tick.next_frame_ns = nxt
-        self._seq += 1
-        return tick
-
-    def _holding(self, wall_ns: int, dt: int) -> bool:
+    def _holding(self, t_next: int, wall_ns: int, dt: int) -> bool:
         for gate in self.gates:
-            if not gate(wall_ns):
+            if not gate(t_next, wall_ns):
                 gate.holds += 1
                 gate.hold_ns += dt
                 return True
@@ -194,38 +330,106 @@ class BenchClock:
             out.update(gate.status())
         return out
 
+    # -- as the bench host's Timebase: it makes the rig's time and publishes it --------------
+    def attach(self, transport, wake, on_bad) -> None:
+        """The master follows nobody."""
+
+    def wake_time(self, wall_ns: int, read) -> int | None:
+        # Inputs first: the gates decide on what has arrived by now (the servo's answer to the
+        # last gyro sample), not on what came a wake-up ago.
+        read(self._t)
+        return self.advance(wall_ns)
+
+    def after_wake(self, now_ns: int, wall_ns: int, stepped: bool, early: bool):
+        """The tick of this wake-up, if one is due: after the steps (a sample sent after it
+        finds its instant known)."""
+        if self._t is None:
+            return None           # the bench's time has not begun
+        frame = self.announce() if self.announce is not None else None
+        new_frame = frame is not None and frame[0] != self._announced
+        if self.tick_every_ns is None:
+            due = stepped or not early     # every wake-up; also while holding (followers learn it lives)
+        elif stepped:
+            due = (new_frame or self._last_tick_t is None or now_ns - self._last_tick_t >= self.tick_every_ns)
+        else:
+            due = wall_ns - self._last_tick_wall >= self.idle_tick_ns
+        if not due:
+            return None
+        from rig.core import messages as m
+
+        tick = m.BenchClock(header=m.header(now_ns, self._seq, self.source), wall_ns=wall_ns,
+                            paused_ns=self.paused_ns, epoch=self.epoch)
+        if frame is not None:
+            tick.next_frame_seq, tick.next_frame_ns = frame
+            self._announced = frame[0]
+        if self.horizon is not None:
+            tick.horizon_ns = self.horizon(now_ns)
+        self._seq += 1
+        self._last_tick_t, self._last_tick_wall = now_ns, wall_ns
+        return tick
+
+
+# ----------------------------------------------------------------------------- following it
 
 class FollowedClock:
-    """Follows the bench's clock ticks: the newest tick, plus the wall time since it arrived, at
-    most ``max_ahead_ns`` (so a stalled bench stops everybody's time a few ms later), never
-    going backwards. ``now()`` is None until the first tick."""
+    """Follows the bench's clock ticks.
 
-    def __init__(self, max_ahead_ns: int = 2_500_000, wall=time.time_ns) -> None:
+    ``now()`` is the newest tick's time plus ``lookahead_ns`` (lockstep: how far this service may
+    run ahead of the bench; what it may actually do there its barrier decides), or, without a
+    lookahead, plus the wall time since the tick came, at most ``max_ahead_ns`` (so a stalled
+    bench stops everybody's time a few ms later). It never goes backwards; None until the first
+    tick. A tick that jumps (backwards, or more than ``max_jump_ns`` ahead, within one bench
+    epoch) is rejected and counted; a new epoch (a restarted bench) is a new time base."""
+
+    def __init__(self, max_ahead_ns: int = 2_500_000, lookahead_ns: int | None = None, wall=time.time_ns,
+                 max_jump_ns: int = 1_000_000_000) -> None:
         self.max_ahead_ns = max_ahead_ns
+        self.lookahead_ns = lookahead_ns
+        self.max_jump_ns = max_jump_ns
         self.wall = wall
         self._tick: tuple[int, int] | None = None   # (bench time, local wall time at arrival)
         self._last = 0
+        self._epoch: int | None = None
         self.ticks = 0
+        self.rejected = 0
+        self.restarts = 0
         self.paused_ns = 0
+        self.horizon_ns: int | None = None
         self._history = _PauseHistory()
         self._lock = threading.Lock()
-        self.frames_due: dict[int, int] = {}     # frame seq -> bench time of its delivery (announced)
+        self.frames_due: dict[int, int] = {}     # frame seq -> the instant it becomes available (announced)
 
-    def on_tick(self, bench_ns: int, paused_ns: int, next_frame: tuple[int, int] | None = None) -> None:
-        """From the clock subscription (Zenoh's thread). ``next_frame``: (seq, delivery time) of
-        the next frame the bench will deliver."""
+    def on_tick(self, bench_ns: int, paused_ns: int, next_frame: tuple[int, int] | None = None,
+                epoch: int = 0, horizon_ns: int = 0) -> bool:
+        """From the clock subscription (the transport's thread); False: a jump, rejected."""
         with self._lock:
+            if self._epoch is not None and epoch != self._epoch:
+                self.restarts += 1             # a new bench: its own time base
+                self._tick, self._last, self.frames_due = None, 0, {}
+                self._history = _PauseHistory()
+            elif self._tick is not None and not (0 <= bench_ns - self._tick[0] <= self.max_jump_ns):
+                self.rejected += 1
+                return False
+            self._epoch = epoch
             self._tick = (bench_ns, self.wall())
             self.ticks += 1
             self.paused_ns = paused_ns
+            if horizon_ns:
+                self.horizon_ns = horizon_ns
             self._history.add(bench_ns, paused_ns)
             if next_frame is not None and next_frame[0] not in self.frames_due:
                 self.frames_due[next_frame[0]] = next_frame[1]
                 if len(self.frames_due) > 64:     # nobody consumes them (no barrier): stay bounded
                     del self.frames_due[min(self.frames_due)]
+            return True
+
+    def tick_time(self) -> int | None:
+        """The newest bench time known (no lookahead, no extrapolation)."""
+        tick = self._tick
+        return None if tick is None else tick[0]
 
     def first_frame_due(self, t_ns: int, seen: int) -> int | None:
-        """The oldest announced frame newer than ``seen`` delivered at or before ``t_ns`` (those
+        """The oldest announced frame newer than ``seen`` available at or before ``t_ns`` (those
         up to ``seen`` are forgotten)."""
         with self._lock:
             due = self.frames_due
@@ -238,7 +442,10 @@ class FollowedClock:
         tick = self._tick
         if tick is None:
             return None
-        t = tick[0] + min(max(self.wall() - tick[1], 0), self.max_ahead_ns)
+        if self.lookahead_ns is not None:
+            t = tick[0] + self.lookahead_ns
+        else:
+            t = tick[0] + min(max(self.wall() - tick[1], 0), self.max_ahead_ns)
         if t < self._last:
             return self._last
         self._last = t
@@ -249,7 +456,8 @@ class FollowedClock:
             return self._history.to_wall(t_ns)
 
     def status(self) -> dict:
-        return {"clock": "bench", "clock_ticks": self.ticks, "paused_ms": self.paused_ns / 1e6}
+        return {"clock": "bench", "clock_ticks": self.ticks, "paused_ms": self.paused_ns / 1e6,
+                "clock_ticks_rejected": self.rejected, "clock_restarts": self.restarts}
 
     # -- as a follower host's Timebase -------------------------------------------------------
     def attach(self, transport, wake, on_bad) -> None:
@@ -269,173 +477,6 @@ class FollowedClock:
         return None
 
 
-class AnswerGate:
-    """The bench's lockstep with the servo, like PX4's lockstep SITL waiting for the actuator
-    outputs of each sensor sample: the gate is closed (the plant holds) once a gyro sample has
-    gone unanswered for more than ``grace_ns`` (0 in lockstep: the plant never steps past an
-    unanswered sample, so one is outstanding at a time and any answer is its answer); it gives
-    up after ``give_up_ns`` (nobody on the other end: run free until an answer comes, counted).
-    The CAN links call :meth:`sent` and :meth:`answered`; the bench clock calls the gate once per
-    wake-up."""
-
-    def __init__(self, name: str, grace_ns: int = 1_500_000, give_up_ns: int = 1_000_000_000) -> None:
-        self.name = name
-        self.grace_ns = grace_ns
-        self.give_up_ns = give_up_ns
-        self._waiting_since: int | None = None
-        self._given_up_on: int | None = None
-        self.gave_up = 0
-        self.holds = 0             # wake-ups the plant held on this gate
-        self.hold_ns = 0
-
-    def sent(self, wall_ns: int) -> None:
-        if self._waiting_since is None:
-            self._waiting_since = wall_ns
-
-    def answered(self) -> None:
-        self._waiting_since = None
-
-    def __call__(self, wall_ns: int) -> bool:
-        since = self._waiting_since
-        if since is None:
-            return True
-        waited = wall_ns - since
-        if waited <= self.grace_ns:
-            return True
-        if waited > self.give_up_ns:
-            if self._given_up_on != since:
-                self._given_up_on = since
-                self.gave_up += 1
-            return True
-        return False
-
-    def status(self) -> dict:
-        return {f"{self.name}_holds": self.holds, f"{self.name}_hold_ms": self.hold_ns / 1e6,
-                f"{self.name}_gave_up": self.gave_up}
-
-
-class _Barrier:
-    """A conservative barrier as in parallel discrete-event simulation: a node may not step at
-    ``t`` while an input it would have had at ``t`` in the in-process trial is still on its way.
-    It waits at most ``timeout_ns`` of wall time without a step (the sender is gone or stopped):
-    then it runs free, counted, until that input flows again. Subclasses say what is awaited
-    (:meth:`_awaited`) and note what came (:meth:`on_input`, every input the host decoded)."""
-
-    name = "input"
-
-    def __init__(self, timeout_ns: int = 1_000_000_000) -> None:
-        self.timeout_ns = timeout_ns
-        self._waiting_since: int | None = None    # wall time the node last could not step
-        self._free = False
-        self.waits = 0
-        self.wait_ns = 0
-        self.timed_out = 0
-
-    def _awaited(self, t_ns: int):
-        raise NotImplementedError
-
-    def on_input(self, topic: str, msg) -> None:
-        raise NotImplementedError
-
-    def _came(self) -> None:
-        self._free = False
-
-    def stepped(self, t_ns: int) -> None:
-        """The host stepped the node at ``t_ns`` (whether or not this barrier was asked)."""
-
-    def may_step(self, t_ns: int, wall_ns: int) -> bool:
-        awaited = None if self._free else self._awaited(t_ns)
-        if awaited is None:
-            self._end_wait(wall_ns)
-            return True
-        if self._waiting_since is None:           # a wait begins (it lasts until the node steps)
-            self._waiting_since = wall_ns
-            self.waits += 1
-        if wall_ns - self._waiting_since > self.timeout_ns:
-            self.timed_out += 1
-            self._end_wait(wall_ns)
-            self._free = True
-            return True
-        return False
-
-    def _end_wait(self, wall_ns: int) -> None:
-        if self._waiting_since is not None:
-            self.wait_ns += wall_ns - self._waiting_since
-            self._waiting_since = None
-
-    def status(self) -> dict:
-        n = self.name
-        return {f"{n}_waits": self.waits, f"{n}_wait_ms": self.wait_ns / 1e6, f"{n}_wait_timed_out": self.timed_out}
-
-
-class FrameBarrier(_Barrier):
-    """The controller's side of the ``loop`` lockstep: no step at ``t`` while a frame that the
-    bench announced for delivery at or before ``t`` has not reached it as a boresight
-    measurement (accepted or not: the node then steps with what the in-process trial gives it)."""
-
-    name = "frame"
-
-    def __init__(self, clock: FollowedClock, timeout_ns: int = 1_000_000_000) -> None:
-        super().__init__(timeout_ns)
-        self.clock = clock
-        self._seen = -1
-
-    def seen(self, frame_seq: int) -> None:
-        self._came()
-        if frame_seq > self._seen:
-            self._seen = frame_seq
-
-    def on_input(self, topic: str, msg) -> None:
-        if topic == "camera/boresight":
-            self.seen(msg.frame_seq)
-
-    def _awaited(self, t_ns: int):
-        return self.clock.first_frame_due(t_ns, self._seen)
-
-
-class CommandBarrier(_Barrier):
-    """The servo's side of the ``loop`` lockstep. In-process, at each tick the controller steps
-    before the servo, and the servo closes C_v on that tick's gyro sample with that tick's
-    velocity command. So a gyro sample waits (1) for the bench's clock tick of the wake-up that
-    sent it (the sample's instant: the tick and the frame travel on different sessions) and
-    (2) for the velocity command of the controller's tick at or before that instant."""
-
-    name = "command"
-
-    def __init__(self, clock: FollowedClock, period_ns: int, timeout_ns: int = 1_000_000_000) -> None:
-        super().__init__(timeout_ns)
-        self.clock = clock
-        self.period_ns = period_ns
-        self._newest = -1
-        self._last_step: int | None = None
-
-    def on_input(self, topic: str, msg) -> None:
-        if topic == "controller/velocity_cmd":
-            self._came()
-            if msg.header.stamp_ns > self._newest:
-                self._newest = msg.header.stamp_ns
-
-    def _awaited(self, t_ns: int):
-        if self._last_step is not None and t_ns <= self._last_step:
-            return ("tick", self._last_step)
-        tick = t_ns // self.period_ns * self.period_ns
-        return ("command", tick) if self._newest < tick else None
-
-    def stepped(self, t_ns: int) -> None:
-        self._last_step = t_ns
-
-
-def follower_clock(cfg) -> WallClock | FollowedClock:
-    """The clock of every service but the bench (and of the trial runner), from ``cfg.services``."""
-    if cfg.services.clock == "wall":
-        return WallClock()
-    if cfg.services.lockstep == "loop":
-        # Never ahead of the bench: what a node awaits at t has then been sent (no deadlock).
-        return FollowedClock(max_ahead_ns=0)
-    # Ahead of the newest tick by at most one bench wake-up: a stalled bench stops time at once.
-    return FollowedClock(max_ahead_ns=round(1e9 / cfg.services.host_tick_hz))
-
-
 def tick_handler(clock: FollowedClock, on_bad=None, wake: threading.Event | None = None):
     """A transport callback ``(key, payload)`` feeding ``bench/clock`` ticks to ``clock``;
     ``on_bad(key, exc)`` for a payload that does not decode (counted by the caller, never raised on
@@ -451,7 +492,140 @@ def tick_handler(clock: FollowedClock, on_bad=None, wake: threading.Event | None
                 on_bad(key, exc)
             return
         clock.on_tick(tick.header.stamp_ns, tick.paused_ns,
-                      (tick.next_frame_seq, tick.next_frame_ns) if tick.next_frame_ns else None)
+                      (tick.next_frame_seq, tick.next_frame_ns) if tick.next_frame_ns else None,
+                      tick.epoch, tick.horizon_ns)
         if wake is not None:
             wake.set()
     return on_tick
+
+
+# ----------------------------------------------------------------------------- followers' barriers
+
+class _Barrier:
+    """A conservative barrier as in parallel discrete-event simulation: a node may not step at
+    ``t`` while an input it would have had at ``t`` in the in-process trial is still on its way.
+    It waits as long as the sender is alive; once the sender's liveliness token is gone
+    (``peers``, ``peer``) it lets the node step without it (counted in ``ran_without``): the
+    node's own rules then make it safe. Subclasses say what is awaited (:meth:`_awaited`) and
+    note what came (:meth:`on_input`, every input the host decoded)."""
+
+    name = "input"
+
+    def __init__(self, peers: Peers | None = None, peer: str | None = None) -> None:
+        self.peers = peers
+        self.peer = peer
+        self._waiting_since: int | None = None    # wall time the node last could not step
+        self.waits = 0
+        self.wait_ns = 0
+        self.ran_without = 0
+
+    def _awaited(self, t_ns: int):
+        raise NotImplementedError
+
+    def on_input(self, topic: str, msg) -> None:
+        raise NotImplementedError
+
+    def stepped(self, t_ns: int) -> None:
+        """The host stepped the node at ``t_ns`` (whether or not this barrier was asked)."""
+
+    def _lost(self) -> bool:
+        return (self.peers is not None and self.peer is not None and self.peer in self.peers.seen
+                and not self.peers.alive(self.peer))
+
+    def may_step(self, t_ns: int, wall_ns: int) -> bool:
+        if self._awaited(t_ns) is None:
+            self._end_wait(wall_ns)
+            return True
+        if self._lost():
+            self.ran_without += 1
+            self._end_wait(wall_ns)
+            return True
+        if self._waiting_since is None:           # a wait begins (it lasts until the node steps)
+            self._waiting_since = wall_ns
+            self.waits += 1
+        return False
+
+    def _end_wait(self, wall_ns: int) -> None:
+        if self._waiting_since is not None:
+            self.wait_ns += wall_ns - self._waiting_since
+            self._waiting_since = None
+
+    def status(self) -> dict:
+        n = self.name
+        return {f"{n}_waits": self.waits, f"{n}_wait_ms": self.wait_ns / 1e6, f"{n}_ran_without": self.ran_without}
+
+
+class FrameBarrier(_Barrier):
+    """The controller's side of the ``loop`` lockstep: no step at ``t`` while a frame that the
+    bench announced as available at or before ``t`` has not reached it as a boresight measurement
+    (accepted or not: the node then steps with what the in-process trial gives it), nor at or past
+    the bench's horizon (before it, no frame not yet announced can become available)."""
+
+    name = "frame"
+
+    def __init__(self, clock: FollowedClock, peers: Peers | None = None, peer: str | None = "camera") -> None:
+        super().__init__(peers, peer)
+        self.clock = clock
+        self._seen = -1
+
+    def on_input(self, topic: str, msg) -> None:
+        if topic == "camera/boresight" and msg.frame_seq > self._seen:
+            self._seen = msg.frame_seq
+
+    def _awaited(self, t_ns: int):
+        horizon = self.clock.horizon_ns
+        if horizon is None or t_ns >= horizon:
+            if self.peers is not None and not self.peers.alive("bench") and "bench" in self.peers.seen:
+                return None                       # the bench is gone: no more frames will come
+            return ("horizon", horizon)
+        return self.clock.first_frame_due(t_ns, self._seen)
+
+
+class CommandBarrier(_Barrier):
+    """The servo's side of the ``loop`` lockstep. In-process, at each tick the controller steps
+    before the servo, and the servo closes C_v on that tick's gyro sample with that tick's
+    velocity command. So a gyro sample of instant ``t`` waits for the velocity command of the
+    controller's tick at or before ``t``. A servo that joined a running rig (its first sample is
+    not the trial's first instant) does not wait for commands older than the first one it
+    receives: they were sent before it listened (and it must not act on them)."""
+
+    name = "command"
+
+    def __init__(self, period_ns: int, peers: Peers | None = None, peer: str | None = "controller") -> None:
+        super().__init__(peers, peer)
+        self.period_ns = period_ns
+        self._newest = -1
+        self._first: int | None = None
+        self._joined_at: int | None = None
+
+    def on_input(self, topic: str, msg) -> None:
+        if topic == "controller/velocity_cmd":
+            stamp = msg.header.stamp_ns
+            if self._first is None:
+                self._first = stamp
+            if stamp > self._newest:
+                self._newest = stamp
+
+    def _awaited(self, t_ns: int):
+        if self._joined_at is None:
+            self._joined_at = t_ns
+        tick = t_ns // self.period_ns * self.period_ns
+        if self._joined_at > 0 and (self._first is None or tick < self._first):
+            return None      # joined a running rig: nothing older than the first command is coming
+        return ("command", tick) if self._newest < tick else None
+
+
+def follower_clock(cfg, service: str = "") -> WallClock | FollowedClock:
+    """The clock of ``service`` (any but the bench; "" for a tool such as the trial runner), from
+    ``cfg.services``. In the ``loop`` lockstep each follower looks ahead of the newest tick by
+    what it may compute before the bench gets there: the controller up to two frames (its
+    barrier stops it at the first frame it lacks), the target its setpoint lead; the others not
+    at all (no follower runs ahead of what it waits for: no deadlock)."""
+    s = cfg.services
+    if s.clock == "wall":
+        return WallClock()
+    if s.lockstep == "loop":
+        lookahead = {"controller": round(2e9 / cfg.bench.frame_rate_hz), "target": s.target_lead_ns}.get(service, 0)
+        return FollowedClock(max_ahead_ns=0, lookahead_ns=lookahead)
+    # Ahead of the newest tick by at most one bench wake-up: a stalled bench stops time at once.
+    return FollowedClock(max_ahead_ns=round(1e9 / s.host_tick_hz))

@@ -49,7 +49,7 @@ class Periodic:
     period_ns: int
     max_catchup_ns: int = 1_000_000_000
     max_burst: int = 1000
-    next_ns: int | None = None
+    next_ns: int | None = None      # set it (e.g. 0: a trial's world starts at t = 0) to fix the first step
     overruns: int = 0
 
     def due(self, now_ns: int, wall_ns: int, inbox: dict[str, list], barrier: Barrier | None) -> list[int]:
@@ -105,13 +105,41 @@ class OnTrigger:
         return []
 
 
+@dataclass
+class OnEach:
+    """One step per input on ``trigger``, at the instant that input stands for (``time_of``: a
+    gyro frame's period from its CAN counter, a camera frame's availability on the bench's clock;
+    None: not known yet, wait), each step with that one input (:class:`HostCore` splits them):
+    exact lockstep's form of a sensor-triggered node. Anything ``urgent`` steps at once at
+    ``now`` (an e-stop, never held by a barrier)."""
+
+    trigger: str
+    time_of: Callable[[Any], int | None]
+    urgent: tuple[str, ...] = ()
+
+    def due(self, now_ns: int, wall_ns: int, inbox: dict[str, list], barrier: Barrier | None) -> list[int]:
+        steps = []
+        for sample in inbox.get(self.trigger, ()):
+            t = self.time_of(sample)
+            if t is None or (barrier is not None and not barrier.may_step(t, wall_ns)):
+                break
+            steps.append(t)
+        if not steps and any(inbox.get(t) for t in self.urgent):
+            return [now_ns]
+        return steps
+
+
 def plan_for(node: Node, trigger: str | None = None, urgent: tuple[str, ...] = (), trigger_timeout_ns: int = 10_000_000,
-             max_catchup_ns: int = 1_000_000_000) -> StepPlan:
-    """The step plan of ``node``: on a trigger topic if given, else periodic, else on input."""
+             max_catchup_ns: int = 1_000_000_000, time_of: Callable[[Any], int | None] | None = None,
+             first_ns: int | None = None) -> StepPlan:
+    """The step plan of ``node``: on each trigger input at its instant if ``time_of`` is given,
+    on a trigger topic, else periodic, else on input."""
+    if trigger is not None and time_of is not None:
+        return OnEach(trigger, time_of, tuple(urgent))
     if trigger is not None:
         return OnTrigger(trigger, tuple(urgent), trigger_timeout_ns)
     if node.period_ns:
-        return Periodic(node.period_ns, max_catchup_ns)
+        return Periodic(node.period_ns, max_catchup_ns, next_ns=first_ns)
     return OnInput()
 
 
@@ -134,10 +162,18 @@ class HostCore:
     that are due and returns what to write. Inputs that arrive between steps wait in the inbox for
     the next step: nothing is lost. A step that raises is counted (``step_errors``) and reported
     through ``on_step_error``; the host goes on.
+
+    Timed inputs (``release``: topic -> the instant a message becomes usable, e.g. a frame's
+    availability, a command's stamp) travel ahead of their time and are held until a step at or
+    after that instant, as the in-process scheduler would deliver them. Outputs on ``early``
+    topics are written at once even when they name a later delivery (the receiver releases them
+    by the time they carry); all others are held until ``deliver_ns``.
     """
 
     def __init__(self, node: Node, plan: StepPlan, barrier: Barrier | None = None,
-                 on_step_error: Callable[[int], None] | None = None) -> None:
+                 on_step_error: Callable[[int], None] | None = None,
+                 release: dict[str, Callable[[Any], int]] | None = None, early: frozenset[str] = frozenset(),
+                 max_hold_ns: int = 500_000_000) -> None:
         self.node = node
         self.plan = plan
         self.barrier = barrier
@@ -146,6 +182,14 @@ class HostCore:
         self._order = 0
         self.step_errors = 0
         self.on_step_error = on_step_error
+        self.release = release or {}
+        self.early = early
+        self._held: list[tuple[int, int, str, Any]] = []     # timed inputs not yet due
+        # A timed input more than this ahead of the newest time known is refused (a forged or
+        # broken stamp must not be acted on, late, seconds from now), counted in too_early.
+        self.max_hold_ns = max_hold_ns
+        self.too_early = 0
+        self._now: int | None = None
 
     # -- inputs -----------------------------------------------------------------------
     def offer(self, topic: str, msgs: list) -> None:
@@ -155,21 +199,47 @@ class HostCore:
             for msg in msgs:
                 self.barrier.on_input(topic, msg)
         box = self.inbox.get(topic)
-        if box is not None:
+        if box is None:
+            return
+        at = self.release.get(topic)
+        if at is None:
             box.extend(msgs)
+            return
+        for msg in msgs:
+            t = at(msg)
+            if self._now is not None and t - self._now > self.max_hold_ns:
+                self.too_early += 1
+                continue
+            self._order += 1
+            heapq.heappush(self._held, (t, self._order, topic, msg))
+
+    def _release(self, t_ns: int) -> None:
+        held = self._held
+        while held and held[0][0] <= t_ns:
+            _, _, topic, msg = heapq.heappop(held)
+            self.inbox[topic].append(msg)
 
     # -- steps ------------------------------------------------------------------------
     def update(self, now_ns: int, wall_ns: int) -> Update:
+        self._now = now_ns
         res = Update(self.due_outputs(now_ns))
+        split = self.plan.trigger if isinstance(self.plan, OnEach) else None
         for t in self.plan.due(now_ns, wall_ns, self.inbox, self.barrier):
-            self._take(now_ns, self._step(t), res.outs)
+            self._release(t)
+            self._take(now_ns, self._step(t, split), res.outs)
             res.steps.append(t)
             if self.barrier is not None:
                 self.barrier.stepped(t)
         return res
 
-    def _step(self, t_ns: int) -> list[Out]:
-        inbox, self.inbox = self.inbox, {t: [] for t in self.inbox}
+    def _step(self, t_ns: int, split: str | None = None) -> list[Out]:
+        if split is not None and len(self.inbox[split]) > 1:
+            # One trigger input per step (OnEach): this step takes the oldest, the rest wait.
+            inbox = {t: ([] if t == split else v) for t, v in self.inbox.items()}
+            inbox[split] = [self.inbox[split].pop(0)]
+            self.inbox = {t: ([] if t != split else self.inbox[split]) for t in self.inbox}
+        else:
+            inbox, self.inbox = self.inbox, {t: [] for t in self.inbox}
         try:
             return self.node.step(t_ns, inbox) or []
         except Exception:  # noqa: BLE001 - a service must outlive one bad step (counted, reported)
@@ -180,7 +250,7 @@ class HostCore:
 
     def _take(self, now_ns: int, outs: list[Out], into: list[Out]) -> None:
         for out in outs:
-            if out.deliver_ns is not None and out.deliver_ns > now_ns:
+            if out.deliver_ns is not None and out.deliver_ns > now_ns and out.topic not in self.early:
                 self._order += 1
                 heapq.heappush(self._pending, (out.deliver_ns, self._order, out))
             else:

@@ -47,18 +47,62 @@ from rig.signals.metrics import Signals, TrialMetrics, concat_blocks, trial_metr
 
 @dataclass
 class DistributedResult:
-    metrics: TrialMetrics
+    metrics: TrialMetrics | None
     out: Path
     recorder: dict
     wall_s: float
-    truth: Signals
+    truth: Signals | None
     origin_ns: int
+    verdict: str = "completed"          # completed | aborted
+    reason: str = ""                    # why it was aborted (which service, what, when)
+    rig_id: str = ""
+    sim_s: float = 0.0                  # virtual time the trial ran
+
+    @property
+    def completed(self) -> bool:
+        return self.verdict == "completed"
 
 
-def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float) -> None:
+class TrialWatch:
+    """The trial runner's decisions, pure: given what it saw (the rig's time, services that lost
+    their liveliness token or whose process gave up), is the trial done, going on, or aborted,
+    and why. The runner polls it; the reason names the service and the virtual time."""
+
+    def __init__(self, services: list[str], origin_ns: int, duration_ns: int) -> None:
+        self.services = set(services)
+        self.origin_ns = origin_ns
+        self.end_ns = origin_ns + duration_ns
+        self.reason: str | None = None
+
+    def lost(self, service: str, t_ns: int | None) -> None:
+        if service in self.services and self.reason is None:
+            at = "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
+            self.reason = f"{service} lost (its liveliness token went){at}"
+
+    def failed(self, services: list[str], t_ns: int | None) -> None:
+        if services and self.reason is None:
+            at = "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
+            self.reason = f"service(s) failed and were not restarted: {', '.join(services)}{at}"
+
+    def state(self, t_ns: int | None) -> str:
+        if self.reason is not None:
+            return "aborted"
+        if t_ns is not None and t_ns >= self.end_ns:
+            return "done"
+        return "running"
+
+
+def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float, sup=None) -> None:
+    """Until every one of ``names`` has its liveliness token; a service whose process gave up
+    (``sup``) or the timeout (a bound for a machine that cannot start them at all) is an error."""
     deadline = time.monotonic() + timeout
     missing = set(names)
     while time.monotonic() < deadline:
+        if sup is not None:
+            failed = sup.poll()
+            if failed:
+                raise ConfigError(f"service(s) exited while starting: {', '.join(failed)} (see their logs; "
+                                  "--log-dir DIR keeps them)")
         live = {service_of_token(str(r.ok.key_expr)) for r in
                 session.liveliness().get(liveliness_key(rig_id), timeout=1.0) if r.ok}
         missing = set(names) - live
@@ -92,80 +136,134 @@ def _event(kind: m.EventKind, seq: int, text: str, extra: dict, t: int) -> tuple
     return t, msg.SerializeToString()
 
 
+def ad_hoc_rig(cfg):
+    """The config of an ad-hoc trial's own rig: its own rig id, free loopback ports and CAN bus
+    (two trials, or a trial and `rig up`, side by side on one machine never meet), and the trial
+    mode (on the bench's clock: the world holds at t = 0 until TRIAL_START, stops at the end)."""
+    import os
+    import secrets
+
+    from rig.hosts.session import BASE_PORT, free_port_plan, plan_is_free
+
+    s = cfg.services
+    base = s.base_port
+    if base == BASE_PORT:
+        base = free_port_plan()
+    elif not plan_is_free(base):
+        raise ConfigError(f"services.base_port = {base}: the ports of that plan are in use (another rig on this "
+                          f"machine; `rig status --set services.base_port={base}` shows it); leave base_port unset "
+                          "for free ports")
+    rig_id = cfg.rig_id if cfg.rig_id != "sim" else f"trial-{os.getpid()}-{secrets.token_hex(2)}"
+    return dataclasses.replace(cfg, rig_id=rig_id, services=dataclasses.replace(
+        s, base_port=base, can_channel=f"{s.can_channel}-{rig_id}", mode="trial"))
+
+
 def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_config: str | None = None,
                     log_dir: Path | None = None, progress: Callable[[float, float], None] | None = None,
                     during: Callable[[float, object], None] | None = None) -> DistributedResult:
-    """Run ``prep`` across the services; ``during(t, supervisor)`` is called every 0.1 s (tests use it
-    to kill a service mid-trial)."""
+    """Run ``prep`` across the services: start them (their own rig, unless ``attach``) or use
+    running ones, record, run the trial's duration on the rig's clock, and say how it ended.
+
+    A service that loses its liveliness token or gives up ends the trial: the rig goes safe on its
+    own rules, the log gets a TRIAL_STOP with the verdict ``aborted`` and the reason, and the
+    result says so (``rig trial`` exits 3). ``during(t, supervisor)`` is called every 0.1 s (tests
+    use it to inject service faults)."""
     from rig.hosts.supervisor import Supervisor
 
     cfg = prep.cfg
     check_names(cfg.services)
-    rig_id = cfg.rig_id
+    run_cfg = cfg if (attach or zenoh_config) else ad_hoc_rig(cfg)
+    rig_id = run_cfg.rig_id
+    exact = run_cfg.services.exact and run_cfg.services.mode == "trial"
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
-    names = services_for(cfg)
+    names = services_for(run_cfg)
     sup = None
     recording = False
     tmp = tempfile.TemporaryDirectory(prefix="rig-trial-")
     t_wall = time.perf_counter()
     session = None
     clock = None
+    pub = None
+    watch: TrialWatch | None = None
+    summary: dict = {}
+    origin = 0
     try:
         if not attach:
             config = Path(tmp.name) / "rig.toml"
-            config.write_text(to_toml(cfg))
+            config.write_text(to_toml(run_cfg))
             sup = Supervisor(names, config, rig_id, zenoh_config, out.parent, log_dir, echo=False)
             sup.start()
-        session = open_session(client_config(zenoh_config, cfg.services.base_port))
-        clock = follower_clock(cfg)
+        session = open_session(client_config(zenoh_config, run_cfg.services.base_port))
+        clock = follower_clock(run_cfg)
         # The trial's times are the rig's clock (the virtual bench's follows its ticks).
-        clock.attach(ZenohTransport(session, rig_id), None, None)
-        wait_live(session, rig_id, names, timeout=30.0)
-        wait_clock(clock, rig_id, timeout=10.0)
+        transport = ZenohTransport(session, rig_id)
+        clock.attach(transport, None, None)
+        # Services started here are waited for as long as their processes run (a loaded machine
+        # starts six interpreters slowly); running ones we attach to answer within seconds.
+        wait_live(session, rig_id, names, timeout=600.0 if sup is not None else 30.0, sup=sup)
+        lost: list[str] = []
+        transport.watch(lambda service, alive: None if alive else lost.append(service))
+        if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
+            wait_clock(clock, rig_id, timeout=120.0)
         meta = trial_metadata(prep)
         meta["trial"]["mode"] = "distributed"
+        meta["distributed"] = {"rig_id": rig_id, "base_port": str(run_cfg.services.base_port),
+                               "lockstep": run_cfg.services.lockstep if run_cfg.services.clock == "bench" else "off",
+                               "clock": run_cfg.services.clock, "services": json.dumps(names)}
         started = recorder_call(session, rig_id, "start", {"file": out.name, "metadata": meta})
         if not started.get("ok"):
             raise ConfigError(f"recorder refused to start: {started}")
         recording = True
         if attach:   # the recorder writes into its own folder; read it from there (same machine or share)
             out = Path(started["file"])
-        time.sleep(0.5)   # let every loop run before the target moves
         pub = session.declare_publisher(key(rig_id, EVENTS), congestion_control=zenoh.CongestionControl.BLOCK)
-        origin, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
-                                                                         "seed": cfg.seed}, clock.now())
+        if not exact:
+            time.sleep(0.5)   # let every loop run before the target moves
+        # In exact lockstep the world waits at t = 0 for this event (the bench's run gate).
+        origin = 0 if exact else clock.now()
+        _, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
+                                                                    "seed": cfg.seed}, origin)
         pub.put(data)
-        end = origin + int(cfg.duration_s * 1e9)
+        watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9))
         next_report = time.monotonic()
-        last_t, last_moved = origin, time.monotonic()
-        while (t_now := clock.now()) < end:
-            time.sleep(0.1)
-            if t_now > last_t:
-                last_t, last_moved = t_now, time.monotonic()
-            elif time.monotonic() - last_moved > 10.0:
-                raise ConfigError(f"the bench clock of rig {rig_id!r} stopped for 10 s (is the bench service up?)")
-            elapsed = (clock.now() - origin) * 1e-9
+        while True:
+            t_now = clock.now()
+            for service in lost:
+                watch.lost(service, t_now)
+            lost.clear()
+            if sup is not None:
+                watch.failed(sup.poll(), t_now)
+            state = watch.state(t_now)
+            if state != "running":
+                break
+            time.sleep(0.05)
+            elapsed = ((clock.now() or origin) - origin) * 1e-9
             if during is not None:
                 during(elapsed, sup)
             if progress is not None and time.monotonic() >= next_report:
                 progress(min(elapsed, cfg.duration_s), cfg.duration_s)
                 next_report += 1.0
-            if sup is not None:
-                failed = sup.poll()
-                if failed and during is None:
-                    raise ConfigError(f"service(s) failed during the trial: {', '.join(failed)}")
-        _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop", {}, clock.now())
+        verdict = "completed" if watch.reason is None else "aborted"
+        t_stop = clock.now() or watch.end_ns
+        _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop" if verdict == "completed" else "trial aborted",
+                         {"verdict": verdict, "reason": watch.reason or ""}, min(t_stop, watch.end_ns))
         pub.put(data)
-        time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
+        if sup is not None:
+            # Producers first: on SIGTERM they flush their partial blocks, which the recorder still
+            # records; then the file is finished.
+            sup.stop(only=[n for n in names if n != "recorder"])
+        else:
+            time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
         summary = recorder_call(session, rig_id, "stop")
         recording = False
     finally:
         if session is not None:
             if recording:  # interrupted: stop the target and finish the file anyway, best effort
                 try:
-                    session.put(key(rig_id, EVENTS),
-                                _event(m.EventKind.TRIAL_STOP, 1, "trial aborted", {}, (clock and clock.now()) or time.time_ns())[1])
+                    session.put(key(rig_id, EVENTS), _event(
+                        m.EventKind.TRIAL_STOP, 1, "trial aborted", {"verdict": "aborted", "reason": "interrupted"},
+                        (clock and clock.now()) or 0)[1])
                     recorder_call(session, rig_id, "stop", timeout=3.0)
                 except Exception:  # noqa: BLE001 - already failing; the original error is what counts
                     pass
@@ -174,8 +272,12 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup.stop()
         tmp.cleanup()
     wall = time.perf_counter() - t_wall
+    reason = watch.reason if watch is not None else "interrupted"
+    verdict = "completed" if reason is None else "aborted"
     log = read_messages(out, {"bench/truth"})
     if not log.messages.get("bench/truth"):
+        if verdict == "aborted":
+            return DistributedResult(None, out, summary, wall, None, origin, verdict, reason or "", rig_id)
         raise ConfigError(f"{out}: the recorder's log has no bench/truth (is the bench service running, and "
                           f"is this the recorder's file?)")
     truth = concat_blocks(log.messages["bench/truth"])
@@ -184,8 +286,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     keep = (shifted.t >= 0) & (shifted.t < cfg.duration_s)   # not the return to zero after TRIAL_STOP
     shifted = Signals(shifted.t[keep], {k: v[keep] for k, v in shifted.values.items()})
     freqs = prep.waveform.frequencies()
-    metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s)
-    return DistributedResult(metrics, out, summary, wall, shifted, origin)
+    metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s) if len(shifted.t) else None
+    sim_s = float(shifted.t[-1]) if len(shifted.t) else 0.0
+    return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s)
 
 
 def distributed_defaults(cfg, quiet: bool = False):

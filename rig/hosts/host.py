@@ -41,8 +41,19 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from rig.core import messages as m
+from rig.core.faults import FaultCounter
 from rig.core.node import Link, Out
-from rig.core.topics import BULK, CLOCK, REALTIME, STATUS, WIRE, key, liveliness_key
+from rig.core.topics import (
+    BULK,
+    CLOCK,
+    FAULTS,
+    REALTIME,
+    STATUS,
+    WIRE,
+    key,
+    liveliness_key,
+    service_of_token,
+)
 from rig.hosts.core import Every, HostCore, WakeGrid
 
 log = logging.getLogger("rig.host")
@@ -54,6 +65,10 @@ class Transport(Protocol):
     def put(self, topic: str, data: bytes) -> None: ...
     def subscribe(self, topic: str, on_payload: Callable[[str, bytes], None]) -> Any: ...
     def token(self, service: str) -> Any: ...
+    def watch(self, on_change: Callable[[str, bool], None]) -> Any:
+        """``on_change(service, alive)`` for every service's liveliness token of the rig (those
+        alive now included)."""
+        ...
     def close(self) -> None: ...
 
 
@@ -87,12 +102,13 @@ class ZenohTransport:
     is the exception: the next one replaces it, and it must never back-pressure the bench.
     """
 
-    def __init__(self, session, rig_id: str) -> None:
+    def __init__(self, session, rig_id: str, droppable: frozenset[str] = frozenset({CLOCK.name})) -> None:
         import zenoh
 
         self._z = zenoh
         self.session = session
         self.rig_id = rig_id
+        self.droppable = droppable      # in lockstep nothing is: every tick announces what comes
         self._pubs: dict[str, Any] = {}
         self._decl: list[Any] = []
 
@@ -100,7 +116,7 @@ class ZenohTransport:
         pub = self._pubs.get(topic)
         if pub is None:
             z = self._z
-            cc = z.CongestionControl.DROP if topic == CLOCK.name else z.CongestionControl.BLOCK
+            cc = z.CongestionControl.DROP if topic in self.droppable else z.CongestionControl.BLOCK
             prio = (z.Priority.REAL_TIME if topic in REALTIME else z.Priority.DATA_LOW if topic in BULK
                     else z.Priority.DATA)
             pub = self.session.declare_publisher(key(self.rig_id, topic), congestion_control=cc,
@@ -122,6 +138,15 @@ class ZenohTransport:
         tok = self.session.liveliness().declare_token(liveliness_key(self.rig_id, service))
         self._decl.append(tok)
         return tok
+
+    def watch(self, on_change: Callable[[str, bool], None]):
+        put = self._z.SampleKind.PUT
+
+        def on_sample(sample) -> None:
+            on_change(service_of_token(str(sample.key_expr)), sample.kind == put)
+        sub = self.session.liveliness().declare_subscriber(liveliness_key(self.rig_id), on_sample, history=True)
+        self._decl.append(sub)
+        return sub
 
     def close(self) -> None:
         for d in self._decl:
@@ -168,7 +193,7 @@ class ServiceHost:
 
     def __init__(self, service: str, core: HostCore, clock: Timebase, transport: Transport, tick_hz: float,
                  links: dict[str, Link] | None = None, notifier=None, probes: Probes | None = None,
-                 wall: Callable[[], int] = time.time_ns) -> None:
+                 wall: Callable[[], int] = time.time_ns, peers=None) -> None:
         self.service = service
         self.core = core
         self.node = core.node
@@ -189,6 +214,13 @@ class ServiceHost:
         self._node_now = 0
         self.grid: WakeGrid | None = None
         core.on_step_error = self._step_failed
+        # The rig's other services by their liveliness (rig.hosts.clock.Peers): who this one waits
+        # for; a lost one is reported as a Fault of this service.
+        self.peers = peers
+        self.faults = FaultCounter(service)
+        self._lost: deque[str] = deque()
+        if peers is not None:
+            peers.on_lost = self._peer_lost
 
     # -- wiring -----------------------------------------------------------------------
     def _declare(self) -> None:
@@ -202,7 +234,23 @@ class ServiceHost:
         self.clock.attach(self.transport, self.wake if self.core.barrier is not None else None, self._undecodable)
         for link in self.links.values():
             link.wake_on(self.wake)
+        if self.peers is not None:
+            self.transport.watch(self.peers.on_change)
         self.transport.token(self.service)
+
+    def _peer_lost(self, service: str) -> None:
+        """On the transport's thread: noted, reported from the loop."""
+        self._lost.append(service)
+        self.wake.set()
+
+    def _report_lost(self, now: int) -> None:
+        while self._lost:
+            service = self._lost.popleft()
+            log.error("%s: lost %s (its liveliness token is gone)", self.service, service)
+            out = self.faults.record(now, f"peer_lost:{service}", f"{service} lost (liveliness token gone)",
+                                     m.Severity.ERROR)
+            if out is not None:
+                self.transport.put(FAULTS.name, out.msg.SerializeToString())
 
     def _enqueue(self, q: deque):
         """A callback on the transport's thread: copy the payload into the topic's queue and wake
@@ -278,6 +326,10 @@ class ServiceHost:
         extra.update(self.clock.status())
         if self.core.barrier is not None:
             extra.update(self.core.barrier.status())
+        if self.peers is not None:
+            extra.update(self.peers.status())
+        if self.core.too_early:
+            extra["inputs_too_early"] = self.core.too_early
         if st.clock_latency_us:   # on the rig's clock (the same as the wall's on real hardware)
             extra["latency_clock_p50_us"] = st.percentile(st.clock_latency_us, 50)
             extra["latency_clock_p99_us"] = st.percentile(st.clock_latency_us, 99)
@@ -331,7 +383,7 @@ class ServiceHost:
                 early = grid.early(wall)
                 if not early:
                     self.stats.lateness_us.append(grid.lateness_ns(wall) / 1e3)
-                now = self.clock.wake_time(wall, lambda t: self._read(t or self._node_now or wall, wall))
+                now = self.clock.wake_time(wall, lambda t: self._read(self._node_now if t is None else t, wall))
                 stepped = False
                 if now is None:   # following the bench's clock, and no tick yet: nothing may step
                     if waiting.due(wall):
@@ -340,6 +392,8 @@ class ServiceHost:
                                     key(getattr(self.transport, "rig_id", "?"), CLOCK.name))
                 else:
                     self._node_now = now
+                    if self._lost:
+                        self._report_lost(now)
                     res = self.core.update(now, wall)
                     self.write(now, res.outs)
                     stepped = res.stepped

@@ -24,6 +24,44 @@ from rig.nodes.graph import NAMES as SERVICES
 CAN_PORT_OFFSET = 20   # the CAN-over-Zenoh bus of the default loopback rig: its own port plan
 
 
+def port_plan(base_port: int) -> list[int]:
+    """Every port the default loopback rig on ``base_port`` listens on: one per service, and the
+    CAN-over-Zenoh bus's one per CAN member at ``base_port + 20``."""
+    return ([base_port + i for i in range(len(SERVICES))]
+            + [base_port + CAN_PORT_OFFSET + SERVICES.index(s) for s in CAN_MEMBERS])
+
+
+def plan_is_free(base_port: int) -> bool:
+    """Whether every port of the plan can be bound on loopback now."""
+    import socket
+
+    for port in port_plan(base_port):
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+def free_port_plan(tries: int = 50) -> int:
+    """A base port whose whole plan is free now (an ad-hoc rig's own ports, beside any other)."""
+    import random
+    import socket
+
+    for _ in range(tries):
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            base = sock.getsockname()[1]
+        base = min(base, 65000 - 40) if base > 65000 - 40 else base
+        if plan_is_free(base):
+            return base
+        base = random.randrange(20000, 60000)
+        if plan_is_free(base):
+            return base
+    raise ConfigError("no free loopback port plan for an ad-hoc rig (tried 50)")
+
+
 def default_config_text() -> str:
     return resources.files("rig").joinpath("zenoh/default.json5").read_text()
 

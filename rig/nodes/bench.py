@@ -149,7 +149,9 @@ class Bench:
         deliver = max(t_ns, stamp + delay)
         seq = self.frame_seq
         self.frame_seq += 1
-        self.last_frame = (seq, deliver)
+        # The physics tick it is delivered at (in-process, the scheduler's first tick >= deliver).
+        available = -(-deliver // self.period_ns) * self.period_ns
+        self.last_frame = (seq, available)
         if self.camera is None:
             cx, cy = self.optics.to_px(ex, ey)
             msg = m.BoresightError(header=m.header(stamp, seq, self.source + ".ideal_camera"), ex=ex, ey=ey,
@@ -158,7 +160,18 @@ class Bench:
         else:
             cx, cy = self.optics.to_px(ex, ey)
             image = self.camera.render(cx, cy)
-            outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, image), deliver))
+            outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, image, available), deliver))
+
+    def delivery_horizon(self, t_ns: int) -> int:
+        """No frame not yet exposed at ``t_ns`` becomes available before this instant: the next
+        frame instant's delivery when the delay is fixed, the instant itself with jitter (a
+        delivery is never before the exposure ends)."""
+        nxt = (t_ns // self.frame_ns + 1) * self.frame_ns
+        if self.jitter_ns:
+            return nxt
+        stamp = nxt - ((self.exposure_ticks - 1) * self.period_ns) // 2
+        deliver = max(nxt, stamp + self.delay_ns)
+        return -(-deliver // self.period_ns) * self.period_ns
 
     def finish(self, t_ns: int) -> list[Out]:
         block = self.truth.flush()

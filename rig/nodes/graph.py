@@ -78,10 +78,14 @@ def _target(d: RigDesign, as_service: bool) -> Node:
     from rig.nodes.target import Target
 
     cfg = d.cfg
-    # As a service it idles until TRIAL_START and sends each setpoint ahead of its time (the
-    # virtual target mirror buffers them); in-process it plays from t = 0 exactly on time.
-    return Target(d.waveform, cfg.bench.physics_rate_hz, cfg.log.block_s, wait_for_start=as_service,
-                  lead_ns=cfg.services.target_lead_ns if as_service else 0)
+    s = cfg.services
+    # In-process it plays from t = 0 exactly on time; so does a service started for one trial in
+    # exact lockstep (its clock runs the lead ahead of the bench's). A standing rig's target idles
+    # until TRIAL_START; without exact lockstep it computes each block the lead ahead of its time
+    # (the virtual target mirror buffers the setpoints by their slot).
+    return Target(d.waveform, cfg.bench.physics_rate_hz, cfg.log.block_s,
+                  wait_for_start=as_service and not (s.exact and s.mode == "trial"),
+                  lead_ns=s.target_lead_ns if as_service and not s.exact else 0)
 
 
 def _camera(d: RigDesign, as_service: bool) -> Node:
