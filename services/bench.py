@@ -20,13 +20,13 @@ from rig.hosts.clock import (
     AnswerGate,
     BenchClock,
     CoverageGate,
-    Peers,
     RunGate,
     WallClock,
 )
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
 from services.common import ServiceContext, can_port, core, host, trial_world
+from services.common import peers as service_peers
 
 MAX_GAP_NS = 5_000_000     # away longer than this (descheduled): the plant pauses with the process
 TICK_EVERY_NS = 10_000_000  # exact lockstep: a clock tick every 10 ms of virtual time (and at each frame)
@@ -44,7 +44,7 @@ def build(ctx: ServiceContext) -> ServiceHost:
     lockstep = s.lockstep if s.clock == "bench" else "off"
     exact = s.exact
     period_ns = round(1e9 / s.host_tick_hz)
-    peers = Peers()
+    peers = service_peers(ctx)
     # The plant takes no step while the last gyro sample is unanswered by a motor command (no
     # grace: one step per answer): in-process, the drive computed from gyro(t) acts over [t, t + T].
     servo_gate = AnswerGate("servo", grace_ns=0, peers=peers) if lockstep in ("servo", "loop") else None
@@ -52,7 +52,6 @@ def build(ctx: ServiceContext) -> ServiceHost:
                             max_lead_ns=s.target_lead_ns)
     gates: list = [servo_gate] if servo_gate else []
     run = None
-    coverage = None
     if exact:
         # Exact lockstep: the target's setpoints must cover the period the plant steps over, and
         # a trial's services hold at t = 0 until TRIAL_START and stop at its end.
@@ -64,7 +63,7 @@ def build(ctx: ServiceContext) -> ServiceHost:
     # Frames (and the ideal camera's boresight errors) travel at once in exact lockstep, carrying
     # the instant they become available; the receivers release them then.
     early = frozenset({LINK_FRAME.name, BORESIGHT.name}) if exact else frozenset()
-    c = core(node, coverage, max_catchup_s=MAX_GAP_NS / 1e9, early=early, from_zero=trial_world(ctx))
+    c = core(node, max_catchup_s=MAX_GAP_NS / 1e9, early=early, from_zero=trial_world(ctx))
     if s.clock == "bench":
         # In lockstep, one wake-up period of virtual time per wake-up (= the servo's period: one
         # gyro sample each); with "loop", ticks announce each frame and the horizon before which

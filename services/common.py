@@ -71,6 +71,15 @@ def trial_world(ctx: ServiceContext) -> bool:
     return s.exact and s.mode == "trial"
 
 
+def peers(ctx: ServiceContext) -> Peers:
+    """The rig's other services as this one sees them: in a trial's world every service of the
+    trial is expected (waited for before it has announced itself); a standing rig runs without
+    what it does not have."""
+    from rig.nodes.graph import services_for
+
+    return Peers(expected=tuple(services_for(ctx.cfg)) if trial_world(ctx) else ())
+
+
 def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Link] | None = None, *, clock=None,
          tick_hz: float | None = None, probes: Probes | None = None, peers: Peers | None = None) -> ServiceHost:
     """The service's host: its node (or a prepared core), the rig's clock (a follower of the

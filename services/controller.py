@@ -8,17 +8,18 @@ released to the node at the instant each frame becomes available."""
 from __future__ import annotations
 
 from rig.core.topics import BORESIGHT
-from rig.hosts.clock import FrameBarrier, Peers, follower_clock
+from rig.hosts.clock import FrameBarrier, follower_clock
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
 from services.common import ServiceContext, core, host, trial_world
+from services.common import peers as service_peers
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
     cfg = ctx.cfg
     node = service_node(ctx.design, "controller")
     clock = follower_clock(cfg, "controller")
-    peers = Peers()
+    peers = service_peers(ctx)
     if cfg.services.exact:
         # The boresight errors come from the camera service, or from the bench with the ideal camera.
         source = "camera" if cfg.bench.camera.backend == "synthetic" else "bench"

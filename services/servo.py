@@ -13,10 +13,11 @@ import time
 from drivers.can.links import CanInput, CanOutput
 from rig.core.config import ConfigError
 from rig.core.topics import ESTOP, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
-from rig.hosts.clock import CommandBarrier, FollowedClock, Peers, follower_clock
+from rig.hosts.clock import CommandBarrier, FollowedClock, follower_clock
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
 from services.common import ServiceContext, can_port, core, host
+from services.common import peers as service_peers
 
 
 def counter_instant(clock: FollowedClock, period_ns: int):
@@ -62,7 +63,7 @@ def build(ctx: ServiceContext) -> ServiceHost:
         return None
 
     clock = follower_clock(cfg, "servo")
-    peers = Peers()
+    peers = service_peers(ctx)
     if exact:
         barrier = CommandBarrier(round(1e9 / cfg.controller.rate_hz), peers)
         c = core(node, barrier, trigger=LINK_GYRO.name, urgent=(ESTOP.name,),

@@ -1,13 +1,23 @@
-"""The rig's clocks (rig/clock.py): the virtual bench's pausing clock, its followers, the lockstep gates."""
+"""The rig's clocks (rig/hosts/clock.py): the virtual bench's pausing clock and its ticks, its
+followers, and the lockstep gates and barriers, all on plain numbers (no Zenoh, no real time)."""
 
 from __future__ import annotations
 
 import pytest
 
+from rig.core import messages as m
 from rig.core.config import ConfigError, load_config
 from rig.hosts import clock as rc
 
 MS = 1_000_000
+
+
+def _cmd(stamp):
+    return m.VelocityCommand(header=m.header(stamp, 0, "controller"))
+
+
+def _bore(seq):
+    return m.BoresightError(frame_seq=seq)
 
 
 def test_bench_clock_runs_with_the_wall_and_pauses_through_a_stall():
@@ -22,7 +32,9 @@ def test_bench_clock_runs_with_the_wall_and_pauses_through_a_stall():
 
 
 def test_bench_clock_holds_while_a_gate_is_closed_and_counts_the_hold_against_it():
-    servo, frame = rc.AnswerGate("servo", grace_ns=0), rc.AnswerGate("frame", grace_ns=0)
+    peers = rc.Peers()
+    peers.on_change("servo", True)
+    servo, frame = rc.AnswerGate("servo", peers=peers), rc.AnswerGate("frame")
     c = rc.BenchClock(max_gap_ns=5 * MS, gates=(servo, frame))
     c.advance(0)
     c.advance(1 * MS)
@@ -34,18 +46,69 @@ def test_bench_clock_holds_while_a_gate_is_closed_and_counts_the_hold_against_it
     assert c.status()["frame_hold_ms"] == 2.0 and c.status()["servo_hold_ms"] == 0.0
 
 
-def test_answer_gate_holds_an_unanswered_sample_after_the_grace_and_gives_up_on_a_silent_peer():
-    g = rc.AnswerGate("servo", grace_ns=1_500_000, give_up_ns=250 * MS)
-    assert g(0)
-    g.sent(10 * MS)
-    g.sent(11 * MS)               # the oldest unanswered sample counts
-    assert g(11 * MS) and not g(12 * MS)
-    g.answered()
-    assert g(12 * MS)
-    g.sent(20 * MS)
-    assert not g(200 * MS)
-    assert g(271 * MS) and g(300 * MS)    # no servo on the bus: run free, counted once
-    assert g.gave_up == 1
+def test_an_alive_servo_is_waited_for_however_long_and_a_lost_one_not_at_all():
+    peers = rc.Peers()
+    peers.on_change("servo", True)
+    g = rc.AnswerGate("servo", grace_ns=0, peers=peers)
+    assert g(1 * MS, 0)
+    g.sent(10 * MS, counter=7)
+    assert not g(1 * MS, 11 * MS) and not g(1 * MS, 3_600_000 * MS)    # an hour: still waited for
+    g.answered(counter=6)                                               # a stale answer does not count
+    assert not g(1 * MS, 3_600_001 * MS)
+    g.answered(counter=7)
+    assert g(1 * MS, 3_600_002 * MS)
+    g.sent(20 * MS, counter=8)
+    peers.on_change("servo", False)                                    # its liveliness token went
+    assert g(1 * MS, 21 * MS) and g.ran_without == 1 and peers.lost["servo"] == 1
+
+
+def test_the_bench_waits_until_the_targets_setpoints_cover_the_period_unless_the_target_is_lost():
+    peers = rc.Peers()
+    peers.on_change("target", True)
+    covered = {"t": None}
+    g = rc.CoverageGate("target", lambda: covered["t"], peers)
+    assert not g(0, 0) and not g.may_step(0, 0)
+    covered["t"] = 4 * MS
+    assert g(4 * MS, 0) and not g(5 * MS, 0)
+    peers.on_change("target", False)
+    assert g(5 * MS, 0)
+
+
+def test_a_trials_world_begins_at_zero_on_start_and_stops_at_its_end():
+    run = rc.RunGate(end_ns=3 * MS)
+    c = rc.BenchClock(gates=(run,), step_ns=1 * MS, start=run.started.is_set)
+    assert c.advance(1000 * MS) is None and c.now() is None
+    assert c.after_wake(0, 1000 * MS, stepped=False, early=False) is None   # no tick before time begins
+    run.start()
+    assert [c.advance(w * MS) for w in range(1001, 1007)] == [0, 1 * MS, 2 * MS, 3 * MS, 3 * MS, 3 * MS]
+    assert run.holds == 2
+
+
+def test_stepped_bench_clock_advances_whole_periods_from_zero_whatever_the_wake_ups_did():
+    c = rc.BenchClock(max_gap_ns=5 * MS, step_ns=1 * MS)
+    assert c.advance(1000 * MS + 300_000) == 0                   # starts at 0
+    assert c.advance(1001 * MS + 900_000) == 1 * MS              # a late wake-up: one period, no more
+    assert c.advance(1002 * MS + 100_000) == 2 * MS              # an early one: one period too
+    assert c.advance(1020 * MS) == 2 * MS and c.stalls == 1      # away 18 ms: paused
+    assert c.behind_ns == 600_000
+
+
+def test_the_bench_ticks_every_ten_ms_at_each_new_frame_and_now_and_then_while_holding():
+    frame = {"f": (0, 20 * MS)}
+    c = rc.BenchClock(step_ns=1 * MS, announce=lambda: frame["f"], horizon=lambda t: t + 40 * MS,
+                      tick_every_ns=10 * MS, idle_tick_ns=50 * MS, epoch=99)
+    ticks = []
+    for i in range(30):
+        t = c.advance(i * MS)
+        if i == 21:
+            frame["f"] = (1, 40 * MS)
+        tick = c.after_wake(t, i * MS, stepped=True, early=False)
+        if tick is not None:
+            ticks.append(tick)
+    assert [k.header.stamp_ns // MS for k in ticks] == [0, 10, 20, 21]   # 21: frame 1's announcement
+    assert ticks[-1].next_frame_seq == 1 and ticks[-1].horizon_ns == 61 * MS and ticks[-1].epoch == 99
+    assert c.after_wake(29 * MS, 40 * MS, stepped=False, early=False) is None       # holding: not yet
+    assert c.after_wake(29 * MS, 80 * MS, stepped=False, early=False) is not None   # 50 ms of wall later
 
 
 def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back():
@@ -63,59 +126,75 @@ def test_followed_clock_extrapolates_at_most_max_ahead_and_never_goes_back():
     assert c.to_wall(499 * MS) == 499 * MS + 7 * MS   # older than the history: the oldest pause known
 
 
+def test_a_follower_in_lockstep_looks_ahead_of_the_newest_tick_by_its_lookahead_only():
+    c = rc.FollowedClock(max_ahead_ns=0, lookahead_ns=40 * MS, wall=lambda: 10**12)
+    c.on_tick(100 * MS, 0)
+    assert c.now() == 140 * MS and c.tick_time() == 100 * MS
+
+
+def test_a_follower_rejects_a_tick_that_jumps_and_follows_a_restarted_bench():
+    c = rc.FollowedClock(max_ahead_ns=0, lookahead_ns=0, max_jump_ns=1000 * MS)
+    assert c.on_tick(100 * MS, 0, epoch=1)
+    assert not c.on_tick(99 * MS, 0, epoch=1)                 # backwards
+    assert not c.on_tick(100 * MS + 3_600_000 * MS, 0, epoch=1)   # a forged tick an hour ahead
+    assert c.now() == 100 * MS and c.rejected == 2
+    assert c.on_tick(200 * MS, 0, epoch=1) and c.now() == 200 * MS
+    assert c.on_tick(5 * MS, 0, epoch=2)                      # a new bench: its own time base
+    assert c.now() == 5 * MS and c.restarts == 1
+
+
 def test_services_clock_is_validated_and_selects_the_followers_clock():
-    assert isinstance(rc.follower_clock(load_config(environ={})), rc.FollowedClock)
+    cfg = load_config(environ={})
+    assert isinstance(rc.follower_clock(cfg, "servo"), rc.FollowedClock)
+    assert rc.follower_clock(cfg, "controller").lookahead_ns == 40 * MS      # two frames
+    assert rc.follower_clock(cfg, "target").lookahead_ns == cfg.services.target_lead_ns
     assert isinstance(rc.follower_clock(load_config(cli={"services": {"clock": "wall"}}, environ={})), rc.WallClock)
     with pytest.raises(ConfigError, match="services.clock"):
         load_config(cli={"services": {"clock": "gps"}}, environ={})
     with pytest.raises(ConfigError, match="services.lockstep"):
         load_config(cli={"services": {"lockstep": "sometimes"}}, environ={})
+    with pytest.raises(ConfigError, match="services.mode"):
+        load_config(cli={"services": {"mode": "demo"}}, environ={})
 
 
-def test_frame_barrier_holds_a_step_past_an_announced_frame_until_its_measurement_is_in():
-    c = rc.FollowedClock()
-    b = rc.FrameBarrier(c, timeout_ns=1000 * MS)
-    c.on_tick(10 * MS, 0, next_frame=(5, 20 * MS))
-    assert b.may_step(19 * MS, wall_ns=0)              # before the frame's delivery: step
+def test_frame_barrier_holds_a_step_at_an_announced_frame_until_its_measurement_is_in():
+    c = rc.FollowedClock(max_ahead_ns=0, lookahead_ns=40 * MS)
+    b = rc.FrameBarrier(c)
+    c.on_tick(10 * MS, 0, next_frame=(5, 20 * MS), horizon_ns=40 * MS)
+    assert b.may_step(19 * MS, wall_ns=0)              # before the frame's availability: step
     assert not b.may_step(20 * MS, wall_ns=1 * MS)     # at it: the measurement is not in yet
-    b.on_input("camera/boresight", type("B", (), {"frame_seq": 5})())
-    assert b.may_step(20 * MS, wall_ns=3 * MS)
-    assert (b.waits, b.wait_ns, b.timed_out) == (1, 2 * MS, 0)
+    b.on_input("camera/boresight", _bore(5))
+    assert b.may_step(20 * MS, wall_ns=3 * MS) and b.may_step(39 * MS, wall_ns=3 * MS)
+    assert not b.may_step(40 * MS, wall_ns=4 * MS)     # the horizon: a frame not announced may come then
+    assert (b.waits, b.wait_ns) == (2, 2 * MS)
 
 
-def test_frame_barrier_gives_up_on_a_lost_frame_and_runs_free_until_a_measurement_comes():
-    c = rc.FollowedClock()
-    b = rc.FrameBarrier(c, timeout_ns=1000 * MS)
-    c.on_tick(30 * MS, 0, next_frame=(6, 40 * MS))
+def test_frame_barrier_stops_waiting_for_frames_once_the_camera_is_lost():
+    peers = rc.Peers()
+    peers.on_change("camera", True)
+    c = rc.FollowedClock(max_ahead_ns=0, lookahead_ns=40 * MS)
+    b = rc.FrameBarrier(c, peers, "camera")
+    c.on_tick(30 * MS, 0, next_frame=(6, 40 * MS), horizon_ns=60 * MS)
     assert not b.may_step(40 * MS, wall_ns=0)
-    assert b.may_step(40 * MS, wall_ns=1001 * MS) and b.timed_out == 1
-    c.on_tick(50 * MS, 0, next_frame=(7, 60 * MS))
-    assert b.may_step(61 * MS, wall_ns=1002 * MS)      # no camera: no wait per frame
-    b.seen(7)
-    c.on_tick(70 * MS, 0, next_frame=(8, 80 * MS))
-    assert not b.may_step(80 * MS, wall_ns=1100 * MS)  # measurements again: lockstep again
+    assert not b.may_step(40 * MS, wall_ns=3_600_000 * MS)   # alive: waited for, however long
+    peers.on_change("camera", False)
+    assert b.may_step(40 * MS, wall_ns=3_600_001 * MS) and b.ran_without == 1
 
 
-def test_stepped_bench_clock_advances_whole_periods_on_its_grid_whatever_the_wake_ups_did():
-    c = rc.BenchClock(max_gap_ns=5 * MS, step_ns=1 * MS)
-    assert c.advance(1000 * MS + 300_000) == 1000 * MS          # starts on the grid
-    assert c.advance(1001 * MS + 900_000) == 1001 * MS          # a late wake-up: one period, no more
-    assert c.advance(1002 * MS + 100_000) == 1002 * MS          # an early one: one period too
-    assert c.advance(1020 * MS) == 1002 * MS and c.stalls == 1   # away 18 ms: paused
-    assert c.behind_ns == 600_000 and c.paused_ns == 18 * MS
-    assert c.to_wall(1002 * MS) == 1002 * MS + 100_000   # a held instant: when it was first reached
+def test_command_barrier_waits_for_the_command_of_the_samples_instant():
+    b = rc.CommandBarrier(period_ns=1 * MS)
+    assert not b.may_step(0, wall_ns=0)                 # the trial's first instant: its command is awaited
+    b.on_input("controller/velocity_cmd", _cmd(0))
+    b.on_input("controller/velocity_cmd", _cmd(1 * MS))
+    assert b.may_step(0, 1) and b.may_step(1 * MS, 2) and b.may_step(1_500_000, 3)
+    assert not b.may_step(2 * MS, wall_ns=4)
+    b.on_input("controller/velocity_cmd", _cmd(2 * MS))
+    assert b.may_step(2 * MS, wall_ns=6) and (b.waits, b.wait_ns) == (2, 3)
 
 
-def test_command_barrier_waits_for_the_tick_of_the_sample_then_for_that_instants_command():
-    c = rc.FollowedClock(max_ahead_ns=0)
-    b = rc.CommandBarrier(c, period_ns=1 * MS)
-    cmd = type("C", (), {})
-    cmd.header = type("H", (), {"stamp_ns": 5 * MS})()
-    b.on_input("controller/velocity_cmd", cmd)
-    assert b.may_step(5 * MS, wall_ns=0)                 # the command of 5 ms is in
-    b.stepped(5 * MS)
-    assert not b.may_step(5 * MS, wall_ns=1)             # a new sample, but no new tick yet
-    assert not b.may_step(6 * MS, wall_ns=2)             # tick 6 ms: its command is not in
-    cmd.header = type("H", (), {"stamp_ns": 6 * MS})()
-    b.on_input("controller/velocity_cmd", cmd)
-    assert b.may_step(6 * MS, wall_ns=3) and (b.waits, b.wait_ns) == (1, 2)
+def test_a_servo_that_joins_a_running_rig_does_not_wait_for_commands_sent_before_it_listened():
+    b = rc.CommandBarrier(period_ns=1 * MS)
+    assert b.may_step(5000 * MS, wall_ns=0)             # joined at 5 s: no command yet, none awaited
+    b.on_input("controller/velocity_cmd", _cmd(5030 * MS))   # the controller runs 30 ms ahead
+    assert b.may_step(5001 * MS, 1) and b.may_step(5029 * MS, 2)
+    assert not b.may_step(5031 * MS, 3)                 # from its first command on, every one is awaited

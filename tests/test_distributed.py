@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,10 @@ import zenoh
 
 from rig.core import messages as m
 from rig.core.config import to_toml
+from rig.core.topics import VELOCITY_CMD, key
+from rig.hosts.clock import FollowedClock
 from rig.hosts.distributed import recorder_call, run_distributed, wait_live
+from rig.hosts.host import ZenohTransport
 from rig.hosts.session import client_config, open_session
 from rig.hosts.supervisor import Supervisor
 from rig.logs.mcap import read_messages
@@ -57,123 +61,138 @@ def rig_cfg(base_port: int, **over):
     return trial_cfg(services={"base_port": base_port, "can_channel": f"t{base_port}"}, rig_id=f"t{base_port}", **over)
 
 
-# ----------------------------------------------------------------------------- full distributed trial
+# ----------------------------------------------------------------------------- exact lockstep
+
+CONTROL_PATH = ("camera/boresight", "controller/velocity_cmd", "servo/motor", "servo/gyro", "bench/truth",
+                "target/setpoint", "controller/telemetry")
+
+
+@contextmanager
+def busy_cores(n: int = 3, seconds: float = 600.0):
+    """``n`` busy processes beside the test (a loaded CI machine), each bounded by ``seconds``."""
+    procs = [subprocess.Popen([sys.executable, "-c", f"import time\nend = time.time() + {seconds}\n"
+                               "while time.time() < end: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def control_payloads(path: Path, end_s: float) -> dict[str, list[tuple[int, bytes]]]:
+    """The control path's payloads, as (stamp, bytes), of everything stamped within the trial."""
+    from mcap.reader import make_reader
+
+    out: dict[str, list] = {t: [] for t in CONTROL_PATH}
+    with open(path, "rb") as fh:
+        for _, channel, message in make_reader(fh).iter_messages(topics=["/" + t for t in CONTROL_PATH]):
+            if message.publish_time < end_s * 1e9:
+                out[channel.topic[1:]].append((message.publish_time, message.data))
+    return {t: sorted(v) for t, v in out.items()}
+
+
+def exact_cfg(base: int):
+    return rig_cfg(base, duration_s=4.0, settle_s=1.0, seed=5, controller={"kind": "dccc"},
+                   bench={"gyro_noise": 1e-5, "camera": {"read_noise_sigma": 2.0}},
+                   waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
+
 
 @pytest.fixture(scope="module")
-def distributed_trial(tmp_path_factory):
-    base = free_base_port()
-    cfg = rig_cfg(base, duration_s=10.0, settle_s=2.0, controller={"kind": "dccc"},
-                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
-    out = tmp_path_factory.mktemp("dist") / "dist.mcap"
-    res = run_distributed(prepare(cfg), out, log_dir=out.parent / "logs")
-    return cfg, res
-
-
-def test_distributed_trial_logs_frames_and_telemetry_from_every_service(distributed_trial):
-    cfg, res = distributed_trial
-    log = read_messages(res.out)
-    assert not log.truncated and log.undecodable == 0
-    sources = {s.service for s in log.messages["rig/status"]}
-    assert {"bench", "servo", "target", "camera", "controller", "recorder"} <= sources
-    frames = log.messages["camera/frame"]
-    assert len(frames) >= 9 * 50
-    seqs = [f.header.seq for f in frames]
-    camera = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "camera"][-1]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"gap in the frame sequence ({camera})"
-    for topic in ("controller/telemetry", "servo/gyro", "servo/motor", "target/setpoint", "bench/truth",
-                  "camera/boresight"):
-        assert log.count(topic) > 0, topic
-    assert res.recorder["missing"] == 0
-
-
-def test_distributed_tracking_error_matches_the_in_process_trial_within_1_db(distributed_trial):
-    """The same trial across processes, on the virtual bench's clock in lockstep with the loop
-    (services.lockstep = "loop", rig/clock.py): the bench advances in whole servo periods once the
-    servo has answered each gyro sample, the servo waits for each instant's velocity command, the
-    controller for each frame's measurement, and the target mirror plays timed setpoints sent
-    ahead. The virtual world then sees the in-process trial's timing whatever the machine does
-    (a lone 1 kHz loop on this VM is tens of ms late at p99). Measured here (bench_distributed.py):
-    RMS -0.01 to +0.02 dB in three runs; +0.8 / +1.1 dB with lockstep = "servo", +22 to +67 dB with
-    "off" (the loop goes unstable through some of the VM's stalls)."""
-    cfg, res = distributed_trial
-    local = run_trial(prepare(cfg))
-    for ax in ("x", "y"):
-        d, l = res.metrics.axes[ax], local.metrics.axes[ax]
-        # The goal is 3 dB; in lockstep the figures agree to hundredths of a dB, so 1 dB already
-        # catches a timing regression (a staircase target, a late command, a skipped frame).
-        assert abs(d.etf_db - l.etf_db) < 1.0, f"{ax}: ETF distributed {d.etf_db:.2f} vs in-process {l.etf_db:.2f} dB"
-        assert abs(db(d.rms / l.rms)) < 1.0, f"{ax}: distributed {d.rms:.3g} vs in-process {l.rms:.3g} rad rms"
-    last = {st.service: json.loads(st.json) for st in read_messages(res.out).messages["rig/status"]
-            if st.state == "running"}
-    bench, controller, servo = last["bench"], last["controller"], last["servo"]
-    assert bench["clock"] == "bench (master)" and bench["lockstep"] == "loop" and bench["step_us"] == 1000, bench
-    assert bench["servo_gave_up"] <= 1, bench   # 1: at start-up at most
-    assert controller["frame_waits"] > 0 and controller["frame_wait_timed_out"] <= 1, controller
-    assert servo["command_waits"] > 0 and servo["command_wait_timed_out"] <= 1, servo
-
-
-# ----------------------------------------------------------------------------- killing the controller
-
-def test_killing_the_controller_ramps_the_servo_to_zero_within_the_timeout(tmp_path):
-    base = free_base_port()
-    cfg = rig_cfg(base, duration_s=6.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
-                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
-    killed = {}
-
-    def during(t, sup):   # t: the trial's time on the rig's (bench) clock
-        if t > 3.0 and not killed:
-            sup.kill("controller")
-            killed["t"] = t
-
-    res = run_distributed(prepare(cfg), tmp_path / "kill.mcap", during=during, log_dir=tmp_path / "logs")
-    motor = concat_blocks(read_messages(res.out).messages["servo/motor"])
-    t = motor.t - res.origin_ns * 1e-9
-    timeout_s = cfg.servo.cmd_timeout_frames / cfg.bench.frame_rate_hz
-    # + 0.1 s: a command still in flight when the controller died is received (and timed) late on a
-    # VM that stalls for tens of ms; the ramp then starts from its receipt.
-    after = t > killed["t"] + timeout_s + cfg.servo.ramp_s + 0.1
-    before = t < killed["t"]
-    assert after.any() and np.abs(motor["vcmd_x"][before]).max() > 0
-    assert np.all(motor["vcmd_x"][after] == 0.0) and np.all(motor["vcmd_y"][after] == 0.0)
-    faults = [f.code for f in read_messages(res.out).messages.get("rig/faults", [])]
-    assert "velocity_cmd_timeout" in faults
-
-
-# ----------------------------------------------------------------------------- stopping a process
-
-def test_a_stopped_process_pauses_the_virtual_bench_instead_of_opening_the_loop(tmp_path):
-    """SIGSTOP (what a VM stall does to a process) of the servo, the controller, then the bench, for
-    0.3 s each: the bench waits for the servo and the controller, pauses with its own process, and
-    the loop never opens: no command or gyro timeout, and no error excursion."""
-    base = free_base_port()
-    cfg = rig_cfg(base, duration_s=6.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
-                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
-    plan = [("servo", 1.5), ("controller", 3.0), ("bench", 4.5)]
+def exact_runs(tmp_path_factory):
+    """The same seeded trial twice: on the machine as it is, then with both cores kept busy by
+    three other processes and the servo, the controller, the camera and the bench each stopped
+    (SIGSTOP, what a VM stall does) for 0.5 s of wall time mid-trial."""
+    d = tmp_path_factory.mktemp("exact")
+    first = run_distributed(prepare(exact_cfg(free_base_port())), d / "a.mcap", log_dir=d / "logs-a")
+    plan = [("servo", 1.0), ("controller", 1.8), ("camera", 2.6), ("bench", 3.2)]
     stopped: dict[str, float] = {}
     resumed: set[str] = set()
 
     def during(t, sup):
         for name, at in plan:
             if t > at and name not in stopped and all(n in resumed for n in stopped):
-                sup.kill(name, signal.SIGSTOP)
+                sup.kill(name, signal.SIGSTOP, restart=True)
                 stopped[name] = time.monotonic()
-            elif name in stopped and name not in resumed and time.monotonic() - stopped[name] >= 0.3:
-                sup.kill(name, signal.SIGCONT)
+            elif name in stopped and name not in resumed and time.monotonic() - stopped[name] >= 0.5:
+                sup.kill(name, signal.SIGCONT, restart=True)
                 resumed.add(name)
 
-    res = run_distributed(prepare(cfg), tmp_path / "stop.mcap", during=during, log_dir=tmp_path / "logs")
-    assert resumed == {"servo", "controller", "bench"}
-    log = read_messages(res.out)
-    bench = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "bench"][-1]
-    assert bench["servo_hold_ms"] >= 250, bench
-    assert bench["servo_gave_up"] == 0, bench
-    servo = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "servo"][-1]
-    assert servo["command_wait_ms"] >= 250 and servo["command_wait_timed_out"] == 0, servo   # the controller
-    assert bench["stall_ms"] >= 250, bench
-    faults = {f.code for f in log.messages.get("rig/faults", [])}
-    assert not faults & {"velocity_cmd_timeout", "gyro_timeout"}, faults
+    with busy_cores():
+        second = run_distributed(prepare(exact_cfg(free_base_port())), d / "b.mcap", during=during,
+                                 log_dir=d / "logs-b")
+    return first, second, resumed
+
+
+def test_a_distributed_trial_is_byte_identical_whatever_the_load_and_the_stalls(exact_runs):
+    first, second, resumed = exact_runs
+    assert first.completed and second.completed, (first.reason, second.reason)
+    assert resumed == {"servo", "controller", "camera", "bench"}
+    a, b = control_payloads(first.out, 4.0), control_payloads(second.out, 4.0)
+    for topic in CONTROL_PATH:
+        assert len(a[topic]) > 10, topic
+        assert a[topic] == b[topic], f"{topic}: {len(a[topic])} vs {len(b[topic])} messages, first difference at " \
+            f"{next((x[0] for x, y in zip(a[topic], b[topic]) if x != y), None)} ns"
+    bench = [json.loads(st.json) for st in read_messages(second.out).messages["rig/status"] if st.service == "bench"][-1]
+    assert bench["stall_ms"] >= 400 and bench["servo_hold_ms"] >= 400, bench     # the stalls were real
+    faults = {f.code for f in read_messages(second.out).messages.get("rig/faults", [])}
+    assert not faults & {"velocity_cmd_timeout", "gyro_timeout", "frames_stale"}, faults
+
+
+def test_a_distributed_trial_agrees_with_the_in_process_trial_to_a_hundredth_of_a_db(exact_runs):
+    first, _, _ = exact_runs
+    local = run_trial(prepare(exact_cfg(free_base_port())))
     for ax in ("x", "y"):
-        assert res.metrics.axes[ax].peak < 60e-6, (ax, res.metrics.axes[ax])
+        d, loc = first.metrics.axes[ax], local.metrics.axes[ax]
+        assert abs(d.etf_db - loc.etf_db) < 0.01, f"{ax}: ETF distributed {d.etf_db:.4f} vs in-process {loc.etf_db:.4f} dB"
+        assert abs(db(d.rms / loc.rms)) < 0.01, f"{ax}: RMS distributed {d.rms:.5g} vs in-process {loc.rms:.5g} rad"
+
+
+def test_distributed_trial_logs_frames_and_telemetry_from_every_service(exact_runs):
+    first, _, _ = exact_runs
+    log = read_messages(first.out)
+    assert not log.truncated and log.undecodable == 0
+    sources = {s.service for s in log.messages["rig/status"]}
+    assert {"bench", "servo", "target", "camera", "controller", "recorder"} <= sources
+    frames = log.messages["camera/frame"]
+    assert len(frames) >= 4 * 50
+    seqs = [f.header.seq for f in frames]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "gap in the frame sequence"
+    assert first.recorder["missing"] == 0
+    stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
+    assert json.loads(stop.json)["verdict"] == "completed"
+    meta = log.metadata["distributed"]
+    assert meta["lockstep"] == "loop" and meta["rig_id"] == first.rig_id
+
+
+# ----------------------------------------------------------------------------- losing a service
+
+def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command_to_zero(tmp_path):
+    base = free_base_port()
+    cfg = rig_cfg(base, duration_s=8.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
+                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
+    killed = {}
+
+    def during(t, sup):   # t: the trial's time on the rig's (bench) clock
+        if t > 2.0 and not killed:
+            sup.kill("controller")
+            killed["t"] = t
+
+    res = run_distributed(prepare(cfg), tmp_path / "kill.mcap", during=during, log_dir=tmp_path / "logs")
+    assert not res.completed and "controller lost" in res.reason
+    log = read_messages(res.out)
+    motor = concat_blocks(log.messages["servo/motor"])
+    vcmd = np.hypot(motor["vcmd_x"], motor["vcmd_y"])
+    t = motor.t - res.origin_ns * 1e-9
+    assert np.abs(vcmd[t < killed["t"]]).max() > 0
+    last_cmd = concat_blocks(log.messages["controller/telemetry"]).t[-1] - res.origin_ns * 1e-9
+    timeout_s = cfg.servo.cmd_timeout_frames / cfg.bench.frame_rate_hz
+    after = t > last_cmd + timeout_s + cfg.servo.ramp_s + 0.002
+    assert after.any() and np.all(vcmd[after] == 0.0)
+    stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
+    assert json.loads(stop.json)["verdict"] == "aborted" and "controller" in json.loads(stop.json)["reason"]
+    faults = {f.code for f in log.messages.get("rig/faults", [])}
+    assert "velocity_cmd_timeout" in faults and "peer_lost:controller" in faults
 
 
 # ----------------------------------------------------------------------------- a rig without controller
@@ -214,15 +233,24 @@ def statuses(session, rig_id, seconds=1.5):
 
 
 def test_nan_and_out_of_limit_commands_never_reach_the_motor(open_rig):
+    """A foreign process puts commands on the controller's key: stamped on the rig's time (one that
+    knows it) they reach the servo's rules, which reject NaN/inf and clamp the rest; stamped far
+    in the future they are refused before the node (counted in the servo's status)."""
     cfg, sup, session, d = open_rig
     rig = cfg.rig_id
+    clock = FollowedClock(max_ahead_ns=0)
+    clock.attach(ZenohTransport(session, rig), None, None)
     started = recorder_call(session, rig, "start", {"file": "cmds.mcap"})
-    pub = session.declare_publisher(f"rig/{rig}/controller/velocity_cmd")
+    pub = session.declare_publisher(key(rig, VELOCITY_CMD))
+    deadline = time.monotonic() + 30
+    while clock.now() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
     for i in range(200):
         v = [math.nan, math.inf, 50.0, -50.0][i % 4]
-        pub.put(m.VelocityCommand(header=m.header(time.time_ns(), i, "intruder"), vx=v, vy=-v).SerializeToString())
+        stamp = clock.now() if i % 10 else 10**18       # every tenth one forged far ahead
+        pub.put(m.VelocityCommand(header=m.header(stamp, i, "intruder"), vx=v, vy=-v).SerializeToString())
         time.sleep(0.002)
-    time.sleep(0.3)
+    time.sleep(0.5)
     recorder_call(session, rig, "stop")
     log = read_messages(Path(started["file"]))
     motor = concat_blocks(log.messages["servo/motor"])
@@ -231,6 +259,8 @@ def test_nan_and_out_of_limit_commands_never_reach_the_motor(open_rig):
     assert np.abs(motor["vcmd_x"]).max() <= cfg.servo.rate_limit     # 50 rad/s asked, clamped
     codes = {f.code for f in log.messages["rig/faults"]}
     assert "velocity_cmd_not_finite" in codes and "motion_limited" in codes
+    servo = [json.loads(st.json) for st in log.messages["rig/status"] if st.service == "servo"][-1]
+    assert servo["inputs_too_early"] >= 15, servo
 
 
 def test_garbage_on_every_key_is_counted_and_nothing_crashes(open_rig):

@@ -14,6 +14,7 @@ from rig.hosts.clock import BenchClock, FollowedClock, WallClock
 from rig.hosts.core import (
     Every,
     HostCore,
+    OnEach,
     OnInput,
     OnTrigger,
     Periodic,
@@ -231,7 +232,7 @@ def test_the_bench_clock_reads_its_inputs_before_it_advances_and_ticks_while_hol
     class G:
         holds = hold_ns = 0
 
-        def __call__(self, wall):
+        def __call__(self, t_next, wall):
             return held["open"]
 
         def status(self):
@@ -239,12 +240,34 @@ def test_the_bench_clock_reads_its_inputs_before_it_advances_and_ticks_while_hol
 
     c = BenchClock(gates=(G(),), step_ns=MS, announce=lambda: (4, 40 * MS))
     assert c.wake_time(0, lambda t: order.append(("read", t))) == 0 and order == [("read", None)]
-    assert c.wake_time(MS, lambda t: order.append(("read", t))) == MS
+    assert c.wake_time(MS, lambda t: order.append(("read", t))) == MS and order[-1] == ("read", 0)
     held["open"] = False
     assert c.wake_time(2 * MS, lambda t: None) == MS                 # holding for the gate
     tick = c.after_wake(MS, 2 * MS, stepped=False, early=False)
     assert tick.header.stamp_ns == MS and (tick.next_frame_seq, tick.next_frame_ns) == (4, 40 * MS)
     assert c.after_wake(MS, 2 * MS, stepped=False, early=True) is None
+
+
+def test_timed_inputs_are_released_at_their_instant_and_a_far_future_one_is_refused():
+    node = Recording(period_ns=MS, subscriptions=("cmd",))
+    core = HostCore(node, Periodic(MS, next_ns=0), release={"cmd": lambda msg: msg}, max_hold_ns=100 * MS)
+    core.update(0, 0)
+    core.offer("cmd", [3 * MS, 1 * MS, 10**12])          # ahead of time, out of order, one forged
+    core.update(5 * MS, 0)
+    assert [(t, box["cmd"]) for t, box in node.steps] == [(0, []), (MS, [MS]), (2 * MS, []), (3 * MS, [3 * MS]),
+                                                          (4 * MS, []), (5 * MS, [])]
+    assert core.too_early == 1
+
+
+def test_an_each_input_plan_steps_once_per_input_at_the_instant_it_stands_for():
+    node = Recording(subscriptions=("frame", "other"))
+    core = HostCore(node, OnEach("frame", time_of=lambda f: f[1]))
+    core.offer("frame", [("a", 20 * MS), ("b", 40 * MS), ("c", None)])
+    core.offer("other", ["x"])
+    core.update(0, 0)
+    assert [(t, box) for t, box in node.steps] == [(20 * MS, {"frame": [("a", 20 * MS)], "other": ["x"]}),
+                                                   (40 * MS, {"frame": [("b", 40 * MS)], "other": []})]
+    assert core.inbox["frame"] == [("c", None)]          # its instant is not known yet: it waits
 
 
 def test_a_follower_has_no_time_before_the_first_tick_but_still_reads_its_inputs():

@@ -37,8 +37,8 @@ def hosts(session, **services):
                 link.close()
 
 
-@pytest.mark.parametrize("lockstep, gates, barriers", [("loop", ["servo"], True), ("servo", ["servo"], False),
-                                                       ("off", [], False)])
+@pytest.mark.parametrize("lockstep, gates, barriers", [("loop", ["servo", "target"], True),
+                                                       ("servo", ["servo"], False), ("off", [], False)])
 def test_lockstep_setting_selects_the_bench_gates_and_the_barriers_of_controller_and_servo(session, lockstep, gates,
                                                                                           barriers):
     with hosts(session, lockstep=lockstep) as h:
@@ -49,6 +49,8 @@ def test_lockstep_setting_selects_the_bench_gates_and_the_barriers_of_controller
         assert isinstance(h["servo"].core.barrier, CommandBarrier) == barriers
         assert (clock.announce is not None) == barriers
         assert h["controller"].clock.max_ahead_ns == (0 if barriers else 1_000_000)
+        # Exact lockstep: the controller looks two frames ahead of the bench; nothing else does.
+        assert h["controller"].clock.lookahead_ns == (40_000_000 if barriers else None)
 
 
 def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(session):
@@ -56,8 +58,12 @@ def test_the_wall_clock_has_no_lockstep_and_sends_target_setpoints_on_time(sessi
         assert isinstance(h["bench"].clock, WallClock) and h["controller"].core.barrier is None
         assert h["servo"].core.barrier is None
         assert h["target"].links["link/target"].lead_ns == 0 and h["target"].node.lead_ns == 0
-    with hosts(session) as h:
+    with hosts(session, lockstep="servo") as h:
         assert h["target"].links["link/target"].lead_ns == 50_000_000 == h["target"].node.lead_ns
+    with hosts(session) as h:
+        # Exact lockstep: the target's clock runs the lead ahead; each setpoint goes when its slot comes.
+        assert h["target"].links["link/target"].lead_ns == 0 == h["target"].node.lead_ns
+        assert h["target"].clock.lookahead_ns == 50_000_000 and h["target"].links["link/target"].catch_up
 
 
 def test_a_virtual_bench_refuses_a_servo_rate_other_than_its_gyro_rate(capsys):

@@ -74,15 +74,26 @@ class WallClock:
 
 class Peers:
     """Which services of the rig are alive, from their liveliness tokens (the transport calls
-    :meth:`on_change` on its thread). A service is lost when its token goes: counted, noted with
-    the wall time, and reported to ``on_lost`` (the host turns it into a Fault)."""
+    :meth:`on_change` on its thread). A service is lost when its token goes: counted and reported
+    to ``on_lost`` (the host turns it into a Fault).
 
-    def __init__(self, on_lost: Callable[[str], None] | None = None) -> None:
+    :meth:`awaited` says whether to wait for a service's input: yes while it is alive; no once it
+    is lost; and for one not seen yet, yes if it is ``expected`` (services started together for a
+    trial: one that has not announced itself yet is still coming) and no otherwise (a standing rig
+    runs without a service it does not have)."""
+
+    def __init__(self, on_lost: Callable[[str], None] | None = None, expected: tuple[str, ...] = ()) -> None:
         self._alive: set[str] = set()
         self.seen: set[str] = set()
+        self.expected = frozenset(expected)
         self.lost: Counter[str] = Counter()
         self.on_lost = on_lost
         self._lock = threading.Lock()
+
+    def awaited(self, service: str) -> bool:
+        if service in self._alive:
+            return True
+        return service not in self.seen and service in self.expected
 
     def on_change(self, service: str, alive: bool) -> None:
         with self._lock:
@@ -177,7 +188,7 @@ class AnswerGate(_Gate):
         since = self._waiting_since
         if since is None or wall_ns - since <= self.grace_ns:
             return True
-        if self.peers is not None and not self.peers.alive(self.name):
+        if self.peers is not None and not self.peers.awaited(self.name):
             self.ran_without += 1
             return True
         return False
@@ -201,7 +212,7 @@ class CoverageGate(_Gate):
         c = self.covered()
         if c is not None and c >= t_next:
             return True
-        return self.peers is not None and not self.peers.alive(self.name)
+        return self.peers is not None and not self.peers.awaited(self.name)
 
     # As the bench node's barrier too: its very first step (t = 0) also waits for the stream.
     def may_step(self, t_ns: int, wall_ns: int) -> bool:
@@ -279,12 +290,18 @@ class BenchClock:
         self._last_tick_t: int | None = None
         self._last_tick_wall = 0
         self._announced: int | None = None
+        self._waiting_at_zero = False
 
     def advance(self, wall_ns: int) -> int | None:
         if self._t is None:
             if self.start is not None:
-                # The world begins at 0 once the trial starts.
+                # The world begins at 0 once the trial has started and the gates hold for t = 0
+                # (the target's first setpoints are in): its first step has what it needs. Until
+                # then the followers are told t = 0 (the target computes its setpoints from it).
                 if not self.start():
+                    return None
+                if self._holding(0, wall_ns, 0):
+                    self._waiting_at_zero = True
                     return None
             self._t = 0 if self.step_ns is not None else wall_ns
         else:
@@ -344,7 +361,14 @@ class BenchClock:
         """The tick of this wake-up, if one is due: after the steps (a sample sent after it
         finds its instant known)."""
         if self._t is None:
-            return None           # the bench's time has not begun
+            # The bench's time has not begun; once the trial started, followers learn it is 0.
+            if self._waiting_at_zero and wall_ns - self._last_tick_wall >= self.idle_tick_ns:
+                from rig.core import messages as m
+
+                self._last_tick_wall = wall_ns
+                self._seq += 1
+                return m.BenchClock(header=m.header(0, self._seq - 1, self.source), wall_ns=wall_ns, epoch=self.epoch)
+            return None
         frame = self.announce() if self.announce is not None else None
         new_frame = frame is not None and frame[0] != self._announced
         if self.tick_every_ns is None:
@@ -529,8 +553,7 @@ class _Barrier:
         """The host stepped the node at ``t_ns`` (whether or not this barrier was asked)."""
 
     def _lost(self) -> bool:
-        return (self.peers is not None and self.peer is not None and self.peer in self.peers.seen
-                and not self.peers.alive(self.peer))
+        return self.peers is not None and self.peer is not None and not self.peers.awaited(self.peer)
 
     def may_step(self, t_ns: int, wall_ns: int) -> bool:
         if self._awaited(t_ns) is None:
@@ -575,8 +598,8 @@ class FrameBarrier(_Barrier):
     def _awaited(self, t_ns: int):
         horizon = self.clock.horizon_ns
         if horizon is None or t_ns >= horizon:
-            if self.peers is not None and not self.peers.alive("bench") and "bench" in self.peers.seen:
-                return None                       # the bench is gone: no more frames will come
+            if self.peers is not None and not self.peers.awaited("bench"):
+                return None                       # no bench: no more frames will come
             return ("horizon", horizon)
         return self.clock.first_frame_due(t_ns, self._seen)
 

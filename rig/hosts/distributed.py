@@ -65,31 +65,52 @@ class DistributedResult:
 
 class TrialWatch:
     """The trial runner's decisions, pure: given what it saw (the rig's time, services that lost
-    their liveliness token or whose process gave up), is the trial done, going on, or aborted,
-    and why. The runner polls it; the reason names the service and the virtual time."""
+    their liveliness token or whose process gave up), is the trial running, done, or aborted, and
+    why. After a loss the rig runs on for ``grace_ns`` of its time, so that the log shows how it
+    went safe (the drive cut, the command ramped down), unless the bench itself is gone (then its
+    time is gone too). The reason names the service and the trial time."""
 
-    def __init__(self, services: list[str], origin_ns: int, duration_ns: int) -> None:
+    def __init__(self, services: list[str], origin_ns: int, duration_ns: int, grace_ns: int = 500_000_000) -> None:
         self.services = set(services)
         self.origin_ns = origin_ns
         self.end_ns = origin_ns + duration_ns
+        self.grace_ns = grace_ns
         self.reason: str | None = None
+        self._stop_at: int | None = None
+        self._now = False
+
+    def _fault(self, what: str, t_ns: int | None, immediately: bool) -> None:
+        if self.reason is not None:
+            return
+        at = "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
+        self.reason = f"{what}{at}"
+        if immediately or t_ns is None:
+            self._now = True
+        else:
+            self._stop_at = min(t_ns + self.grace_ns, self.end_ns)
 
     def lost(self, service: str, t_ns: int | None) -> None:
-        if service in self.services and self.reason is None:
-            at = "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
-            self.reason = f"{service} lost (its liveliness token went){at}"
+        if service in self.services:
+            self._fault(f"{service} lost (its liveliness token went)", t_ns, immediately=service == "bench")
 
     def failed(self, services: list[str], t_ns: int | None) -> None:
-        if services and self.reason is None:
-            at = "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
-            self.reason = f"service(s) failed and were not restarted: {', '.join(services)}{at}"
+        if services:
+            self._fault(f"service(s) failed and were not restarted: {', '.join(services)}", t_ns,
+                        immediately="bench" in services)
 
     def state(self, t_ns: int | None) -> str:
         if self.reason is not None:
-            return "aborted"
+            if self._now or (t_ns is not None and t_ns >= self._stop_at):
+                return "aborted"
+            return "running"
         if t_ns is not None and t_ns >= self.end_ns:
             return "done"
         return "running"
+
+    @property
+    def stop_ns(self) -> int:
+        """Where the trial stopped (its end, or the grace after a fault)."""
+        return self._stop_at if self._stop_at is not None else self.end_ns
 
 
 def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float, sup=None) -> None:
@@ -245,9 +266,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
                 progress(min(elapsed, cfg.duration_s), cfg.duration_s)
                 next_report += 1.0
         verdict = "completed" if watch.reason is None else "aborted"
-        t_stop = clock.now() or watch.end_ns
+        t_stop = min(clock.now() or watch.stop_ns, watch.stop_ns)
         _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop" if verdict == "completed" else "trial aborted",
-                         {"verdict": verdict, "reason": watch.reason or ""}, min(t_stop, watch.end_ns))
+                         {"verdict": verdict, "reason": watch.reason or ""}, t_stop)
         pub.put(data)
         if sup is not None:
             # Producers first: on SIGTERM they flush their partial blocks, which the recorder still

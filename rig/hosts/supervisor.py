@@ -135,8 +135,11 @@ class Supervisor:
                 child.log.close()
         return codes
 
-    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+    def kill(self, name: str, sig: int = signal.SIGKILL, restart: bool = False) -> None:
+        """Send ``sig`` to service ``name`` (fault injection: kill, stop/continue); a deliberately
+        killed service is not restarted unless ``restart``."""
         p = self.children[name].proc
         if p and p.poll() is None:
             p.send_signal(sig)
-        self.children[name].restarts = self.max_restarts  # a deliberate kill is not restarted
+        if not restart:
+            self.children[name].restarts = self.max_restarts

@@ -85,7 +85,8 @@ def _target(d: RigDesign, as_service: bool) -> Node:
     # (the virtual target mirror buffers the setpoints by their slot).
     return Target(d.waveform, cfg.bench.physics_rate_hz, cfg.log.block_s,
                   wait_for_start=as_service and not (s.exact and s.mode == "trial"),
-                  lead_ns=s.target_lead_ns if as_service and not s.exact else 0)
+                  lead_ns=s.target_lead_ns if as_service and not s.exact else 0,
+                  idle_at_zero=as_service and s.exact)
 
 
 def _camera(d: RigDesign, as_service: bool) -> Node:

@@ -22,7 +22,7 @@ class Target:
     name = "target"
 
     def __init__(self, waveform, sample_rate_hz: float, block_s: float, source: str = "target",
-                 wait_for_start: bool = False, lead_ns: int = 0) -> None:
+                 wait_for_start: bool = False, lead_ns: int = 0, idle_at_zero: bool = False) -> None:
         self.waveform = waveform
         self.sample_ns = round(1e9 / sample_rate_hz)
         self.block = max(1, round(block_s * sample_rate_hz))
@@ -36,6 +36,9 @@ class Target:
         # setpoints (the virtual target mirror, like CANopen's interpolated position mode) gets
         # each one before its time, whatever the transport's jitter.
         self.lead_ns = lead_ns
+        # idle_at_zero: while not armed it still streams its setpoints, at zero (a bench in exact
+        # lockstep waits for every period's setpoints; the mirror holds still between trials).
+        self.idle_at_zero = idle_at_zero
 
     def _events(self, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
@@ -44,16 +47,17 @@ class Target:
                 self.armed, self.origin_ns = True, ev.header.stamp_ns
             elif ev.kind == m.EventKind.TRIAL_STOP and self.armed:
                 self.armed = False
-                outs.append(Out(LINK_TARGET.name, (0.0, 0.0)))
+                if not self.idle_at_zero:        # (idle blocks at zero follow anyway)
+                    outs.append(Out(LINK_TARGET.name, (0.0, 0.0)))
         return outs
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs = self._events(inbox) if self.subscriptions else []
-        if not self.armed:
+        if not self.armed and not self.idle_at_zero:
             return outs
         t0 = t_ns + self.lead_ns
         t = (t0 - self.origin_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
-        x, y = self.waveform.value(t)
+        x, y = self.waveform.value(t) if self.armed else (0.0, 0.0)
         msg = m.TargetSetpointBlock(header=m.header(t0, self.seq, self.source), t0_ns=t0, dt_ns=self.sample_ns,
                                     x=np.broadcast_to(np.asarray(x, float), t.shape).tolist(),
                                     y=np.broadcast_to(np.asarray(y, float), t.shape).tolist())
