@@ -317,8 +317,8 @@ def test_replay_into_a_live_recorder_gives_the_same_messages(open_rig, tmp_path)
         pytest.skip("the recorder was stopped by an earlier test")
     src = tmp_path / "src.mcap"
     run_trial(prepare(trial_cfg(duration_s=1.0, log={"frames": "none"}, bench={"camera": {"backend": "ideal"}})), src)
-    # Topics that no live service of this rig publishes (no controller; the target is not armed).
-    topics = ["controller/telemetry", "controller/velocity_cmd", "target/setpoint"]
+    # Topics that no live service of this rig publishes (no controller).
+    topics = ["controller/telemetry", "controller/velocity_cmd"]
     started = recorder_call(session, cfg.rig_id, "start", {"file": "replayed.mcap"})
     rc = main(["replay", str(src), "--rig", cfg.rig_id, "--speed", "max", "--topics", ",".join(topics), "--quiet",
                "--set", f"services.base_port={cfg.services.base_port}"])
@@ -346,7 +346,9 @@ def test_rig_status_lists_the_live_services_with_their_figures(open_rig, capsys)
 def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
     cfg, sup, session, d = open_rig
     started = recorder_call(session, cfg.rig_id, "start", {"file": "sigterm.mcap"})
-    time.sleep(1.5)
+    deadline = time.monotonic() + 60       # the rig's time runs slower than the wall on a loaded machine
+    while recorder_call(session, cfg.rig_id, "info")["written"] < 100 and time.monotonic() < deadline:
+        time.sleep(0.2)
     sup.children["recorder"].proc.send_signal(signal.SIGTERM)
     assert sup.children["recorder"].proc.wait(15) == 0
     sup.children["recorder"].restarts = sup.max_restarts

@@ -65,6 +65,9 @@ class WallClock:
     def now(self) -> int | None:
         return self.wall()
 
+    def present(self) -> int | None:
+        return None
+
     def to_wall(self, t_ns: int) -> int:
         return t_ns
 
@@ -334,6 +337,9 @@ class BenchClock:
             return None
         return self._t if self.step_ns is not None else self.wall() - self.paused_ns
 
+    def present(self) -> int | None:
+        return None
+
     def to_wall(self, t_ns: int) -> int:
         return self._history.to_wall(t_ns)
 
@@ -451,6 +457,9 @@ class FollowedClock:
         """The newest bench time known (no lookahead, no extrapolation)."""
         tick = self._tick
         return None if tick is None else tick[0]
+
+    def present(self) -> int | None:
+        return self.tick_time() if self.lookahead_ns else None
 
     def first_frame_due(self, t_ns: int, seen: int) -> int | None:
         """The oldest announced frame newer than ``seen`` available at or before ``t_ns`` (those

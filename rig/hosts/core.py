@@ -220,8 +220,13 @@ class HostCore:
             self.inbox[topic].append(msg)
 
     # -- steps ------------------------------------------------------------------------
-    def update(self, now_ns: int, wall_ns: int) -> Update:
+    def update(self, now_ns: int, wall_ns: int, present_ns: int | None = None) -> Update:
+        """The steps due at ``now_ns``. ``present_ns``: the bench's own time when this host's clock
+        looks ahead of it (a periodic node that joins starts its grid there, not at the lookahead)."""
         self._now = now_ns
+        plan = self.plan
+        if present_ns is not None and isinstance(plan, Periodic) and plan.next_ns is None:
+            plan.next_ns = -(-present_ns // plan.period_ns) * plan.period_ns
         res = Update(self.due_outputs(now_ns))
         split = self.plan.trigger if isinstance(self.plan, OnEach) else None
         for t in self.plan.due(now_ns, wall_ns, self.inbox, self.barrier):

@@ -90,6 +90,11 @@ class Timebase(Protocol):
         ...
 
     def now(self) -> int | None: ...
+
+    def present(self) -> int | None:
+        """The bench's own time when ``now`` looks ahead of it (a follower in lockstep), else None."""
+        ...
+
     def to_wall(self, t_ns: int) -> int: ...
     def status(self) -> dict: ...
 
@@ -394,7 +399,7 @@ class ServiceHost:
                     self._node_now = now
                     if self._lost:
                         self._report_lost(now)
-                    res = self.core.update(now, wall)
+                    res = self.core.update(now, wall, self.clock.present())
                     self.write(now, res.outs)
                     stepped = res.stepped
                 tick = self.clock.after_wake(self._node_now, wall, stepped, early)
