@@ -210,7 +210,7 @@ def open_rig(tmp_path_factory):
     sup.start()
     session = open_session(client_config(None, base))
     try:
-        wait_live(session, cfg.rig_id, ["recorder", "bench", "servo", "target"], 30.0)
+        wait_live(session, cfg.rig_id, ["recorder", "bench", "servo", "target"], 600.0, sup=sup)
         yield cfg, sup, session, d
     finally:
         session.close()

@@ -179,9 +179,11 @@ class AnswerGate(_Gate):
         self.ran_without = 0
 
     def sent(self, wall_ns: int, counter: int | None = None) -> None:
+        """A gyro sample went out: the newest one is the one awaited (older ones, sent while the
+        servo was not there, are not answered)."""
         if self._waiting_since is None:
             self._waiting_since = wall_ns
-            self._counter = counter
+        self._counter = counter
 
     def answered(self, counter: int | None = None) -> None:
         if counter is None or self._counter is None or counter == self._counter:
