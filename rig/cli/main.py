@@ -161,7 +161,8 @@ def _distributed_trial(args, prep, out, show) -> int:
     rec = res.recorder
     s = cfg.services
     timing = ("in real time" if s.clock == "wall" or s.lockstep == "off"
-              else f"on the bench's clock in lockstep ({s.lockstep}), {res.wall_s:.1f} s of wall time in all")
+              else f"on the bench's clock in lockstep ({s.lockstep}) at {res.realtime_factor:.2f}x real time "
+                   f"({res.wall_s:.1f} s of wall time with start-up)")
     print(f"trial (distributed, rig {res.rig_id}): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s "
           f"{timing}, {rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {res.out}")
     if res.metrics is not None:

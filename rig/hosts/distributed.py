@@ -57,6 +57,12 @@ class DistributedResult:
     reason: str = ""                    # why it was aborted (which service, what, when)
     rig_id: str = ""
     sim_s: float = 0.0                  # virtual time the trial ran
+    run_wall_s: float = 0.0             # wall time from TRIAL_START to its end (start-up and stop not counted)
+
+    @property
+    def realtime_factor(self) -> float:
+        """Virtual seconds per wall second while the trial ran (>= 1: faster than real time)."""
+        return self.sim_s / self.run_wall_s if self.run_wall_s > 0 else 0.0
 
     @property
     def completed(self) -> bool:
@@ -209,6 +215,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     watch: TrialWatch | None = None
     summary: dict = {}
     origin = 0
+    run_wall = 0.0
     try:
         if not attach:
             config = Path(tmp.name) / "rig.toml"
@@ -246,6 +253,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         _, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
                                                                     "seed": cfg.seed}, origin)
         pub.put(data)
+        t_run = time.perf_counter()
         watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9))
         next_report = time.monotonic()
         while True:
@@ -265,6 +273,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             if progress is not None and time.monotonic() >= next_report:
                 progress(min(elapsed, cfg.duration_s), cfg.duration_s)
                 next_report += 1.0
+        run_wall = time.perf_counter() - t_run
         verdict = "completed" if watch.reason is None else "aborted"
         t_stop = min(clock.now() or watch.stop_ns, watch.stop_ns)
         _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop" if verdict == "completed" else "trial aborted",
@@ -309,7 +318,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     freqs = prep.waveform.frequencies()
     metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s) if len(shifted.t) else None
     sim_s = float(shifted.t[-1]) if len(shifted.t) else 0.0
-    return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s)
+    return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s,
+                             run_wall)
 
 
 def distributed_defaults(cfg, quiet: bool = False):
