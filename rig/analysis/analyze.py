@@ -287,15 +287,21 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
     duration = _float(trial_md.get("duration_s")) or (config or {}).get("duration_s")
     controller = trial_md.get("controller") or ((config or {}).get("controller") or {}).get("kind")
 
-    truth = _contiguous(concat_blocks(log.messages.get(TRUTH.name, [])), warnings, "bench/truth")
-    tel = _contiguous(concat_blocks(log.messages.get(TELEMETRY.name, [])), warnings, "controller/telemetry")
+    # Times from the trial's start (its TRIAL_START stamp: 0 in-process and in exact lockstep, the
+    # rig's clock then for a standing rig), and only within the trial (not the return to zero after).
+    events = log.messages.get(EVENTS.name, [])
+    starts = [e.header.stamp_ns for e in events if e.kind == m.EventKind.TRIAL_START]
+    origin_s = starts[0] * 1e-9 if starts else 0.0
+    truth = _contiguous(_trial_span(concat_blocks(log.messages.get(TRUTH.name, [])), origin_s, duration), warnings,
+                        "bench/truth")
+    tel = _contiguous(_trial_span(concat_blocks(log.messages.get(TELEMETRY.name, [])), origin_s, duration), warnings,
+                      "controller/telemetry")
     covered = float(truth.t[-1] + (truth.t[1] - truth.t[0])) if truth.t.size > 1 else 0.0
     if settle_s is None:
         settle_s = _float(trial_md.get("settle_s"))
     if settle_s is None:
         settle_s = min(2.0, (duration or covered) / 4.0)   # the config's auto rule
 
-    events = log.messages.get(EVENTS.name, [])
     complete = any(e.kind == m.EventKind.TRIAL_STOP for e in events)
     if log.truncated or not complete:
         warnings.append(_loss_note(log, covered, duration, complete))
@@ -346,6 +352,15 @@ def _float(x: Any) -> float | None:
         return None
 
 
+def _trial_span(sig: Signals, origin_s: float, duration: float | None) -> Signals:
+    """``sig`` on the trial's time (0 at its start), within [0, duration)."""
+    if not sig.t.size or (origin_s == 0.0 and duration is None):
+        return sig
+    t = sig.t - origin_s
+    keep = (t >= -1e-12) & (t < float(duration) - 1e-12) if duration else t >= -1e-12
+    return Signals(t[keep], {k: v[keep] for k, v in sig.values.items()})
+
+
 def _contiguous(sig: Signals, warnings: list[str], name: str) -> Signals:
     """The gap-free run from the start: a DFT over a window with holes would be wrong."""
     t = sig.t
@@ -357,7 +372,8 @@ def _contiguous(sig: Signals, warnings: list[str], name: str) -> Signals:
     if bad.size == 0:
         return sig
     stop = int(bad[0]) + 1
-    warnings.append(f"{name}: gap in the samples at {t[stop - 1]:.3f} s; analysing the {t[stop - 1]:.3f} s before it")
+    warnings.append(f"{name}: gap in the samples at t = {t[stop - 1]:.3f} s of the trial; analysing the "
+                    f"{t[stop - 1] - t[0]:.3f} s before it")
     return Signals(t[:stop], {k: v[:stop] for k, v in sig.values.items()})
 
 
