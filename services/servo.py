@@ -71,7 +71,15 @@ def build(ctx: ServiceContext) -> ServiceHost:
                  release={VELOCITY_CMD.name: lambda msg: msg.header.stamp_ns})
     else:
         c = core(node, trigger=LINK_GYRO.name, urgent=(ESTOP.name,), trigger_timeout_s=5.0 / cfg.servo.rate_hz)
-    probes = Probes(latency=latency, on_time=answered_in_time,
+    latched = {"estop": node.estopped}
+
+    def estop_changed() -> bool:
+        if node.estopped == latched["estop"]:
+            return False
+        latched["estop"] = node.estopped
+        return True
+
+    probes = Probes(latency=latency, on_time=answered_in_time, changed=estop_changed,
                     status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                     "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
                                     "timed_out": node.timed_out, "estopped": node.estopped})

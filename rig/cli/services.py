@@ -61,6 +61,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
+    import os
+
     from rig.hosts.supervisor import Supervisor
 
     cfg = _rig_cfg(args, quiet=False)
@@ -74,8 +76,15 @@ def cmd_up(args: argparse.Namespace) -> int:
     def terminate(signum, frame):  # noqa: ARG001 - SIGTERM stops the rig like Ctrl-C
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, terminate)
+    pidfile = _pidfile(args, rig_id)
+    try:
+        pidfile.parent.mkdir(parents=True, exist_ok=True)
+        pidfile.write_text(f"{os.getpid()}\n")
+    except OSError as exc:
+        raise ConfigError(f"cannot write {pidfile}: {exc.strerror}") from None
     sup.start()
-    print(f"rig up: rig {rig_id!r} with {', '.join(names)}; Ctrl-C stops all", file=sys.stderr)
+    print(f"rig up: rig {rig_id!r} with {', '.join(names)}; Ctrl-C (or `rig down --rig {rig_id}`) stops all",
+          file=sys.stderr)
     try:
         while True:
             failed = sup.poll()
@@ -88,6 +97,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         return 0
     finally:
         codes = sup.stop()
+        pidfile.unlink(missing_ok=True)
         bad = {k: v for k, v in codes.items() if v not in (0, -15)}
         if bad:
             print(f"rig up: exit codes {bad}", file=sys.stderr)
@@ -148,7 +158,9 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(json.dumps({name: {"live": True, **({k: getattr(latest[name], k) for k in
                           ("rate_hz", "jitter_p50_us", "jitter_p99_us", "latency_p50_us", "latency_p99_us",
                            "on_time", "received", "sent", "undecodable", "rejected", "uptime_s", "state")}
-                          if name in latest else {})} for name in live}, indent=2))
+                          if name in latest else {}),
+                          **({"details": json.loads(latest[name].json or "{}")} if name in latest else {})}
+                          for name in live}, indent=2))
         return 0 if live else 1
     if not live:
         print(f"rig {rig_id!r}: no live services")
@@ -164,27 +176,116 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"  {name:10} {st.rate_hz:8.0f} {st.jitter_p50_us:8.1f}/{st.jitter_p99_us:<9.1f} "
               f"{st.latency_p50_us:9.1f}/{st.latency_p99_us:<9.1f} {100 * st.on_time:7.1f}% {st.received:8d} "
               f"{st.sent:8d} {st.undecodable + st.rejected:5d} {st.uptime_s:7.1f}")
+    for line in _status_notes(latest):
+        print("  " + line)
     return 0
 
 
+def _status_notes(latest: dict) -> list[str]:
+    """What an operator looks for beyond the figures: the e-stop, a trial being recorded, the
+    lockstep's waits, faults and lost peers."""
+    notes = []
+    for name, st in sorted(latest.items()):
+        try:
+            extra = json.loads(st.json or "{}")
+        except ValueError:
+            continue
+        if name == "servo":
+            notes.append(f"servo: e-stop {'LATCHED' if extra.get('estopped') else 'released'}")
+        if extra.get("recording"):
+            notes.append(f"{name}: recording {extra['recording']} ({extra.get('written', 0)} messages)")
+        waits = {k[:-len('_ms')]: v for k, v in extra.items()
+                 if (k.endswith("_hold_ms") or k.endswith("_wait_ms")) and v}
+        if waits:
+            notes.append(f"{name}: lockstep waited " + ", ".join(f"{k} {v / 1e3:.1f} s" for k, v in sorted(waits.items())))
+        faults = {k: v for k, v in (extra.get("faults") or {}).items() if v}
+        if faults:
+            notes.append(f"{name}: faults " + ", ".join(f"{k}={v}" for k, v in sorted(faults.items())))
+        lost = extra.get("peers_lost") or {}
+        if lost:
+            notes.append(f"{name}: lost " + ", ".join(sorted(lost)))
+    return notes
+
+
 def cmd_estop(args: argparse.Namespace) -> int:
+    """Latch (or release) the servo's e-stop and wait for the servo to confirm its state."""
+    import zenoh
+
     from rig.core import messages as m
-    from rig.core.topics import ESTOP, key
+    from rig.core.topics import ESTOP, STATUS, key
     from rig.hosts.session import client_config, open_session
 
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
+    want = not args.reset
     session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
+    confirmed = False
     try:
-        time.sleep(0.3)  # let the links to the services come up
-        text = "reset" if args.reset else "stop"
-        msg = m.TrialEvent(header=m.header(time.time_ns(), 0, "operator"), kind=int(m.EventKind.INFO), text=text)
-        session.put(key(rig_id, ESTOP), msg.SerializeToString())
-        time.sleep(0.2)
+        sub = session.declare_subscriber(key(rig_id, STATUS), zenoh.handlers.FifoChannel(256))
+        pub = session.declare_publisher(key(rig_id, ESTOP), congestion_control=zenoh.CongestionControl.BLOCK,
+                                        priority=zenoh.Priority.REAL_TIME)
+        text = "stop" if want else "reset"
+        deadline = time.monotonic() + args.timeout
+        seq = 0
+        next_put = 0.0
+        while time.monotonic() < deadline and not confirmed:
+            if time.monotonic() >= next_put:   # again until confirmed: the first may precede the links
+                pub.put(m.TrialEvent(header=m.header(time.time_ns(), seq, "operator"), kind=int(m.EventKind.INFO),
+                                     text=text).SerializeToString())
+                seq += 1
+                next_put = time.monotonic() + 0.1
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.01)
+                continue
+            try:
+                st = m.decode(m.ServiceStatus, sample.payload.to_bytes())
+                confirmed = st.service == "servo" and bool(json.loads(st.json or "{}").get("estopped")) == want
+            except (m.DecodeError, ValueError):
+                continue
     finally:
         session.close()
-    print(f"rig {rig_id!r}: e-stop {'reset' if args.reset else 'latched'}")
+    what = "latched" if want else "released"
+    if not confirmed:
+        print(f"rig {rig_id!r}: e-stop NOT confirmed: no servo of this rig reported it {what} within "
+              f"{args.timeout:g} s", file=sys.stderr)
+        return 1
+    print(f"rig {rig_id!r}: e-stop {what} (confirmed by the servo)")
     return 0
+
+
+def cmd_down(args: argparse.Namespace) -> int:
+    """Stop the rig that `rig up` runs on this machine (its pid file), as Ctrl-C would."""
+    import os
+    import signal
+
+    cfg = _cfg(args)
+    rig_id = args.rig or cfg.rig_id
+    pidfile = _pidfile(args, rig_id)
+    try:
+        pid = int(pidfile.read_text().strip())
+    except (OSError, ValueError):
+        raise ConfigError(f"no `rig up` of rig {rig_id!r} known here ({pidfile} missing or unreadable); a rig "
+                          "under systemd stops with `systemctl stop pts-rig.target`") from None
+    try:
+        os.kill(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pidfile.unlink(missing_ok=True)
+        raise ConfigError(f"rig {rig_id!r}: its `rig up` (pid {pid}) is not running any more") from None
+    deadline = time.monotonic() + args.timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            print(f"rig {rig_id!r}: stopped")
+            return 0
+        time.sleep(0.1)
+    print(f"rig {rig_id!r}: `rig up` (pid {pid}) still running after {args.timeout:g} s", file=sys.stderr)
+    return 1
+
+
+def _pidfile(args, rig_id: str) -> Path:
+    return Path(getattr(args, "log_dir", None) or ".rig") / f"{rig_id}.pid"
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -254,7 +355,20 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("estop", help="latch the servo's emergency stop (or --reset it)")
+    p = sub.add_parser("estop", help="latch the servo's emergency stop (or --reset it), confirmed by the servo",
+                       description="Latch the servo's e-stop (zero drive until released) and wait for the servo to "
+                                   "report it latched; exit 1 and 'e-stop NOT confirmed' when it does not within "
+                                   "--timeout. --reset releases it deliberately (the servo needs a fresh command "
+                                   "before anything moves).")
     _common(p)
     p.add_argument("--reset", action="store_true", help="release the latched e-stop")
+    p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="how long to wait for the servo (default 1)")
     p.set_defaults(func=cmd_estop)
+
+    p = sub.add_parser("down", help="stop the rig that `rig up` runs on this machine",
+                       description="Send SIGTERM to the `rig up` of the rig (its pid file in .rig/ or --log-dir) and "
+                                   "wait for it to stop its services.")
+    _common(p)
+    p.add_argument("--log-dir", metavar="DIR", help="where `rig up --log-dir` put its pid file (default .rig)")
+    p.add_argument("--timeout", type=float, default=30.0, metavar="S", help="how long to wait (default 30)")
+    p.set_defaults(func=cmd_down)

@@ -191,6 +191,9 @@ class Probes:
     on_time: Callable[[], bool] | None = None
     status: Callable[[], dict] | None = None
     on_stop: Callable[[], None] | None = None
+    # True when the service's state changed in a way operators wait for (the servo's e-stop
+    # latched or released): the status goes out at once, not at the next second.
+    changed: Callable[[], bool] | None = None
 
 
 class ServiceHost:
@@ -414,7 +417,7 @@ class ServiceHost:
                         self.stats.on_time += 1
                 if watchdog is not None and watchdog.due(wall):
                     self.notifier.watchdog()
-                if status.due(wall):
+                if status.due(wall) or (self.probes.changed is not None and self.probes.changed()):
                     self._publish_status(wall)
                 if early:
                     continue
