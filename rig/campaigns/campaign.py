@@ -59,10 +59,9 @@ import re
 import sys
 import time
 import tomllib
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, Callable, Iterator, TextIO
 
 from rig.core.config import (
     CONTROLLERS,
@@ -73,6 +72,9 @@ from rig.core.config import (
     loop_part,
     merge,
 )
+from rig.campaigns.cluster import DASHBOARD_DEFAULT, Cluster, ClusterSpec, local_workers
+from rig.campaigns.montecarlo import MonteCarlo, noise_seed, parse_montecarlo
+from rig.campaigns.tasks import check_trial_log, config_json, run_trial_task, trial_config
 from rig.signals.waveforms import WaveformError, make_waveform
 
 BUILTIN_DIR = Path(__file__).resolve().parent   # the built-in campaign files sit beside this module
@@ -80,7 +82,7 @@ TRIAL_KEYS = tuple(f.name for f in dataclasses.fields(TrialConfig))  # every Tri
 WAVEFORM_RESERVED = ("name", "label", "duration_s", "settle_s")
 VARIANT_RESERVED = ("label", "controllers", "expect")
 GROUP_KEYS = ("name", "controllers", "controller", "waveforms", "waveform", "variants", "vary", "seeds", "config",
-              "expect")
+              "expect", "montecarlo")
 AXIS_METRICS = ("rms_urad", "peak_urad", "pred_rms_urad")
 POINT_METRICS = ("etf_db", "etf_phase_deg", "pred_gain_db", "pred_phase_deg", "past_phase_deg")
 TRIAL_METRICS = ("dropped", "faults", "frame_latency_ms", "command_latency_ms", "tick_jitter_ms")
@@ -103,6 +105,8 @@ class TrialSpec:
     config_json: str = ""
     axis_freqs: dict[str, list[float]] = field(default_factory=dict)
     refused: str | None = None          # the rig's reason, for an expected refusal
+    draw: int | None = None             # Monte-Carlo draw number (None: not a Monte-Carlo trial)
+    dispersed: dict[str, Any] = field(default_factory=dict)   # the drawn values, dotted keys
 
     @property
     def file(self) -> str:
@@ -202,6 +206,7 @@ class Campaign:
     base: dict
     trials: list[TrialSpec]
     criteria: list[Criterion]
+    montecarlo: dict[str, MonteCarlo] = field(default_factory=dict)   # group name -> its draws
 
 
 def _trial_metric(res: dict, metric: str) -> float | None:
@@ -316,18 +321,19 @@ def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distr
         raise ConfigError("group must be an array of tables ([[group]])")
     trials: list[TrialSpec] = []
     seen_groups: set[str] = set()
+    montecarlo: dict[str, MonteCarlo] = {}
     for gi, g in enumerate(groups):
-        trials += _expand_group(_table(g, f"group[{gi}]"), gi, base, seen_groups)
+        trials += _expand_group(_table(g, f"group[{gi}]"), gi, base, seen_groups, montecarlo)
     _assign_ids(trials)
     _validate_trials(trials, distributed)
     criteria = _parse_criteria(data.get("criteria"))
     for c in criteria:
         if not any(c.matches(t) for t in trials):
             raise ConfigError(f"criteria[{c.index}] ({c.describe()}) matches no trial")
-    return Campaign(name, source, text, str(head.get("description", "")), base, trials, criteria)
+    return Campaign(name, source, text, str(head.get("description", "")), base, trials, criteria, montecarlo)
 
 
-def _expand_group(g: dict, gi: int, base: dict, seen: set[str]) -> list[TrialSpec]:
+def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict[str, MonteCarlo]) -> list[TrialSpec]:
     where = f"group[{gi}]"
     _unknown(where, g, GROUP_KEYS)
     gname = g.get("name")
@@ -349,6 +355,14 @@ def _expand_group(g: dict, gi: int, base: dict, seen: set[str]) -> list[TrialSpe
             raise ConfigError(f"{where}.seeds: seeds must be integers, got {s!r}")
     group_cfg = _fragment(g.get("config", {}), f"{where}.config")
     expect = g.get("expect", "ok")
+    mc = None
+    if "montecarlo" in g:
+        if "seeds" in g:
+            raise ConfigError(f"{where}: give seeds or montecarlo (which draws the seeds), not both")
+        mc = parse_montecarlo(where, g["montecarlo"], base.get("seed", 1))
+        if expect != "ok" or any(isinstance(v, dict) and v.get("expect", "ok") != "ok" for v in _list(g.get("variants"), where)):
+            raise ConfigError(f"{where}: a Monte-Carlo group cannot expect refusals (a refused draw is a failed trial)")
+        montecarlo[gname] = mc
     variants = [_table(v, f"{where}.variants") for v in _list(g.get("variants"), where)] or [{}]
     vary = _table(g.get("vary", {}), f"{where}.vary")
     vary_axes = []
@@ -381,10 +395,35 @@ def _expand_group(g: dict, gi: int, base: dict, seen: set[str]) -> list[TrialSpe
                 for kind in v_ctrl:
                     if kind not in CONTROLLERS:
                         raise ConfigError(f"{where}: unknown controller {kind!r} (valid: {', '.join(CONTROLLERS)})")
+                    cell = merge(merge(merge(merge(base, group_cfg), v_frag), c_frag), w_frag)
+                    cell = merge(cell, {"controller": {"kind": kind}})
+                    if mc is not None:
+                        out += _draws(mc, cell, where, TrialSpec("", gname, kind, 0, label, w_label, cell))
+                        continue
                     for seed in seeds:
-                        frag = merge(merge(merge(merge(base, group_cfg), v_frag), c_frag), w_frag)
-                        frag = merge(frag, {"controller": {"kind": kind}, "seed": seed})
+                        frag = merge(cell, {"seed": seed})
                         out.append(TrialSpec("", gname, kind, seed, label, w_label, frag, v_expect))
+    return out
+
+
+def _draws(mc: MonteCarlo, cell: dict, where: str, proto: TrialSpec) -> list[TrialSpec]:
+    """The Monte-Carlo trials of one cell (controller x waveform x variant x vary) of a group."""
+    nominal: dict[str, Any] = {}
+    if any(d.relative for d in mc.disperse):
+        try:
+            flat = _flatten(as_dict(load_config(cli=cell, environ={})))
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        for d in mc.disperse:
+            if d.relative and d.key not in flat:
+                raise ConfigError(f"{where}.montecarlo.disperse: no config key {d.key!r}")
+        nominal = {d.key: flat[d.key] for d in mc.disperse if d.relative}
+    out = []
+    for i in range(mc.n):
+        values = mc.values(i, nominal)
+        seed = noise_seed(mc.seed, i)
+        frag = merge(merge(cell, _fragment(values, f"{where}.montecarlo.disperse")), {"seed": seed})
+        out.append(dataclasses.replace(proto, seed=seed, fragment=frag, draw=i, dispersed=values))
     return out
 
 
@@ -418,7 +457,8 @@ def _safe(s: str) -> str:
 
 def _assign_ids(trials: list[TrialSpec]) -> None:
     for t in trials:
-        parts = [t.group, t.controller, t.waveform_label] + ([t.variant] if t.variant else []) + [f"s{t.seed}"]
+        tail = f"s{t.seed}" if t.draw is None else f"mc{t.draw:03d}"
+        parts = [t.group, t.controller, t.waveform_label] + ([t.variant] if t.variant else []) + [tail]
         t.id = "-".join(_safe(p) for p in parts)
     counts: dict[str, int] = {}
     for t in trials:
@@ -437,15 +477,6 @@ def _assign_ids(trials: list[TrialSpec]) -> None:
 _VERDICTS: dict[str, str | None] = {}
 
 
-def _trial_config(fragment: dict, distributed: bool):
-    cfg = load_config(cli=fragment, environ={})
-    if distributed:
-        from rig.hosts.distributed import distributed_defaults
-
-        cfg = distributed_defaults(cfg, quiet=True)
-    return cfg
-
-
 def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None:
     """Build every config and waveform; check gains and stability once per loop configuration."""
     from rig.runners.trial import prepare
@@ -453,15 +484,19 @@ def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None
     verdicts = _VERDICTS
     for t in trials:
         try:
-            cfg = _trial_config(t.fragment, distributed)
+            cfg = trial_config(t.fragment, distributed)
             wf = make_waveform(cfg.waveform.name, **dict(cfg.waveform.params))
         except ConfigError as exc:
             raise ConfigError(f"trial {t.id}: {exc}") from None
         except WaveformError as exc:
             raise ConfigError(f"trial {t.id}: waveform: {exc}") from None
         t.cfg = cfg
-        t.config_json = json.dumps(as_dict(cfg), sort_keys=True, default=str)
+        t.config_json = config_json(cfg)
         t.axis_freqs = {"x": list(wf.x.frequencies()), "y": list(wf.y.frequencies())}
+        if t.draw is not None:
+            # Each Monte-Carlo draw is its own loop (~0.2 s to check): the worker checks it when it
+            # prepares the trial, and a draw the rig refuses is a failed trial, not a mistake in the file.
+            continue
         loop = loop_part(as_dict(cfg))
         key = json.dumps(loop, sort_keys=True, default=str)
         if key not in verdicts:
@@ -528,56 +563,6 @@ def _criterion(i: int, c: dict) -> Criterion:
         raise ConfigError(f"{where}: unknown controller {ctrl!r} (valid: {', '.join(CONTROLLERS)})")
     return Criterion(i, metric, nums["min"], nums["max"], ctrl, c.get("group"), c.get("variant"), c.get("seed"),
                      nums["freq"], axis, _flatten(_table(c.get("where", {}), f"{where}.where")))
-
-
-# ----------------------------------------------------------------------------- workers
-
-def _check_task(path: str, config_json: str) -> tuple[str, Any]:
-    """('complete', analysis dict) or (the reason to redo it, None) for an existing trial log."""
-    from rig.analysis.analyze import analyze_log
-    from rig.core import messages as m
-    from rig.core.topics import EVENTS
-    from rig.logs.mcap import read_messages
-
-    if not os.path.exists(path):
-        return "missing", None
-    log = read_messages(path)
-    if log.warning:
-        return "damaged log", None
-    if not any(e.kind == m.EventKind.TRIAL_STOP for e in log.messages.get(EVENTS.name, [])):
-        return "no TRIAL_STOP event", None
-    if log.metadata.get("trial", {}).get("config_json") != config_json:
-        return "config changed", None
-    return "complete", analyze_log(log).to_dict()
-
-
-def _run_task(trial_id: str, fragment: dict, config_json: str, path: str, distributed: bool = False) -> dict:
-    """Run one trial in a worker; the MCAP appears under its final name only when finished.
-
-    ``distributed``: across the live services, on the rig's clock (the recorder service writes the
-    log; an interrupted one is incomplete and is redone on the next run)."""
-    from rig.analysis.analyze import analyze_path
-    from rig.runners.trial import prepare, run_trial
-
-    t0 = time.perf_counter()
-    try:
-        cfg = _trial_config(fragment, distributed)
-        if json.dumps(as_dict(cfg), sort_keys=True, default=str) != config_json:
-            raise RuntimeError("config differs between the campaign and the worker")
-        if distributed:
-            from rig.hosts.distributed import run_distributed
-
-            res = run_distributed(prepare(cfg), Path(path))
-        else:
-            part = path + ".part"
-            res = run_trial(prepare(cfg), part)
-            os.replace(part, path)
-        analysis = analyze_path(path).to_dict()
-        return {"id": trial_id, "ok": True, "analysis": analysis, "sim_s": cfg.duration_s,
-                "trial_wall_s": res.wall_s, "wall_s": time.perf_counter() - t0}
-    except Exception as exc:  # noqa: BLE001 - a failing trial is reported, the campaign goes on
-        return {"id": trial_id, "ok": False, "error": f"{type(exc).__name__}: {exc}",
-                "wall_s": time.perf_counter() - t0}
 
 
 # ----------------------------------------------------------------------------- progress
@@ -656,14 +641,20 @@ class CampaignResult:
 
 def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = None, force: bool = False,
                  progress: TextIO | None = None, log: Callable[[str], None] | None = None,
-                 distributed: bool = False) -> CampaignResult:
+                 distributed: bool = False, scheduler: str | None = None,
+                 dashboard: str | None = DASHBOARD_DEFAULT) -> CampaignResult:
     """Run (or resume) ``campaign`` into ``out_dir``; write the index; evaluate the criteria.
 
-    ``distributed``: one trial at a time across the live services (they share the machine)."""
+    The trials run on a Dask cluster (:mod:`rig.campaigns.cluster`): a local one of ``workers``
+    processes (default: one per core, no more than there are trials), or the running scheduler at
+    ``scheduler``, whose workers must see ``out_dir`` at the same path. ``dashboard``: the local
+    cluster's dashboard address (None: off). ``distributed``: one trial at a time in this process,
+    across the live services (they share the machine). An interruption (Ctrl-C) cancels the
+    trials, closes the cluster and removes the partial logs."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    where = out.resolve()                # the workers open the same absolute path
     say = log or (lambda s: None)
-    workers = 1 if distributed else max(1, workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
     outcomes: dict[str, TrialOutcome] = {}
     runnable = []
@@ -675,23 +666,34 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
             runnable.append(t)
     for stale in out.glob("*.mcap.part"):   # left by an interrupted run
         stale.unlink()
-    pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 and runnable else None
+    engine: Cluster | None = None
+    if runnable and not distributed:
+        n = None if scheduler else min(workers or local_workers(), len(runnable))
+        engine = Cluster(ClusterSpec(scheduler, n, dashboard))
     sim_s = 0.0
+    todo: list[tuple[TrialSpec, str]] = []
     try:
-        # 1. What is complete already (checked in parallel: each check reads a whole log).
-        todo: list[tuple[TrialSpec, str]] = []
+        if engine is not None:
+            if engine.workers == 0:
+                say(f"waiting for a worker to join the Dask scheduler at {scheduler} ...")
+                engine.wait_for_workers()
+            say(engine.describe())
+            for note in engine.probe(where):
+                say(f"rig: warning: {note}")
+        mapper = engine.map if engine is not None else (lambda fn, *its: list(map(fn, *its)))
+        # 1. What is complete already (checked on the workers: each check reads a whole log).
         existing = [t for t in runnable if not force and (out / t.file).exists()]
         missing = [t for t in runnable if force or not (out / t.file).exists()]
-        checks = (pool.map(_check_task, [str(out / t.file) for t in existing], [t.config_json for t in existing])
-                  if pool else map(_check_task, [str(out / t.file) for t in existing], [t.config_json for t in existing]))
+        checks = mapper(check_trial_log, [str(where / t.file) for t in existing], [t.config_json for t in existing])
         for t, (verdict, analysis) in zip(existing, checks):
             if verdict == "complete":
                 outcomes[t.id] = TrialOutcome(t, "skipped", "complete", analysis)
             else:
                 todo.append((t, verdict))
         todo += [(t, "forced" if force and (out / t.file).exists() else "missing") for t in missing]
+        n_workers = engine.workers if engine is not None else 1
         say(f"campaign {campaign.name}: {len(campaign.trials)} trials, {len(outcomes)} done or refused, "
-            f"{len(todo)} to run on {min(workers, max(1, len(todo)))} worker(s) -> {out}")
+            f"{len(todo)} to run on {min(n_workers, max(1, len(todo)))} worker(s) -> {out}")
         for t, why in todo:
             if why not in ("missing",):
                 say(f"  redo {t.id}: {why}")
@@ -700,10 +702,11 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
         bar = Progress(progress, sum(t.cost for t, _ in todo), len(todo)) if todo else None
         reasons = {t.id: why for t, why in todo}
         specs = {t.id: t for t, _ in todo}
-
-        def finished(r: dict) -> None:
-            nonlocal sim_s
+        for r in _execute(engine, [t for t, _ in todo], where, distributed):
             t = specs[r["id"]]
+            if r["ok"] and not (out / t.file).is_file():
+                r = {**r, "ok": False, "error": f"a worker wrote {where / t.file} but this machine does not see it "
+                                                "(the output folder must be shared storage: deploy/dask.md)"}
             if r["ok"]:
                 sim_s += r["sim_s"]
                 outcomes[t.id] = TrialOutcome(t, "ran", reasons[t.id], r["analysis"], r["wall_s"])
@@ -711,30 +714,39 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
                 outcomes[t.id] = TrialOutcome(t, "error", r["error"], None, r["wall_s"])
                 say(f"  trial {t.id} failed: {r['error']}")
             bar.update(t.cost, t.id)
-
-        if pool is not None and todo:
-            futures: set[Future] = {pool.submit(_run_task, t.id, t.fragment, t.config_json, str(out / t.file))
-                                    for t, _ in todo}
-            while futures:
-                done, futures = wait(futures, return_when=FIRST_COMPLETED)
-                for f in done:
-                    finished(f.result())
-        else:
-            for t, _ in todo:
-                finished(_run_task(t.id, t.fragment, t.config_json, str(out / t.file), distributed))
-    except BaseException:
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
-            pool = None
-        raise
     finally:
-        if pool is not None:
-            pool.shutdown()
+        if engine is not None:
+            engine.close()           # on Ctrl-C too: no worker process outlives the campaign
+        if not distributed:
+            for t, _ in todo:        # an interrupted trial's partial log
+                (out / (t.file + ".part")).unlink(missing_ok=True)
     ordered = [outcomes[t.id] for t in campaign.trials]
     evaluate(campaign, ordered)
-    result = CampaignResult(campaign, out, ordered, time.perf_counter() - t0, workers, sim_s)
+    result = CampaignResult(campaign, out, ordered, time.perf_counter() - t0, n_workers, sim_s)
     write_index(result)
     return result
+
+
+def _execute(engine: Cluster | None, trials: list[TrialSpec], where: Path, distributed: bool) -> Iterator[dict]:
+    """Run the trials (in this order of priority); yield each one's result as it finishes."""
+    if engine is None:
+        for t in trials:
+            yield run_trial_task(t.id, t.fragment, t.config_json, str(where / t.file), distributed)
+        return
+    from distributed import as_completed
+
+    futures = {engine.submit(run_trial_task, t.id, t.fragment, t.config_json, str(where / t.file),
+                             priority=len(trials) - i): t.id for i, t in enumerate(trials)}
+    pending = set(futures)
+    try:
+        for fut in as_completed(list(futures)):
+            pending.discard(fut)
+            try:
+                yield fut.result()
+            except Exception as exc:  # noqa: BLE001 - e.g. the worker died (KilledWorker): the trial failed
+                yield {"id": futures[fut], "ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": 0.0}
+    finally:
+        engine.cancel(pending)
 
 
 def evaluate(campaign: Campaign, outcomes: list[TrialOutcome]) -> None:
@@ -764,11 +776,14 @@ def _row(o: TrialOutcome) -> dict:
     results: dict = {}
     if o.analysis is not None:
         results = _results_from(o.analysis)
-    return {"id": t.id, "group": t.group, "controller": t.controller, "variant": t.variant,
-            "waveform": t.waveform_label, "seed": t.seed, "duration_s": t.cfg.duration_s if t.cfg else None,
-            "status": o.status, "pass": o.passed, "reason": o.reason, "file": t.file if o.analysis else None,
-            "wall_s": o.wall_s, "params": t.params(), "results": results, "checks": o.checks,
-            "warnings": (o.analysis or {}).get("warnings", [])}
+    row = {"id": t.id, "group": t.group, "controller": t.controller, "variant": t.variant,
+           "waveform": t.waveform_label, "seed": t.seed, "duration_s": t.cfg.duration_s if t.cfg else None,
+           "status": o.status, "pass": o.passed, "reason": o.reason, "file": t.file if o.analysis else None,
+           "wall_s": o.wall_s, "params": t.params(), "results": results, "checks": o.checks,
+           "warnings": (o.analysis or {}).get("warnings", [])}
+    if t.draw is not None:   # only Monte-Carlo rows carry it (the other rows are as they always were)
+        row["montecarlo"] = {"draw": t.draw, "values": t.dispersed}
+    return row
 
 
 def _results_from(a: dict) -> dict:
@@ -793,7 +808,8 @@ def write_index(result: CampaignResult) -> tuple[Path, Path]:
     doc = {
         "campaign": {"name": c.name, "source": c.source, "description": c.description, "text": c.text,
                      "sha256": hashlib.sha256(c.text.encode()).hexdigest(),
-                     "criteria": [{"index": k.index, "what": k.describe()} for k in c.criteria]},
+                     "criteria": [{"index": k.index, "what": k.describe()} for k in c.criteria],
+                     **({"montecarlo": {g: mc.to_dict() for g, mc in c.montecarlo.items()}} if c.montecarlo else {})},
         "summary": {"trials": len(rows), "ran": result.count("ran"), "skipped": result.count("skipped"),
                     "refused": result.count("refused"), "errors": result.count("error"),
                     "passed": not result.failures, "failed_trials": [o.spec.id for o in result.failures],

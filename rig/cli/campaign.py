@@ -1,6 +1,6 @@
 """CLI commands for campaigns, analysis, reports and re-simulation.
 
-    rig campaign FILE|NAME [-o DIR]     run a campaign (built-in: paper, example) on the virtual rig
+    rig campaign FILE|NAME [-o DIR]     run a campaign (built-in: paper, montecarlo, example) on a Dask cluster
     rig analyze FILE...|DIR [--json]    analyse trial logs (ETF, errors, prediction, timing, drops)
     rig report DIR [-o OUT]             figures and a self-contained HTML page for a campaign dir
     rig resim FILE --controller KIND    re-run a logged trial with another controller (or --open-loop)
@@ -23,6 +23,7 @@ from rig.core.config import CONTROLLERS, ConfigError
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     from rig.campaigns.campaign import load_campaign, print_summary, run_campaign
+    from rig.campaigns.cluster import DASHBOARD_DEFAULT, dashboard_address, scheduler_address
 
     campaign = load_campaign(args.file, distributed=args.distributed)
     if args.list:
@@ -35,13 +36,22 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     out = Path(args.out or f"campaign-{campaign.name}")
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
+    if args.scheduler and args.workers is not None:
+        raise ConfigError("--workers sizes the local cluster; with --scheduler the cluster's workers run the trials")
+    if args.distributed and (args.scheduler or args.workers is not None):
+        raise ConfigError("--distributed runs one trial at a time on the live services: no --scheduler or --workers")
+    scheduler = scheduler_address(args.scheduler) if args.scheduler else None
+    if args.scheduler and args.dashboard is not None:
+        raise ConfigError("--dashboard is for the local cluster; a scheduler serves its own (its address is printed)")
+    dashboard = dashboard_address(args.dashboard or DASHBOARD_DEFAULT)
 
     def say(line: str) -> None:
         if not args.quiet:
             print(line, file=sys.stderr, flush=True)
 
     result = run_campaign(campaign, out, workers=args.workers, force=args.force,
-                          progress=None if args.quiet else sys.stderr, log=say, distributed=args.distributed)
+                          progress=None if args.quiet else sys.stderr, log=say, distributed=args.distributed,
+                          scheduler=scheduler, dashboard=dashboard)
     print_summary(result)
     if result.failures:
         names = ", ".join(o.spec.id for o in result.failures)
@@ -134,14 +144,27 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register this module's subcommands on the ``rig`` parser."""
     p = sub.add_parser(
         "campaign", help="run a campaign of trials (TOML matrix) on the virtual rig, with an index and criteria",
-        description="Expand a campaign file (controllers x waveforms x delay settings x seeds) into trials, run "
-                    "them in parallel on the deterministic virtual rig (one MCAP each), write index.csv and "
-                    "index.json, and check the criteria. Re-running skips complete trials and redoes missing, "
-                    "damaged or changed ones. Exit 1 if a criterion or a trial fails, 2 on a bad campaign file.",
-        epilog="Built-in campaigns: paper (Section VI of the DCCC paper), example (every key, commented).")
+        description="Expand a campaign file (controllers x waveforms x delay settings x seeds, or Monte-Carlo "
+                    "draws) into trials, run them in parallel on the deterministic virtual rig (one MCAP each) on "
+                    "a Dask cluster, write index.csv and index.json, and check the criteria. By default a local "
+                    "cluster of one worker process per core is started (and closed at the end); --scheduler runs "
+                    "the trials on an existing cluster (deploy/dask.md). Re-running skips complete trials and "
+                    "redoes missing, damaged or changed ones. Ctrl-C stops the trials, closes the cluster and "
+                    "removes partial logs (exit 130). Exit 1 if a criterion or a trial fails, 2 on a bad "
+                    "campaign file or option.",
+        epilog="Built-in campaigns: paper (Section VI of the DCCC paper), montecarlo (200 draws of the delay), "
+               "example (every key, commented).")
     p.add_argument("file", metavar="FILE", help="campaign TOML file, or the name of a built-in campaign (paper)")
-    p.add_argument("-o", "--out", metavar="DIR", help="output directory (default campaign-<name>/)")
-    p.add_argument("--workers", type=int, metavar="N", help="worker processes (default: number of cores)")
+    p.add_argument("-o", "--out", metavar="DIR", help="output directory (default campaign-<name>/); with "
+                   "--scheduler it must be shared storage at the same path on every worker")
+    p.add_argument("--workers", type=int, metavar="N", help="worker processes of the local Dask cluster "
+                   "(default: one per core, at most one per trial)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask cluster of this scheduler "
+                   "(tcp://HOST:8786, started with `dask scheduler`, workers with `dask worker ADDRESS`) instead "
+                   "of a local one")
+    p.add_argument("--dashboard", metavar="[HOST]:PORT",
+                   help="where the local cluster serves the Dask dashboard (default 127.0.0.1:0, a free port; "
+                        "the address is printed); 'off' for none")
     p.add_argument("--force", action="store_true", help="redo every trial, complete or not")
     p.add_argument("--list", action="store_true", help="list the trials and exit")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

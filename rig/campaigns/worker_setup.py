@@ -1,0 +1,17 @@
+"""Preloaded into the local cluster's worker processes (``LocalCluster(preload=[...])``).
+
+Ctrl-C in a terminal reaches every process of the foreground group, the workers too. The
+campaign (the client) is the one that handles it: it cancels the trials and closes the cluster,
+which ends the workers. A worker that took the SIGINT itself would die with a traceback in the
+middle of that and its nanny would start a new one, so the workers ignore it.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+
+
+def dask_setup(worker) -> None:  # noqa: ARG001 - the preload protocol passes the worker
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
