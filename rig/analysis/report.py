@@ -9,7 +9,11 @@ Drawing only: every number comes from :mod:`rig.analyze` (the logs) and :mod:`ri
 * ``fig09c_h1.png``          ETF curves from single chirp / multisine trials (H1, trusted bins solid);
 * ``fig08_prediction.png``   target R, reconstructed past trajectory r and prediction rhat (Fig. 8);
 * ``fig10_residuals.png``    true error over a few periods, SP vs DCCC, per frequency (Fig. 10);
-* ``fig11_trajectories.png`` / ``fig12_errors.png``  the manoeuvring target (Figs. 11-12).
+* ``fig11_trajectories.png`` / ``fig12_errors.png``  the manoeuvring target (Figs. 11-12);
+* ``figmc_<group>.png``      a Monte-Carlo group: the distribution of each figure over the draws
+                             (histograms with median and 5-95 %) and the main one against each
+                             dispersed parameter; a table gives median and 5-95 % of every figure.
+                             Monte-Carlo trials stay out of the ETF sweep figures (one loop per draw).
 
 A figure is drawn when the campaign has the trials it needs; the HTML page inlines every PNG
 (base64), the table of every trial, the criteria checks (from ``index.json`` when the directory
@@ -38,6 +42,7 @@ from rig.analysis.analyze import (  # noqa: E402
     loop_config,
     sweep,
 )
+from rig.analysis.distribution import Cell, montecarlo_cells  # noqa: E402
 
 COLORS = {"dual": "tab:gray", "sp": "tab:blue", "sp_tp": "tab:green", "sp_vff": "tab:orange", "dccc": "tab:red"}
 NAMES = {"dual": "dual loop", "sp": "SP", "sp_tp": "SP+TP", "sp_vff": "SP+VFF", "dccc": "DCCC"}
@@ -60,7 +65,9 @@ def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
     rep = Report(out / "index.html", trials=len(analyses))
     for a in analyses:
         rep.warnings += [f"{a.trial_id}: {w}" for w in a.warnings]
-    curves = sweep(analyses)
+    cells = montecarlo_cells(index)
+    drawn = {r["id"] for r in (index or {}).get("trials", []) if "montecarlo" in r}
+    curves = sweep([a for a in analyses if a.trial_id not in drawn])
     baseline = [c for c in curves if c.label == c.controller]
     mismatch = [c for c in curves if c.label != c.controller and c.points]
     figs: list[tuple[str, str, Path]] = []     # (title, caption, path)
@@ -100,7 +107,16 @@ def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
         fig_manoeuvre(man, errors=False))
     add("fig12_errors.png", "Manoeuvring target: errors (Fig. 12)", "True tracking error R - Y, SP and DCCC.",
         fig_manoeuvre(man, errors=True))
-    rep.html.write_text(_html(src, analyses, index, figs, curves))
+    mc_setup = (index or {}).get("campaign", {}).get("montecarlo", {})
+    for group in sorted({c.group for c in cells}):
+        setup = mc_setup.get(group, {})
+        spread = "; ".join(f"{k}: {d.get('describe', '')}" for k, d in setup.get("disperse", {}).items())
+        add(f"figmc_{group}.png", f"Monte-Carlo: {group}",
+            f"{setup.get('n', '?')} draws (seed {setup.get('seed', '?')}), each with its own noise seed"
+            + (f"; dispersed: {spread}" if spread else "") + ". Histograms of each figure over the draws; solid "
+            "line: median, dashed: 5 % and 95 %. Right: the first figure against each dispersed parameter.",
+            fig_montecarlo([c for c in cells if c.group == group]))
+    rep.html.write_text(_html(src, analyses, index, figs, curves, cells))
     return rep
 
 
@@ -333,6 +349,60 @@ def fig_manoeuvre(man: dict[str, TrialAnalysis], errors: bool):
     return fig
 
 
+MC_MAIN = ("etf_db", "etf_phase_deg", "rms_urad", "peak_urad")
+
+
+def _mc_main(cell: Cell) -> list:
+    """The spreads worth a histogram: ETF, phase, RMS and peak error of the axes that carry a stimulus."""
+    driven = {s.figure[-1] for s in cell.spreads if s.figure.startswith("etf_db_")}
+    return [s for s in cell.spreads
+            if s.figure[:-2] in MC_MAIN and (not driven or s.figure[-1] in driven)][:4]
+
+
+def fig_montecarlo(cells: list[Cell]):
+    figures = []
+    for c in cells:
+        figures += [s.figure for s in _mc_main(c) if s.figure not in figures]
+    figures = figures[:4]
+    params = sorted({k for c in cells for k in c.parameters})[:2]
+    if not figures:
+        return None
+    ncol = len(figures) + len(params)
+    fig, axs = plt.subplots(1, ncol, figsize=(3.6 * ncol, 3.4), squeeze=False)
+    controllers = {c.controller for c in cells}
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, c in enumerate(cells):
+        color = COLORS.get(c.controller, "k") if len(controllers) == len(cells) else palette[i % len(palette)]
+        name = f"{c.name} ({c.draws} draws" + (f", {len(c.failed)} failed)" if c.failed else ")")
+        for j, f in enumerate(figures):
+            s, ax = c.spread(f), axs[0, j]
+            if s is None or not s.n:
+                continue
+            ax.hist(s.values, bins=min(30, max(5, s.n // 5)), color=color, alpha=0.45, label=name)
+            ax.axvline(s.median, color=color, lw=1.6)
+            for q in (s.p5, s.p95):
+                ax.axvline(q, color=color, lw=1, ls="--")
+            ax.set_xlabel(s.label)
+        main = c.spread(figures[0])
+        for j, k in enumerate(params):
+            ax, prm = axs[0, len(figures) + j], c.parameters.get(k)
+            if main is None or prm is None:
+                continue
+            by_draw = dict(zip(prm.draws.tolist(), prm.values.tolist()))
+            xs = [by_draw.get(d) for d in main.draws.tolist()]
+            pts = [(x, y) for x, y in zip(xs, main.values.tolist()) if x is not None]
+            ax.plot([x for x, _ in pts], [y for _, y in pts], "o", color=color, ms=3, alpha=0.6)
+            ax.set_xlabel(k)
+            ax.set_ylabel(main.label)
+    for j in range(ncol):
+        axs[0, j].grid(True, alpha=0.3)
+    axs[0, 0].set_ylabel("draws")
+    axs[0, 0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"Monte-Carlo group {cells[0].group}: distribution over the draws (median, 5-95 %)", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 # ----------------------------------------------------------------------------- HTML
 
 _CSS = """
@@ -357,7 +427,8 @@ def _num(x, spec: str = ".2f") -> str:
     return format(x, spec)
 
 
-def _html(src: Path, analyses: list[TrialAnalysis], index: dict | None, figs, curves: list[SweepCurve]) -> str:
+def _html(src: Path, analyses: list[TrialAnalysis], index: dict | None, figs, curves: list[SweepCurve],
+          cells: list[Cell] = ()) -> str:
     name = (index or {}).get("campaign", {}).get("name") or src.name
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>pts-rig report: {_e(name)}</title>"
              f"<style>{_CSS}</style></head><body>", f"<h1>pts-rig campaign report: {_e(name)}</h1>"]
@@ -373,12 +444,31 @@ def _html(src: Path, analyses: list[TrialAnalysis], index: dict | None, figs, cu
         data = base64.b64encode(path.read_bytes()).decode()
         parts.append(f"<figure><h2>{_e(title)}</h2><img src='data:image/png;base64,{data}' alt='{_e(path.name)}'>"
                      f"<figcaption>{_e(caption)}</figcaption></figure>")
+    parts.append(_montecarlo_table(cells))
     parts.append(_sweep_table(curves))
     parts.append(_trial_table(analyses, index))
     parts.append(_criteria_table(index))
     parts.append(_provenance(analyses, index))
     parts.append("</body></html>")
     return "\n".join(parts)
+
+
+def _montecarlo_table(cells: list[Cell]) -> str:
+    """Median and 5-95 % of every figure of every Monte-Carlo cell (and the range of what was drawn)."""
+    if not cells:
+        return ""
+    out = ["<h2>Monte-Carlo distributions: median and 5-95 %</h2>"]
+    for c in cells:
+        note = f"{c.draws} draws" + (f", {len(c.failed)} without results: " + "; ".join(c.failed[:5])
+                                     + (" ..." if len(c.failed) > 5 else "") if c.failed else "")
+        rows = [f"<tr><td class='l'>{_e(s.label)}</td><td class='l'><code>{_e(s.figure)}</code></td><td>{s.n}</td>"
+                f"<td>{_num(s.median, '.4g')}</td><td>{_num(s.p5, '.4g')}</td><td>{_num(s.p95, '.4g')}</td>"
+                f"<td>{_num(float(s.values.min()), '.4g')}</td><td>{_num(float(s.values.max()), '.4g')}</td></tr>"
+                for s in list(c.parameters.values()) + c.spreads if s.n]
+        out.append(f"<h3>{_e(c.name)}</h3><p>{_e(note)}</p><table><tr><th>figure</th><th>column</th><th>n</th>"
+                   "<th>median</th><th>5 %</th><th>95 %</th><th>min</th><th>max</th></tr>" + "".join(rows)
+                   + "</table>")
+    return "\n".join(out)
 
 
 def _sweep_table(curves: list[SweepCurve]) -> str:
