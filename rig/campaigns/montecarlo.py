@@ -165,10 +165,11 @@ def parse_montecarlo(where: str, raw: Any, default_seed: int) -> MonteCarlo:
 
 
 def _dotted(d: dict, prefix: str = "") -> dict[str, Any]:
-    """Quoted ("bench.frame_delay_s") and nested (bench = {frame_delay_s = ...}) keys alike, down to a distribution."""
+    """Quoted ("bench.frame_delay_s") and nested (bench = {frame_delay_s = ...}) keys alike, down to a
+    distribution (the first table whose values are not all tables)."""
     out: dict[str, Any] = {}
     for k, v in d.items():
-        if isinstance(v, dict) and v and not set(v) & set(DISTRIBUTIONS):
+        if isinstance(v, dict) and v and all(isinstance(x, dict) for x in v.values()):
             out.update(_dotted(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
