@@ -630,6 +630,7 @@ class CampaignResult:
     wall_s: float
     workers: int
     sim_s: float                         # simulated seconds actually run
+    start_s: float = 0.0                 # of wall_s: starting the local cluster, or joining the scheduler
 
     @property
     def failures(self) -> list[TrialOutcome]:
@@ -670,6 +671,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
     if runnable and not distributed:
         n = None if scheduler else min(workers or local_workers(), len(runnable))
         engine = Cluster(ClusterSpec(scheduler, n, dashboard))
+    start_s = time.perf_counter() - t0
     sim_s = 0.0
     todo: list[tuple[TrialSpec, str]] = []
     try:
@@ -722,7 +724,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
                 (out / (t.file + ".part")).unlink(missing_ok=True)
     ordered = [outcomes[t.id] for t in campaign.trials]
     evaluate(campaign, ordered)
-    result = CampaignResult(campaign, out, ordered, time.perf_counter() - t0, n_workers, sim_s)
+    result = CampaignResult(campaign, out, ordered, time.perf_counter() - t0, n_workers, sim_s, start_s)
     write_index(result)
     return result
 
@@ -813,7 +815,8 @@ def write_index(result: CampaignResult) -> tuple[Path, Path]:
         "summary": {"trials": len(rows), "ran": result.count("ran"), "skipped": result.count("skipped"),
                     "refused": result.count("refused"), "errors": result.count("error"),
                     "passed": not result.failures, "failed_trials": [o.spec.id for o in result.failures],
-                    "wall_s": result.wall_s, "workers": result.workers, "simulated_s_run": result.sim_s},
+                    "wall_s": result.wall_s, "workers": result.workers, "simulated_s_run": result.sim_s,
+                    "cluster_start_s": result.start_s},
         "trials": rows,
     }
     jpath = result.out_dir / "index.json"
