@@ -46,7 +46,8 @@ def subset(c: Campaign, groups: list[str] | None, limit: int | None) -> Campaign
 
 def baseline(tree: Path, campaign: str, groups: str | None, workers: int) -> tuple[float, float] | None:
     """(trials/min, simulated s per wall s) of the old tree's own bench at ``workers``; None if it failed."""
-    args = [sys.executable, str(tree / "bench" / "bench_campaign.py"), "--campaign", campaign, "--workers", str(workers)]
+    args = [sys.executable, str(tree / "bench" / "bench_campaign.py"), "--campaign", campaign,
+            "--workers", str(workers)]
     if groups:
         args += ["--groups", groups]
     env = {**os.environ, "PYTHONPATH": str(tree)}
@@ -75,7 +76,8 @@ def main() -> None:
     print(f"campaign {c.name}: {len(runnable)} trials to run ({len(c.trials) - len(runnable)} expected refusals), "
           f"{sim:g} s simulated; loading and validating took {load_s:.1f} s; {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f}")
-    print("  engine              workers   wall [s]   start [s]   trials/min   simulated s / wall s   per worker")
+    print("  engine              workers   wall [s]   start [s]   trials/min   simulated s / wall s   per worker"
+          "   load after")
     counts = [0] if args.scheduler else [int(x) for x in args.workers.split(",")]
     dask: dict[int, tuple[float, float]] = {}
     old: dict[int, tuple[float, float]] = {}
@@ -85,7 +87,7 @@ def main() -> None:
             if got:
                 old[w] = got
                 print(f"  process pool (old)  {w:7d}   {'':8}   {'':9}   {got[0]:10.1f}   {got[1]:20.1f}   "
-                      f"{got[1] / w:10.1f}")
+                      f"{got[1] / w:10.1f}   {os.getloadavg()[0]:10.1f}", flush=True)
         with tempfile.TemporaryDirectory() as tmp:
             res = run_campaign(c, Path(tmp), workers=w or None, scheduler=args.scheduler, dashboard=None)
         n = res.count("ran")
@@ -94,8 +96,8 @@ def main() -> None:
         dask[res.workers] = (per_min, rate)
         label = "Dask scheduler" if args.scheduler else "Dask local"
         print(f"  {label:18}  {res.workers:7d}   {res.wall_s:8.1f}   {res.start_s:9.1f}   {per_min:10.1f}   "
-              f"{rate:20.1f}   {rate / res.workers:10.1f}"
-              + ("" if not res.failures else f"   ({len(res.failures)} trial(s) failed)"))
+              f"{rate:20.1f}   {rate / res.workers:10.1f}   {os.getloadavg()[0]:10.1f}"
+              + ("" if not res.failures else f"   ({len(res.failures)} trial(s) failed)"), flush=True)
     if 1 in dask and 2 in dask:
         print(f"  Dask local, 2 workers / 1 worker: {dask[2][0] / dask[1][0]:.2f}x trials/min")
     for w in sorted(set(old) & set(dask)):

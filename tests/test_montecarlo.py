@@ -135,8 +135,10 @@ def test_the_report_shows_median_and_5_to_95_percent_of_each_figure(finished, ca
 
 def test_a_draw_the_rig_refuses_is_a_failed_trial_and_the_others_run(tmp_path, capsys):
     # SP with dtau = tau_m: C_p = 1/tau_m; at tau_m = 10 ms that sampled loop is unstable (the paper campaign).
-    text = MC.replace('controllers = ["sp", "dccc"]', 'controllers = ["sp"]\nconfig = {controller = {delay_uncertainty = 1.0}}')
-    text = text.replace('"bench.frame_delay_s" = {rel_uniform = 0.2}', '"controller.tau_m_s" = {choice = [0.010, 0.020]}')
+    text = MC.replace('controllers = ["sp", "dccc"]',
+                      'controllers = ["sp"]\nconfig = {controller = {delay_uncertainty = 1.0}}')
+    text = text.replace('"bench.frame_delay_s" = {rel_uniform = 0.2}',
+                        '"controller.tau_m_s" = {choice = [0.010, 0.020]}')
     c = campaign(text)
     refused = {t.id for t in c.trials if t.cfg.controller.tau_m_s == 0.010}
     assert 0 < len(refused) < len(c.trials)

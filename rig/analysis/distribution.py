@@ -103,7 +103,8 @@ def montecarlo_cells(index: dict | None) -> list[Cell]:
         names = sorted({k for r in ok for k, v in r["results"].items() if _number(v) and _split(k)[0] in FIGURES},
                        key=lambda k: (FIGURES.index(_split(k)[0]), _split(k)[1]))
         for name in names:
-            pairs = [(r["montecarlo"]["draw"], float(r["results"][name])) for r in ok if _number(r["results"].get(name))]
+            pairs = [(r["montecarlo"]["draw"], float(r["results"][name])) for r in ok
+                     if _number(r["results"].get(name))]
             cell.spreads.append(Spread(name, np.array([v for _, v in pairs]), np.array([d for d, _ in pairs])))
         keys = sorted({k for r in mine for k in r["montecarlo"].get("values", {})})
         for k in keys:

@@ -17,6 +17,8 @@ A campaign file (see ``rig/campaigns/example.toml`` for every key, ``paper.toml`
     config = {log = {frames = "none"}}  # fragment for this group
     variants = [{label = "taum30ms", controller = {tau_m_s = 0.03}}]   # zipped settings, one trial each
     vary = {"bench.frame_delay_s" = [0.02, 0.03]}                      # product over dotted keys
+    # or, instead of seeds, Monte-Carlo draws (rig/campaigns/montecarlo.py): n noise seeds and dispersions
+    # montecarlo = {n = 200, seed = 1, disperse = {"bench.frame_delay_s" = {rel_uniform = 0.2}}}
 
     [[criteria]]                        # pass/fail; filters: controller, group, variant, seed, freq, axis, where
     controller = "dccc"
@@ -40,9 +42,11 @@ Trial ids are built from the parameters (``<group>-<controller>-<waveform>[-<var
 so file names are stable; a campaign that changes a trial's config changes its stored
 ``config_json`` and the trial is redone. A trial is complete when its MCAP reads without warning,
 holds the TRIAL_STOP event and stores exactly the trial's config; anything else is redone.
-Trials run in worker processes (one MCAP each, written to ``<id>.mcap.part`` and renamed when
-finished); the index (``index.json``, ``index.csv``) holds each trial's parameters, results and
-checks.
+Monte-Carlo trials are ``<group>-<controller>-<waveform>[-<variant>]-mc<draw>``, stable per draw.
+Trials run as Dask tasks (:mod:`rig.campaigns.tasks`) on a local cluster or a running scheduler
+(:mod:`rig.campaigns.cluster`), one MCAP each, written to ``<id>.mcap.part`` and renamed when
+finished; the index (``index.json``, ``index.csv``) holds each trial's parameters, results and
+checks (and a Monte-Carlo trial's draw and drawn values).
 """
 
 from __future__ import annotations
@@ -360,7 +364,8 @@ def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict
         if "seeds" in g:
             raise ConfigError(f"{where}: give seeds or montecarlo (which draws the seeds), not both")
         mc = parse_montecarlo(where, g["montecarlo"], base.get("seed", 1))
-        if expect != "ok" or any(isinstance(v, dict) and v.get("expect", "ok") != "ok" for v in _list(g.get("variants"), where)):
+        expects = [expect] + [v.get("expect", "ok") for v in _list(g.get("variants"), where) if isinstance(v, dict)]
+        if any(e != "ok" for e in expects):
             raise ConfigError(f"{where}: a Monte-Carlo group cannot expect refusals (a refused draw is a failed trial)")
         montecarlo[gname] = mc
     variants = [_table(v, f"{where}.variants") for v in _list(g.get("variants"), where)] or [{}]

@@ -72,32 +72,29 @@ class Cluster:
     whose parent dies exits at once), so an interrupted campaign leaves none behind."""
 
     def __init__(self, spec: ClusterSpec) -> None:
-        import dask
         from distributed import Client, LocalCluster
 
         self.spec = spec
         self.local = None
-        # A campaign writes its own files; Dask's per-task memory spilling and its chatter at
-        # shutdown (a worker that a closing cluster ends mid-trial) only get in the way.
-        dask.config.set({"distributed.comm.timeouts.connect": f"{CONNECT_TIMEOUT_S}s",
-                         "distributed.logging.distributed": "error",
-                         "distributed.worker.memory.spill": False,
-                         "distributed.worker.memory.target": False})
-        if spec.scheduler:
-            try:
-                self.client = Client(spec.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
-            except (OSError, TimeoutError) as exc:
-                raise ConfigError(f"cannot reach the Dask scheduler at {spec.scheduler}: {exc}") from None
-        else:
-            n = spec.workers or local_workers()
-            self.local = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                      dashboard_address=spec.dashboard, worker_dashboard_address=None,
-                                      preload=["rig.campaigns.worker_setup"], silence_logs=40)
-            try:
+        try:
+            if spec.scheduler:
+                try:    # bounded: a scheduler that is not there is an error, not a hang
+                    self.client = Client(spec.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
+                except (OSError, TimeoutError) as exc:
+                    raise ConfigError(f"cannot reach the Dask scheduler at {spec.scheduler}: {exc}") from None
+            else:
+                # Without a dashboard the scheduler still serves /health on HTTP: a free loopback port,
+                # not Dask's default 8787 (taken by any other cluster on the machine, with a warning).
+                http = {} if spec.dashboard else {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
+                self.local = LocalCluster(n_workers=spec.workers or local_workers(), threads_per_worker=1,
+                                          processes=True, host="127.0.0.1", dashboard_address=spec.dashboard,
+                                          worker_dashboard_address=None, preload=["rig.campaigns.worker_setup"],
+                                          silence_logs=40, scheduler_kwargs=http)
                 self.client = Client(self.local)
-            except BaseException:
+        except BaseException:
+            if self.local is not None:
                 self.local.close()
-                raise
+            raise
 
     # -- information
 

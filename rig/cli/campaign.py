@@ -154,7 +154,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     "campaign file or option.",
         epilog="Built-in campaigns: paper (Section VI of the DCCC paper), montecarlo (200 draws of the delay), "
                "example (every key, commented).")
-    p.add_argument("file", metavar="FILE", help="campaign TOML file, or the name of a built-in campaign (paper)")
+    p.add_argument("file", metavar="FILE",
+                   help="campaign TOML file, or the name of a built-in campaign (paper, montecarlo, example)")
     p.add_argument("-o", "--out", metavar="DIR", help="output directory (default campaign-<name>/); with "
                    "--scheduler it must be shared storage at the same path on every worker")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes of the local Dask cluster "
