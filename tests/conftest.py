@@ -9,6 +9,7 @@ module-scoped fixture may share one session between its tests).
 from __future__ import annotations
 
 import os
+from multiprocessing import resource_tracker
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,10 @@ def _tracked_open(*args, **kwargs):
 
 
 zenoh.open = _tracked_open   # every session the tests (or the code under test) open in this process
+
+# Campaigns start Dask workers with multiprocessing's "spawn", which starts the resource tracker: one
+# helper process that lives as long as this process does. Started here, it is no module's leftover.
+resource_tracker.ensure_running()
 
 
 def trial_cfg(**over):
