@@ -5,6 +5,7 @@ Each test group uses its own port plan so that it never meets another rig on thi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -24,11 +25,17 @@ from rig.core import messages as m
 from rig.core.config import to_toml
 from rig.core.topics import VELOCITY_CMD, key
 from rig.hosts.clock import FollowedClock
-from rig.hosts.distributed import recorder_call, run_distributed, wait_live
+from rig.hosts.distributed import (
+    distributed_defaults,
+    recorder_call,
+    run_distributed,
+    wait_live,
+)
 from rig.hosts.host import ZenohTransport
 from rig.hosts.session import client_config, open_session
 from rig.hosts.supervisor import Supervisor
 from rig.logs.mcap import read_messages
+from rig.nodes.graph import services_for
 from rig.runners.trial import prepare, run_trial
 from rig.signals.metrics import concat_blocks, db
 from tests.conftest import trial_cfg
@@ -356,3 +363,84 @@ def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
     assert not log.truncated and log.warning is None
     assert log.count("servo/motor") > 10 and log.count("bench/truth") > 10
     assert "recorder" in log.metadata
+
+
+# ----------------------------------------------------------------------------- operator commands, isolation
+
+def test_estop_with_no_rig_listening_is_not_confirmed_and_exits_non_zero(capsys):
+    from rig.cli.main import main
+
+    rc = main(["estop", "--rig", "nobody", "--set", f"services.base_port={free_base_port()}", "--timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "e-stop NOT confirmed" in err and "Traceback" not in err
+
+
+def test_estop_is_confirmed_by_the_servo_latched_and_released(open_rig, capsys):
+    from rig.cli.main import main
+
+    cfg, sup, session, d = open_rig
+    common = ["--rig", cfg.rig_id, "--set", f"services.base_port={cfg.services.base_port}", "--timeout", "20"]
+    assert main(["estop", *common]) == 0
+    assert "latched (confirmed by the servo)" in capsys.readouterr().out
+    assert main(["status", *common[:4], "--timeout", "3"]) == 0
+    assert "servo: e-stop LATCHED" in capsys.readouterr().out
+    assert main(["estop", "--reset", *common]) == 0
+    assert "released (confirmed by the servo)" in capsys.readouterr().out
+
+
+def test_two_ad_hoc_trials_at_once_each_get_their_own_rig_and_record_only_their_own(tmp_path):
+    """Two `rig trial --distributed` side by side on the default config: each its own rig id and free
+    ports, no cross-talk (each log holds only its own services' messages), both complete."""
+    import threading
+
+    cfg = distributed_defaults(trial_cfg(duration_s=1.5, settle_s=0.5, bench={"camera": {"backend": "ideal"}},
+                                         log={"frames": "none"}), quiet=True)
+    results = {}
+
+    def run(name, freq):
+        c = dataclasses.replace(cfg, waveform=dataclasses.replace(cfg.waveform, params={"amplitude": "1mrad",
+                                                                                         "freq": freq}))
+        results[name] = run_distributed(prepare(c), tmp_path / f"{name}.mcap", log_dir=tmp_path / name)
+
+    threads = [threading.Thread(target=run, args=(n, f)) for n, f in (("a", "1"), ("b", "2"))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(900)
+    a, b = results["a"], results["b"]
+    assert a.completed and b.completed and a.rig_id != b.rig_id
+    for res in (a, b):
+        log = read_messages(res.out)
+        assert json.loads(log.metadata["trial"]["stimulus_hz"]) == [1.0 if res is a else 2.0]
+        assert {st.header.source for st in log.messages["rig/status"]} <= set(services_for(cfg))
+        assert log.metadata["distributed"]["rig_id"] == res.rig_id
+    assert abs(a.metrics.axes["x"].etf_db - b.metrics.axes["x"].etf_db) > 3    # 1 Hz vs 2 Hz: each saw its own
+
+
+def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tmp_path):
+    from rig.cli.main import main
+
+    base = free_base_port()
+    rec = tmp_path / "standing-recordings"
+    up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", "--rig", "standing", "--set",
+                           f"services.base_port={base}", "--set", "bench.camera.backend=ideal", "--out-dir", str(rec),
+                           "--log-dir", str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        session = open_session(client_config(None, base))
+        try:
+            wait_live(session, "standing", ["recorder", "bench", "servo", "target", "controller"], 600.0)
+        finally:
+            session.close()
+        out = tmp_path / "beside.mcap"
+        rc = main(["trial", "--distributed", "--duration", "1.5", "--camera", "ideal", "--frames", "none", "--quiet",
+                   "--out", str(out), "--log-dir", str(tmp_path / "trial")])
+        assert rc == 0
+        log = read_messages(out)
+        assert log.metadata["distributed"]["rig_id"] != "standing"
+        assert not list(rec.glob("*.mcap")), "the standing rig's recorder recorded the ad-hoc trial"
+        assert main(["down", "--rig", "standing", "--log-dir", str(tmp_path / "up"), "--timeout", "60"]) == 0
+        assert up.wait(60) == 0
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()

@@ -274,14 +274,21 @@ def cmd_down(args: argparse.Namespace) -> int:
         raise ConfigError(f"rig {rig_id!r}: its `rig up` (pid {pid}) is not running any more") from None
     deadline = time.monotonic() + args.timeout
     while time.monotonic() < deadline:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
+        if not _running(pid):
             print(f"rig {rig_id!r}: stopped")
             return 0
         time.sleep(0.1)
     print(f"rig {rig_id!r}: `rig up` (pid {pid}) still running after {args.timeout:g} s", file=sys.stderr)
     return 1
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` still runs (a zombie, exited but not yet reaped, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
 
 
 def _pidfile(args, rig_id: str) -> Path:
