@@ -25,7 +25,14 @@ from rig.hosts.clock import (
 )
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, can_port, core, host, trial_world
+from services.common import (
+    ServiceContext,
+    attachable,
+    can_port,
+    core,
+    host,
+    trial_world,
+)
 from services.common import peers as service_peers
 
 MAX_GAP_NS = 5_000_000     # away longer than this (descheduled): the plant pauses with the process
@@ -90,7 +97,7 @@ def build(ctx: ServiceContext) -> ServiceHost:
     probes = Probes(status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
                                     "can_rejected": dict(port.codec.rejected), "lockstep": lockstep,
                                     "target_setpoints": target.received, "target_setpoints_late": target.late})
-    h = host(ctx, c, links, clock=clock, probes=probes, peers=peers)
+    h = attachable(ctx, host(ctx, c, links, clock=clock, probes=probes, peers=peers), rebuild=False)
     if run is not None:
         h.transport.subscribe(EVENTS.name, _on_start(run))
     return h

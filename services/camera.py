@@ -8,7 +8,7 @@ from rig.core.config import ConfigError
 from rig.core.topics import LINK_FRAME, RAW_FRAMES, key
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, core, host
+from services.common import ServiceContext, attachable, core, host
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
@@ -28,5 +28,6 @@ def build(ctx: ServiceContext) -> ServiceHost:
     # In exact lockstep the bench's frames come ahead of their time: each is centroided at the
     # instant it becomes available (its boresight error carries that instant), one step per frame.
     c = core(node, trigger=LINK_FRAME.name, time_of=lambda raw: raw.available_ns) if s.exact else core(node)
-    return host(ctx, c, {LINK_FRAME.name: driver},
-                probes=Probes(status=lambda: {"rejected": driver.rejected, "faults": dict(node.faults.counts)}))
+    return attachable(ctx, host(ctx, c, {LINK_FRAME.name: driver},
+                probes=Probes(status=lambda: {"rejected": driver.rejected, "faults": dict(node.faults.counts)})),
+                      rebuild=False)

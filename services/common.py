@@ -90,3 +90,35 @@ def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Li
     return ServiceHost(ctx.name, c, clock if clock is not None else follower_clock(ctx.cfg, ctx.name),
                        transport, tick_hz or ctx.cfg.services.host_tick_hz, links or {}, ctx.notifier, probes,
                        peers=peers)
+
+
+def attachable(ctx: ServiceContext, h: ServiceHost, rebuild: bool = True) -> ServiceHost:
+    """Let a trial attached to this standing service set what the rig graph says it may
+    (:func:`rig.nodes.graph.config_changes`): ``{"config": {...}, "apply": bool}`` -> ``{"ok": ...,
+    "changes": [...]}`` or ``{"ok": False, "error": "..."}`` naming what it cannot change. With
+    ``rebuild`` the service's node is rebuilt from the new config's design (its state starts
+    afresh, as at a trial's start)."""
+    from rig.core.config import ConfigError as _CE
+    from rig.core.config import TrialConfig, as_dict, build
+    from rig.nodes.design import design
+    from rig.nodes.graph import config_changes, service_node
+
+    def configure(req: dict) -> dict:
+        wanted = req.get("config")
+        if not isinstance(wanted, dict):
+            return {"ok": False, "error": "no config given"}
+        ok, refused = config_changes(ctx.name, as_dict(ctx.cfg), wanted)
+        if refused:
+            return {"ok": False, "error": f"{ctx.name} cannot change " + "; ".join(refused)}
+        if not ok or not req.get("apply", True):
+            return {"ok": True, "changes": ok}
+        try:
+            cfg = build(TrialConfig, wanted, "")
+            if rebuild:
+                h.core.node = h.node = service_node(design(cfg), ctx.name)
+        except _CE as exc:
+            return {"ok": False, "error": str(exc)}
+        ctx.cfg, ctx._design = cfg, None
+        return {"ok": True, "changes": ok}
+    h.configure = configure
+    return h

@@ -11,7 +11,7 @@ from rig.core.topics import BORESIGHT
 from rig.hosts.clock import FrameBarrier, follower_clock
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, core, host, trial_world
+from services.common import ServiceContext, attachable, core, host, trial_world
 from services.common import peers as service_peers
 
 
@@ -31,6 +31,9 @@ def build(ctx: ServiceContext) -> ServiceHost:
     def latency(topic, msg):
         return msg.available_ns if topic == BORESIGHT.name and msg.available_ns else None
 
-    probes = Probes(latency=latency, status=lambda: {"rejected": sum(node.faults.counts.values()),
-                                                     "faults": dict(node.faults.counts), "cp": node.gains.cp})
-    return host(ctx, c, clock=clock, probes=probes, peers=peers)
+    def status() -> dict:
+        n = c.node        # a trial attached to a standing rig may bring its own controller
+        return {"rejected": sum(n.faults.counts.values()), "faults": dict(n.faults.counts), "cp": n.gains.cp,
+                "kind": n.kind}
+
+    return attachable(ctx, host(ctx, c, clock=clock, probes=Probes(latency=latency, status=status), peers=peers))

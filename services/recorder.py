@@ -22,7 +22,7 @@ from rig.hosts.clock import WallClock, follower_clock
 from rig.hosts.host import Probes, ServiceHost, ZenohTransport
 from rig.logs.mcap import McapRecorder
 from rig.nodes.recorder import CONTROL, MCAP, RAW, RECORDED, RecorderNode, json_object
-from services.common import ServiceContext, host
+from services.common import ServiceContext, attachable, host
 
 log = logging.getLogger("rig.recorder")
 TICK_HZ = 200.0   # samples wait in the FIFO between wake-ups: 5 ms batches cost nothing and save CPU
@@ -144,4 +144,13 @@ def build(ctx: ServiceContext) -> ServiceHost:
     probes = Probes(status=lambda: {"recording": str(node.path) if node.path else None, "written": node.written,
                                     "file_errors": mcap.errors, "rejected": sum(node.undecodable.values()),
                                     **rig_time.status()})
-    return host(ctx, node, links, clock=WallClock(), tick_hz=TICK_HZ, probes=probes)
+    h = attachable(ctx, host(ctx, node, links, clock=WallClock(), tick_hz=TICK_HZ, probes=probes), rebuild=False)
+    set_config = h.configure
+
+    def configure(req: dict) -> dict:
+        answer = set_config(req)
+        if answer.get("ok") and req.get("apply", True):
+            node.compression = ctx.cfg.log.compression    # the next file is written so
+        return answer
+    h.configure = configure
+    return h

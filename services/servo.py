@@ -16,7 +16,7 @@ from rig.core.topics import ESTOP, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
 from rig.hosts.clock import CommandBarrier, FollowedClock, follower_clock
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, can_port, core, host
+from services.common import ServiceContext, attachable, can_port, core, host
 from services.common import peers as service_peers
 
 
@@ -83,4 +83,4 @@ def build(ctx: ServiceContext) -> ServiceHost:
                     status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                     "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
                                     "timed_out": node.timed_out, "estopped": node.estopped})
-    return host(ctx, c, links, clock=clock, probes=probes, peers=peers)
+    return attachable(ctx, host(ctx, c, links, clock=clock, probes=probes, peers=peers), rebuild=False)

@@ -7,7 +7,7 @@ from drivers.can.links import SetpointPlayer
 from rig.core.topics import LINK_TARGET
 from rig.hosts.host import Probes, ServiceHost
 from rig.nodes.graph import service_node
-from services.common import ServiceContext, can_port, host
+from services.common import ServiceContext, attachable, can_port, host
 
 
 def build(ctx: ServiceContext) -> ServiceHost:
@@ -18,5 +18,6 @@ def build(ctx: ServiceContext) -> ServiceHost:
     player = SetpointPlayer(can_port(ctx), s.target_can_rate_hz, lead_ns=0 if s.exact else s.target_lead_ns,
                             catch_up=s.exact)
     # It wakes as often as it sends setpoints, no more: CPU is shared with five other services.
-    return host(ctx, node, {LINK_TARGET.name: player}, tick_hz=s.target_can_rate_hz,
-                probes=Probes(status=lambda: {"armed": node.armed}))
+    h = host(ctx, node, {LINK_TARGET.name: player}, tick_hz=s.target_can_rate_hz,
+             probes=Probes(status=lambda: {"armed": h.core.node.armed}))
+    return attachable(ctx, h)     # a trial attached to a standing rig brings its waveform

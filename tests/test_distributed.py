@@ -444,3 +444,44 @@ def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tm
         if up.poll() is None:
             up.kill()
             up.wait()
+
+
+def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_trial(tmp_path, capsys):
+    """rig up (one config), then a trial attached to it with another waveform and controller: the
+    standing target and controller take them, the log's metadata is what ran, and the ETF is
+    within 0.1 dB of the same trial run ad hoc. A trial that needs the plant changed is refused."""
+    from rig.analysis.analyze import analyze_path
+    from rig.cli.main import main
+
+    base = free_base_port()
+    rig = ["--rig", "standing", "--set", f"services.base_port={base}"]
+    up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", *rig, "--set", "bench.camera.backend=ideal",
+                           "--set", "controller.kind=sp", "--out-dir", str(tmp_path / "rec"), "--log-dir",
+                           str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    trial = ["--duration", "6", "--freq", "0.5", "--controller", "dccc", "--camera", "ideal", "--frames", "none",
+             "--quiet"]
+    try:
+        session = open_session(client_config(None, base))
+        try:
+            wait_live(session, "standing", ["recorder", "bench", "servo", "target", "controller"], 600.0)
+        finally:
+            session.close()
+        assert main(["trial", "--distributed", "--attach", *rig, *trial, "--out", str(tmp_path / "att.mcap")]) == 0
+        attached = Path(capsys.readouterr().out.split("-> ")[1].split()[0])
+        assert attached.parent == (tmp_path / "rec").resolve()          # the recorder's folder, said so
+        rc = main(["trial", "--distributed", "--attach", *rig, *trial, "--delay", "0.03",
+                   "--out", str(tmp_path / "refused.mcap")])
+        err = capsys.readouterr().err
+        assert rc == 2 and "bench.frame_delay_s" in err and "Traceback" not in err
+    finally:
+        main(["down", "--rig", "standing", "--log-dir", str(tmp_path / "up"), "--timeout", "60"])
+        if up.poll() is None:
+            up.kill()
+        up.wait()
+    assert main(["trial", "--distributed", *trial, "--out", str(tmp_path / "adhoc.mcap")]) == 0
+    a, b = analyze_path(attached), analyze_path(tmp_path / "adhoc.mcap")
+    assert a.controller == "dccc" and json.loads(read_messages(attached).metadata["trial"]["config_json"])[
+        "controller"]["kind"] == "dccc"
+    for ax in ("x", "y"):
+        ea, eb = a.axes[ax].points[0].db, b.axes[ax].points[0].db
+        assert abs(ea - eb) < 0.1, f"{ax}: attached {ea:.3f} vs ad hoc {eb:.3f} dB"

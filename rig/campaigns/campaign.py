@@ -58,7 +58,6 @@ import io
 import itertools
 import json
 import math
-import os
 import re
 import sys
 import time
@@ -67,6 +66,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, TextIO
 
+from rig.campaigns.cluster import DASHBOARD_DEFAULT, Cluster, ClusterSpec, local_workers
+from rig.campaigns.montecarlo import MonteCarlo, noise_seed, parse_montecarlo
+from rig.campaigns.tasks import (
+    check_trial_log,
+    config_json,
+    run_trial_task,
+    trial_config,
+)
 from rig.core.config import (
     CONTROLLERS,
     ConfigError,
@@ -76,9 +83,6 @@ from rig.core.config import (
     loop_part,
     merge,
 )
-from rig.campaigns.cluster import DASHBOARD_DEFAULT, Cluster, ClusterSpec, local_workers
-from rig.campaigns.montecarlo import MonteCarlo, noise_seed, parse_montecarlo
-from rig.campaigns.tasks import check_trial_log, config_json, run_trial_task, trial_config
 from rig.signals.waveforms import WaveformError, make_waveform
 
 BUILTIN_DIR = Path(__file__).resolve().parent   # the built-in campaign files sit beside this module

@@ -23,7 +23,11 @@ from rig.core.config import CONTROLLERS, ConfigError
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     from rig.campaigns.campaign import load_campaign, print_summary, run_campaign
-    from rig.campaigns.cluster import DASHBOARD_DEFAULT, dashboard_address, scheduler_address
+    from rig.campaigns.cluster import (
+        DASHBOARD_DEFAULT,
+        dashboard_address,
+        scheduler_address,
+    )
 
     campaign = load_campaign(args.file, distributed=args.distributed)
     if args.list:

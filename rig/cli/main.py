@@ -54,6 +54,7 @@ def _trial_overrides(args: argparse.Namespace) -> dict:
     put("log.frames", getattr(args, "frames", None))
     put("log.frame_decimation", getattr(args, "frame_decimation", None))
     put("log.frame_crop", getattr(args, "frame_crop", None))
+    put("rig_id", getattr(args, "rig", None))
     return merge(cli, parse_set(args.set or []))
 
 
@@ -240,7 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distributed", action="store_true",
                    help="run across the services, on their clocks (real time, or the virtual bench's clock in "
                         "lockstep: services.lockstep; starts them locally unless --attach)")
-    p.add_argument("--attach", action="store_true", help="with --distributed: use services already running")
+    p.add_argument("--attach", action="store_true",
+                   help="with --distributed: run on a standing rig (`rig up`, systemd): its target, controller and "
+                        "recorder take the trial's config; a trial needing anything else changed is refused")
+    p.add_argument("--rig", metavar="ID", help="with --attach: the standing rig's id (default: the config's rig_id)")
     p.add_argument("--zenoh-config", metavar="FILE", help="with --distributed: Zenoh JSON5 config")
     p.add_argument("--log-dir", metavar="DIR", help="with --distributed: write service logs to DIR")
     p.set_defaults(func=cmd_trial)

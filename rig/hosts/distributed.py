@@ -163,6 +163,37 @@ def _event(kind: m.EventKind, seq: int, text: str, extra: dict, t: int) -> tuple
     return t, msg.SerializeToString()
 
 
+def configure_attached(session: zenoh.Session, rig_id: str, names: list[str], cfg) -> None:
+    """Set the running services' configs from the trial's (the target's waveform, the controller,
+    the recorder's compression): first asked of every service (nothing changes if any refuses),
+    then applied. A difference a service cannot take (the bench's plant, the servo's loop) is a
+    ConfigError naming it: the log's metadata is then always what ran."""
+    from rig.core.config import as_dict
+
+    wanted = as_dict(cfg)
+    for apply in (False, True):
+        refused = []
+        for name in names:
+            answer = service_call(session, rig_id, f"{name}/config", {"config": wanted, "apply": apply})
+            if not answer.get("ok"):
+                refused.append(answer.get("error", f"{name}: no answer"))
+        if refused:
+            raise ConfigError("the running rig cannot run this trial: " + "; ".join(refused)
+                              + " (run it ad hoc, without --attach, or restart the rig with that config)")
+
+
+def service_call(session: zenoh.Session, rig_id: str, name: str, payload: dict, timeout: float = 10.0) -> dict:
+    """Ask queryable ``rig/<id>/<name>``; its JSON answer, or {"ok": False, ...} when none comes."""
+    replies = session.get(key(rig_id, name), payload=json.dumps(payload, default=str).encode(), timeout=timeout)
+    for r in replies:
+        if r.ok is not None:
+            try:
+                return json.loads(r.ok.payload.to_bytes())
+            except ValueError:
+                return {"ok": False, "error": f"{name}: an answer that is not JSON"}
+    return {"ok": False, "error": f"{name}: no answer within {timeout:g} s"}
+
+
 def ad_hoc_rig(cfg):
     """The config of an ad-hoc trial's own rig: its own rig id, free loopback ports and CAN bus
     (two trials, or a trial and `rig up`, side by side on one machine never meet), and the trial
@@ -234,6 +265,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         transport.watch(lambda service, alive: None if alive else lost.append(service))
         if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
             wait_clock(clock, rig_id, timeout=120.0)
+        if attach:
+            configure_attached(session, rig_id, names, cfg)
         meta = trial_metadata(prep)
         meta["trial"]["mode"] = "distributed"
         meta["distributed"] = {"rig_id": rig_id, "base_port": str(run_cfg.services.base_port),

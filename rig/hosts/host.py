@@ -69,6 +69,9 @@ class Transport(Protocol):
         """``on_change(service, alive)`` for every service's liveliness token of the rig (those
         alive now included)."""
         ...
+    def queries(self, name: str) -> Callable[[], list[tuple[dict, Callable[[dict], None]]]]:
+        """A queryable ``rig/<id>/<name>``: returns a poll giving (JSON request, reply(JSON)) pairs."""
+        ...
     def close(self) -> None: ...
 
 
@@ -153,6 +156,31 @@ class ZenohTransport:
         self._decl.append(sub)
         return sub
 
+    def queries(self, name: str):
+        import json as _json
+
+        k = key(self.rig_id, name)
+        q = self.session.declare_queryable(k, self._z.handlers.FifoChannel(16))
+        self._decl.append(q)
+
+        def poll() -> list:
+            out = []
+            while (query := q.try_recv()) is not None:
+                try:
+                    req = _json.loads(query.payload.to_bytes() or b"{}") if query.payload is not None else {}
+                except ValueError:
+                    req = None
+
+                def reply(answer: dict, query=query) -> None:
+                    query.reply(k, _json.dumps(answer, default=str))
+                    query.drop()
+                if not isinstance(req, dict):
+                    reply({"ok": False, "error": "the request is not a JSON object"})
+                    continue
+                out.append((req, reply))
+            return out
+        return poll
+
     def close(self) -> None:
         for d in self._decl:
             try:
@@ -222,6 +250,10 @@ class ServiceHost:
         self._node_now = 0
         self.grid: WakeGrid | None = None
         core.on_step_error = self._step_failed
+        # A trial attached to a standing rig sets what it may of this service's config
+        # (configure(request) -> answer, on the loop's thread): `rig/<id>/<service>/config`.
+        self.configure: Callable[[dict], dict] | None = None
+        self._config_queries = None
         # The rig's other services by their liveliness (rig.hosts.clock.Peers): who this one waits
         # for; a lost one is reported as a Fault of this service.
         self.peers = peers
@@ -244,6 +276,8 @@ class ServiceHost:
             link.wake_on(self.wake)
         if self.peers is not None:
             self.transport.watch(self.peers.on_change)
+        if self.configure is not None:
+            self._config_queries = self.transport.queries(f"{self.service}/config")
         self.transport.token(self.service)
 
     def _peer_lost(self, service: str) -> None:
@@ -301,6 +335,13 @@ class ServiceHost:
             got = link.poll(now)   # output links are polled too: they pace what they send
             if topic in self.core.inbox:
                 self.core.offer(topic, got)
+        if self._config_queries is not None:
+            for req, reply in self._config_queries():
+                try:
+                    reply(self.configure(req))
+                except Exception as exc:  # noqa: BLE001 - a bad request is answered, never fatal
+                    log.exception("%s: configure failed", self.service)
+                    reply({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
 
     def _undecodable(self, k: str, exc: Exception) -> None:
         self.stats.undecodable[k] += 1

@@ -53,6 +53,11 @@ class ServiceSpec:
     links: tuple[Topic, ...] = ()
     can_bus: bool = False                 # on the rig's CAN bus (motor, gyro, target-mirror frames)
     present: Callable[[TrialConfig], bool] = lambda cfg: True
+    # The config keys (dotted prefixes) the running service depends on, and those of them a trial
+    # attached to a standing rig may set (the service then rebuilds its node): a trial that needs
+    # any other of them changed is refused (`rig trial --distributed --attach`).
+    uses: tuple[str, ...] = ()
+    adjustable: tuple[str, ...] = ()
 
 
 def rng_for(cfg: TrialConfig, service: str) -> np.random.Generator:
@@ -109,15 +114,22 @@ def _synthetic_camera(cfg: TrialConfig) -> bool:
 # The port plan follows this order (base_port + index, rig.hosts.session).
 SERVICES: tuple[ServiceSpec, ...] = (
     ServiceSpec("bench", "the virtual hardware: bench physics behind CAN, the synthetic camera's frames", _bench,
-                (TRUTH, CLOCK, RAW_FRAMES, BORESIGHT), (LINK_DRIVE, LINK_TARGET, LINK_GYRO, LINK_FRAME), can_bus=True),
+                (TRUTH, CLOCK, RAW_FRAMES, BORESIGHT), (LINK_DRIVE, LINK_TARGET, LINK_GYRO, LINK_FRAME), can_bus=True,
+                uses=("bench", "servo.rate_hz", "log.block_s", "seed", "services")),
     ServiceSpec("servo", "gyro and motor drivers over CAN, velocity loop C_v, safety (timeout ramp, limits, e-stop)",
-                _servo, (GYRO, MOTOR), (LINK_GYRO, LINK_DRIVE), can_bus=True),
+                _servo, (GYRO, MOTOR), (LINK_GYRO, LINK_DRIVE), can_bus=True,
+                uses=("servo", "bench.frame_rate_hz", "log.block_s", "controller.rate_hz")),
     ServiceSpec("target", "waveform generation -> target mirror over CAN, the commanded trajectory", _target,
-                (TARGET,), (LINK_TARGET,), can_bus=True),
+                (TARGET,), (LINK_TARGET,), can_bus=True,
+                uses=("waveform", "bench.physics_rate_hz", "log.block_s"), adjustable=("waveform",)),
     ServiceSpec("camera", "camera driver + centroiding -> boresight error, frames", _camera, (BORESIGHT, CAMERA_FRAME),
-                (LINK_FRAME,), present=_synthetic_camera),
-    ServiceSpec("controller", "the DCCC family at its configured rate", _controller, (VELOCITY_CMD, TELEMETRY)),
-    ServiceSpec("recorder", "every message of the rig -> one MCAP per trial", None, ()),
+                (LINK_FRAME,), present=_synthetic_camera, uses=("bench.camera", "log.frames", "log.frame_decimation",
+                                                                "log.frame_crop")),
+    ServiceSpec("controller", "the DCCC family at its configured rate", _controller, (VELOCITY_CMD, TELEMETRY),
+                uses=("controller", "bench.frame_rate_hz", "bench.frame_delay_s", "log.block_s"),
+                adjustable=("controller",)),
+    ServiceSpec("recorder", "every message of the rig -> one MCAP per trial", None, (),
+                uses=("log.compression",), adjustable=("log.compression",)),
 )
 BY_NAME = {s.name: s for s in SERVICES}
 NAMES = tuple(s.name for s in SERVICES)
@@ -149,3 +161,29 @@ def in_process_nodes(d: RigDesign) -> list[Node]:
 def service_node(d: RigDesign, name: str) -> Node:
     """The node the service ``name`` runs."""
     return BY_NAME[name].node(d, True)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and k != "params":
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _under(key: str, prefixes: tuple[str, ...]) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in prefixes)
+
+
+def config_changes(name: str, running: dict, wanted: dict) -> tuple[list[str], list[str]]:
+    """What a trial ``wanted`` (a config as a dict) changes for service ``name`` running ``running``:
+    (keys it may set, keys it cannot), each as ``key: running -> wanted``."""
+    spec = BY_NAME[name]
+    a, b = _flat(running), _flat(wanted)
+    diff = sorted(k for k in set(a) | set(b) if _under(k, spec.uses) and a.get(k) != b.get(k))
+    fmt = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff]
+    ok = [f for k, f in zip(diff, fmt) if _under(k, spec.adjustable)]
+    refused = [f for k, f in zip(diff, fmt) if not _under(k, spec.adjustable)]
+    return ok, refused
