@@ -1,18 +1,20 @@
-"""The distributed rig on this machine: latency, on-time cycles and lost messages.
+"""The distributed rig on this machine: how fast the lockstep runs, each hop's latency, where the
+wall time goes, and how the result compares with the in-process trial.
 
     python bench/bench_distributed.py [--duration 10] [--camera synthetic|ideal] [--lockstep loop|servo|off]
 
-Runs a real-time two-axis DCCC trial across the services (separate processes, Zenoh on
-loopback, the velocity loop closed at 1 kHz over the CAN-over-Zenoh bus) and prints, from the
-recorded MCAP: frame-to-command latency (frame received by the camera service -> first velocity
-command computed from it received by the servo; measured by the servo from the command header's
-frame_available_ns) p50/p99, the fraction of on-time 1 kHz velocity-loop cycles, tick jitter per
-service, messages lost (publisher sequence gaps seen by the recorder, CAN frames lost, payloads
-undecodable), and the tracking error against the in-process trial.
+Runs the default six-service trial (separate processes, Zenoh on loopback, the velocity loop
+closed at 1 kHz over the CAN-over-Zenoh bus) with `rig trial --distributed`'s own runner, and
+prints from the services' last status and the recorded MCAP:
 
-``--lockstep`` (``services.lockstep``) says what the virtual bench's clock waits for: ``loop``
-(the default) gives the virtual world the in-process trial's timing however slow the machine;
-``servo`` lets it see the frame-to-command latency the machine makes.
+* the real-time factor while the trial ran (virtual seconds per wall second, start-up excluded;
+  >= 1 is faster than real time), and the whole run's wall time with start-up;
+* per hop, the latency from publication to receipt (p50/p99; Zenoh's sample timestamps, the CAN
+  frames' send stamps): gyro bench -> servo, drive servo -> bench, setpoints target -> bench,
+  frames bench -> camera, boresight camera -> controller, commands controller -> servo;
+* where the wall time goes: each service's CPU, and how long the bench's clock held for the
+  servo's answers, for the target's setpoints, and through its own process's stalls;
+* messages lost, and RMS / ETF against the in-process trial of the same configuration.
 """
 
 from __future__ import annotations
@@ -28,6 +30,11 @@ from rig.logs.mcap import read_messages
 from rig.runners.trial import prepare, run_trial
 from rig.signals.metrics import db
 
+HOPS = [("gyro, bench -> servo", "servo", "link/gyro"), ("drive, servo -> bench", "bench", "link/drive"),
+        ("setpoints, target -> bench", "bench", "link/target"), ("frames, bench -> camera", "camera", "link/frame"),
+        ("boresight, camera -> controller", "controller", "camera/boresight"),
+        ("commands, controller -> servo", "servo", "controller/velocity_cmd")]
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,7 +47,7 @@ def main() -> None:
                            "services": {"lockstep": args.lockstep},
                            "waveform": {"name": "sine", "params": {"amplitude": "1mrad", "freq": args.freq}}},
                       environ={})
-    cfg = distributed_defaults(cfg)
+    cfg = distributed_defaults(cfg, quiet=True)
     prep = prepare(cfg)
     with tempfile.TemporaryDirectory() as tmp:
         res = run_distributed(prep, Path(tmp) / "bench.mcap", log_dir=Path(tmp) / "logs")
@@ -48,41 +55,38 @@ def main() -> None:
     last = {}
     for st in log.messages.get("rig/status", []):
         if st.state == "running":
-            last[st.service] = st
-    servo = last["servo"]
-    servo_extra = json.loads(servo.json or "{}")
-    print(f"{args.duration:g} s real-time distributed DCCC trial, camera {args.camera}, "
-          f"servo at {cfg.servo.rate_hz:g} Hz over CAN-over-Zenoh")
-    print(f"frame-to-command latency p50 {servo.latency_p50_us / 1e3:.2f} ms, p99 {servo.latency_p99_us / 1e3:.2f} ms "
-          f"(goal p99 < 1 ms)")
-    print(f"velocity-loop cycles on time: {100 * servo.on_time:.2f} % (goal >= 99 %)")
-    print("tick lateness p50/p99 [us]: " + ", ".join(f"{k} {v.jitter_p50_us:.0f}/{v.jitter_p99_us:.0f}"
-                                                   for k, v in sorted(last.items())))
-    bench_clock = json.loads(last["bench"].json or "{}")
-    if "stalls" in bench_clock:
-        held = (f", {bench_clock['servo_holds']} wake-ups waiting for the servo ({bench_clock['servo_hold_ms']:.0f} ms, "
-                f"gave up {bench_clock['servo_gave_up']}x)" if "servo_holds" in bench_clock else "")
-        behind = f", {bench_clock['behind_ms']:.0f} ms of late wake-ups" if "behind_ms" in bench_clock else ""
-        print(f"bench clock (lockstep {args.lockstep}): paused {bench_clock['paused_ms']:.0f} ms in total: "
-              f"{bench_clock['stalls']} stalls of the bench process ({bench_clock['stall_ms']:.0f} ms){held}{behind}; "
-              f"wall {res.wall_s:.1f} s for the whole run")
-        ctl = json.loads(last["controller"].json or "{}")
-        if "frame_waits" in ctl:
-            print(f"barriers: the controller waited for {ctl['frame_waits']} frames ({ctl['frame_wait_ms']:.0f} ms, "
-                  f"timed out {ctl['frame_wait_timed_out']}x), the servo for {servo_extra['command_waits']} "
-                  f"commands or ticks ({servo_extra['command_wait_ms']:.0f} ms, timed out "
-                  f"{servo_extra['command_wait_timed_out']}x)")
-        print(f"frame-to-command latency on the bench clock p50 {servo_extra.get('latency_clock_p50_us', 0) / 1e3:.2f} ms, "
-              f"p99 {servo_extra.get('latency_clock_p99_us', 0) / 1e3:.2f} ms")
+            last[st.service] = (st, json.loads(st.json or "{}"))
+    print(f"{args.duration:g} s distributed DCCC trial, camera {args.camera}, servo at {cfg.servo.rate_hz:g} Hz over "
+          f"CAN-over-Zenoh, lockstep {args.lockstep}: {res.verdict}")
+    print(f"real-time factor while the trial ran: {res.realtime_factor:.2f}x ({res.sim_s:.1f} s in "
+          f"{res.run_wall_s:.1f} s of wall time; {res.wall_s:.1f} s with start-up and stop)")
+    print("hop latency, publication -> receipt, p50 / p99 [ms]:")
+    for label, service, topic in HOPS:
+        hop = last.get(service, (None, {}))[1].get("hops_us", {}).get(topic)
+        if hop:
+            print(f"  {label:34} {hop[0] / 1e3:7.3f} / {hop[1] / 1e3:7.3f}")
+    wall = res.run_wall_s or 1.0
+    print("CPU per service during the run [s] (process time; the run had "
+          f"{wall:.1f} s of wall time on 2 cores): "
+          + ", ".join(f"{k} {v[1].get('cpu_s', 0):.1f}" for k, v in sorted(last.items())))
+    bench = last.get("bench", (None, {}))[1]
+    if "servo_hold_ms" in bench:
+        print(f"bench clock held {bench['servo_hold_ms'] / 1e3:.1f} s for the servo's answers, "
+              f"{bench.get('target_hold_ms', 0) / 1e3:.1f} s for the target's setpoints; its own process "
+              f"stalled {bench['stalls']} times ({bench['stall_ms'] / 1e3:.1f} s)")
+    controller = last.get("controller", (None, {}))[1]
+    servo = last.get("servo", (None, {}))[1]
+    if "frame_wait_ms" in controller:
+        print(f"the controller waited {controller['frame_wait_ms'] / 1e3:.2f} s for frames, the servo "
+              f"{servo.get('command_wait_ms', 0) / 1e3:.2f} s for commands")
     rec = res.recorder
-    undecodable = sum(v.undecodable for v in last.values())
-    print(f"lost: {rec.get('missing', 0)} messages (sequence gaps at the recorder), {undecodable} undecodable; "
-          f"servo faults {servo_extra.get('faults', {})}")
+    undecodable = sum(v[0].undecodable for v in last.values())
+    print(f"lost: {rec.get('missing', 0)} messages (sequence gaps at the recorder), {undecodable} undecodable")
     local = run_trial(prep)
     for ax in ("x", "y"):
-        d, l = res.metrics.axes[ax], local.metrics.axes[ax]
-        print(f"axis {ax}: rms error distributed {d.rms * 1e6:.2f} urad vs in-process {l.rms * 1e6:.2f} urad "
-              f"({db(d.rms / l.rms):+.2f} dB); ETF {d.etf_db:.2f} vs {l.etf_db:.2f} dB")
+        d, loc = res.metrics.axes[ax], local.metrics.axes[ax]
+        print(f"axis {ax}: rms error distributed {d.rms * 1e6:.3f} urad vs in-process {loc.rms * 1e6:.3f} urad "
+              f"({db(d.rms / loc.rms):+.3f} dB); ETF {d.etf_db:.3f} vs {loc.etf_db:.3f} dB")
 
 
 if __name__ == "__main__":

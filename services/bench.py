@@ -75,26 +75,34 @@ def build(ctx: ServiceContext) -> ServiceHost:
         # In lockstep, one wake-up period of virtual time per wake-up (= the servo's period: one
         # gyro sample each); with "loop", ticks announce each frame and the horizon before which
         # no other can come (the controller's barrier).
-        clock = BenchClock(max_gap_ns=MAX_GAP_NS, gates=gates, step_ns=period_ns if lockstep != "off" else None,
+        # Exact lockstep: time moves by the gates alone, a wake-up late by any amount is no stall.
+        clock = BenchClock(max_gap_ns=None if exact else MAX_GAP_NS, gates=gates,
+                           step_ns=period_ns if lockstep != "off" else None,
                            announce=(lambda: node.last_frame) if exact else None,
                            horizon=node.delivery_horizon if exact else None,
                            tick_every_ns=TICK_EVERY_NS if exact else None,
                            start=run.started.is_set if run is not None else None)
     else:
         clock = WallClock()
+    drive = CanInput(port, "MotorCommand", ("drive_x", "drive_y"), wake=servo_gate is not None,
+                     on_receive=servo_gate.answered if servo_gate else None,
+                     accept=servo_gate.expects if exact else None)
     gyro = LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
                            on_sent=servo_gate.sent if servo_gate else None,
                            period_ns=period_ns if exact else None)
     links = {
-        LINK_DRIVE.name: CanInput(port, "MotorCommand", ("drive_x", "drive_y"),
-                                  on_receive=servo_gate.answered if servo_gate else None),
+        # In lockstep the servo's answer wakes the bench at once: it advances as fast as the round trip.
+        # In exact lockstep only the answer to the awaited sample is applied: a motor frame with
+        # another counter (a duplicate, a forged frame) is refused and counted.
+        LINK_DRIVE.name: drive,
         # Timed setpoints, interpolated to the physics rate: the in-process trial's sample-by-sample play.
         LINK_TARGET.name: target,
         # The newest gyro sample once per bench wake-up (servo.rate_hz = services.host_tick_hz = 1 kHz).
         LINK_GYRO.name: gyro,
         LINK_FRAME.name: FramePublisher(lambda data: h.bulk(RAW_FRAMES.name, data), timed=exact),
     }
-    probes = Probes(status=lambda: {"rejected": port.rejected, "can_sent": port.sent,
+    probes = Probes(status=lambda: {"rejected": port.rejected + drive.refused, "drive_frames_refused": drive.refused,
+                                    "can_sent": port.sent,
                                     "can_rejected": dict(port.codec.rejected), "lockstep": lockstep,
                                     "target_setpoints": target.received, "target_setpoints_late": target.late})
     h = attachable(ctx, host(ctx, c, links, clock=clock, probes=probes, peers=peers), rebuild=False)

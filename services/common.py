@@ -54,6 +54,11 @@ def can_port(ctx: ServiceContext) -> CanPort:
         raise ConfigError(f"{ctx.name}: cannot open CAN bus {s.can_interface}:{s.can_channel}: {exc}") from None
 
 
+# In exact lockstep every service is driven by what it receives (inputs, clock ticks), never by a
+# wall-clock grid: its loop also wakes this often for status, watchdog and idle ticks.
+EXACT_IDLE_HZ = 20.0
+
+
 def core(node: Node, barrier: Barrier | None = None, *, trigger: str | None = None, urgent: tuple[str, ...] = (),
          trigger_timeout_s: float = 0.01, max_catchup_s: float = 1.0, time_of=None, release=None,
          early: frozenset[str] = frozenset(), from_zero: bool = False) -> HostCore:
@@ -86,6 +91,8 @@ def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Li
     bench's unless given), the service's Zenoh transport (in exact lockstep nothing is dropped,
     not even a clock tick) and the peers it watches."""
     c = node_or_core if isinstance(node_or_core, HostCore) else core(node_or_core, from_zero=trial_world(ctx))
+    if ctx.cfg.services.exact and tick_hz is None:
+        tick_hz = EXACT_IDLE_HZ
     transport = ZenohTransport(ctx.session, ctx.rig_id, frozenset() if ctx.cfg.services.exact else frozenset({CLOCK.name}))
     return ServiceHost(ctx.name, c, clock if clock is not None else follower_clock(ctx.cfg, ctx.name),
                        transport, tick_hz or ctx.cfg.services.host_tick_hz, links or {}, ctx.notifier, probes,

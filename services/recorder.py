@@ -26,6 +26,7 @@ from services.common import ServiceContext, attachable, host
 
 log = logging.getLogger("rig.recorder")
 TICK_HZ = 200.0   # samples wait in the FIFO between wake-ups: 5 ms batches cost nothing and save CPU
+EXACT_TICK_HZ = 50.0   # in exact lockstep the rig may run faster or slower than real time: 20 ms batches
 
 
 class RawTap(Link):
@@ -144,7 +145,8 @@ def build(ctx: ServiceContext) -> ServiceHost:
     probes = Probes(status=lambda: {"recording": str(node.path) if node.path else None, "written": node.written,
                                     "file_errors": mcap.errors, "rejected": sum(node.undecodable.values()),
                                     **rig_time.status()})
-    h = attachable(ctx, host(ctx, node, links, clock=WallClock(), tick_hz=TICK_HZ, probes=probes), rebuild=False)
+    h = attachable(ctx, host(ctx, node, links, clock=WallClock(), tick_hz=EXACT_TICK_HZ if ctx.cfg.services.exact
+                             else TICK_HZ, probes=probes), rebuild=False)
     set_config = h.configure
 
     def configure(req: dict) -> dict:

@@ -17,7 +17,8 @@ def build(ctx: ServiceContext) -> ServiceHost:
     # out when its slot comes on that clock, every one of them (the bench waits for them).
     player = SetpointPlayer(can_port(ctx), s.target_can_rate_hz, lead_ns=0 if s.exact else s.target_lead_ns,
                             catch_up=s.exact)
-    # It wakes as often as it sends setpoints, no more: CPU is shared with five other services.
-    h = host(ctx, node, {LINK_TARGET.name: player}, tick_hz=s.target_can_rate_hz,
+    # It wakes as often as it sends setpoints (on the wall clock), no more; in exact lockstep on the
+    # bench's ticks.
+    h = host(ctx, node, {LINK_TARGET.name: player}, tick_hz=None if s.exact else s.target_can_rate_hz,
              probes=Probes(status=lambda: {"armed": h.core.node.armed}))
     return attachable(ctx, h)     # a trial attached to a standing rig brings its waveform

@@ -105,6 +105,20 @@ def test_own_frames_are_not_echoed_back(pair) -> None:
     assert a.recv(0.1) is None
 
 
+def test_a_bus_with_exact_filters_subscribes_to_those_ids_only(pair, endpoint: str) -> None:
+    """Like a controller's acceptance filters: a bus that reads two ids never receives the rest
+    (the rest is not even delivered to its process), and the senders' per-id sequence numbers
+    show no loss."""
+    a, b = pair
+    b.set_filters([{"can_id": 0x10, "can_mask": 0x7FF}, {"can_id": 0x20, "can_mask": 0x7FF}])
+    time.sleep(0.3)   # the new subscriptions reach the sender
+    for i in range(300):
+        a.send(can.Message(arbitration_id=(0x10, 0x20, 0x30)[i % 3], data=bytes([i % 256]), is_extended_id=False))
+    got = recv_n(b, 200, 5.0)
+    assert sorted({m.arbitration_id for m in got}) == [0x10, 0x20] and len(got) == 200
+    assert b.recv(0.2) is None and b.received == 200 and b.lost == 0
+
+
 def test_python_can_filters_apply(pair) -> None:
     a, b = pair
     b.set_filters([{"can_id": 0x110, "can_mask": 0x7F0, "extended": False}])
@@ -128,7 +142,7 @@ def test_a_burst_of_5000_frames_arrives_complete_and_in_order(pair) -> None:
     assert elapsed < 5.0, f"5000 frames took {elapsed:.2f} s"
 
 
-def test_polling_with_timeout_zero_gets_every_frame_in_order_without_a_reader_thread(pair) -> None:
+def test_polling_with_timeout_zero_gets_every_frame_in_order_without_a_thread_of_its_own(pair) -> None:
     a, b = pair
     n = 2000
     for i in range(n):
@@ -140,12 +154,12 @@ def test_polling_with_timeout_zero_gets_every_frame_in_order_without_a_reader_th
             got.append(int.from_bytes(msg.data, "little"))
         time.sleep(0.001)
     assert got == list(range(n))
-    assert not [t for t in threading.enumerate() if t.name == f"zenoh-can-rx {b.key}"]
-    # A first blocking recv switches to the reader thread; order and content carry on.
+    threads = threading.active_count()
+    # A blocking recv afterwards: order and content carry on, and no thread is started for it.
     a.send(can.Message(arbitration_id=0x300, data=n.to_bytes(2, "little"), is_extended_id=False))
     msg = b.recv(2.0)
     assert msg is not None and int.from_bytes(msg.data, "little") == n
-    assert [t for t in threading.enumerate() if t.name == f"zenoh-can-rx {b.key}"]
+    assert threading.active_count() == threads
 
 
 def test_a_slow_reader_with_a_tiny_queue_loses_nothing(endpoint: str) -> None:
@@ -208,7 +222,7 @@ def test_garbage_on_the_bus_key_is_counted_and_skipped_not_raised(pair, endpoint
     }
     cfg = default_zenoh_config(connect=[endpoint], listen=())
     with zenoh.open(cfg) as raw:
-        pub = raw.declare_publisher(b.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = raw.declare_publisher(b.frame_key(0x321), congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 5.0
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.002)
@@ -226,7 +240,7 @@ def test_a_sequence_gap_from_a_sender_is_counted_as_lost(pair, endpoint: str) ->
     b, _ = pair
     frame = can.Message(arbitration_id=0x55, data=b"", is_extended_id=False)
     with zenoh.open(default_zenoh_config(connect=[endpoint], listen=())) as raw:
-        pub = raw.declare_publisher(b.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = raw.declare_publisher(b.frame_key(0x55), congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 5.0
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.002)

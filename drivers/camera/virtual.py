@@ -8,6 +8,7 @@ Payloads that do not decode are counted, never raised.
 from __future__ import annotations
 
 import logging
+import queue
 
 import numpy as np
 import zenoh
@@ -22,20 +23,34 @@ log = logging.getLogger("rig.camera.virtual")
 class VirtualCamera(Link):
     dropped = 0    # the bench publishes in the background; its own drops are counted there
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
+    def __init__(self, session: zenoh.Session, key: str, depth: int = 64) -> None:
+        # A bounded queue filled on Zenoh's thread: when it is full the put blocks, which back-
+        # pressures the bench's frame publisher (a frame is never dropped here); each frame wakes
+        # the camera's host at once.
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._wake = None
         self.key = key
         self.rejected = 0
         self.frames = 0
+        self.sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        self._q.put(sample.payload.to_bytes())
+        if self._wake is not None:
+            self._wake.set()
+
+    def wake_on(self, event) -> None:
+        self._wake = event
 
     def poll(self, now_ns: int) -> list[RawFrame]:
         out = []
         while True:
-            sample = self.sub.try_recv()
-            if sample is None:
+            try:
+                payload = self._q.get_nowait()
+            except queue.Empty:
                 return out
             try:
-                msg = m.decode(m.CameraFrame, sample.payload.to_bytes())
+                msg = m.decode(m.CameraFrame, payload)
                 if msg.encoding != "mono8" or len(msg.data) != msg.width * msg.height:
                     raise m.DecodeError(f"{msg.encoding} {msg.width}x{msg.height} with {len(msg.data)} bytes")
             except m.DecodeError as exc:

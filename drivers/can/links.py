@@ -41,7 +41,13 @@ class CanPort:
         self._wake: threading.Event | None = None
 
     def want(self, name: str) -> deque:
-        return self.queues.setdefault(name, deque(maxlen=10000))
+        """The queue of message ``name``'s decoded frames; the bus then accepts that id (and only
+        the ids wanted: acceptance filters, in hardware on SocketCAN and per key on the Zenoh bus)."""
+        if name not in self.queues:
+            self.queues[name] = deque(maxlen=10000)
+            self.bus.set_filters([{"can_id": self.codec.frame_id(n), "can_mask": 0x7FF, "extended": False}
+                                  for n in self.queues])
+        return self.queues[name]
 
     def _dispatch(self, msg: can.Message) -> None:
         # A well-known frame nobody here reads (the target hears the gyro) costs no decode; unknown
@@ -156,8 +162,12 @@ class CanInput(Link):
     """A link topic fed by one CAN message: each frame becomes an (x, y) :class:`Sample`."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False,
-                 on_receive=None) -> None:
+                 on_receive=None, accept=None) -> None:
         self.port, self.name, self.fields = port, name, fields
+        # accept(counter) -> bool: a frame it refuses is counted in `refused` and dropped (the
+        # bench in lockstep takes only the answer to the gyro sample it awaits).
+        self.accept = accept
+        self.refused = 0
         # called with the newest frame's counter when frames came (the bench's lockstep with the servo)
         self.on_receive = on_receive
         self.queue = port.want(name)
@@ -165,17 +175,27 @@ class CanInput(Link):
         self.last_sent_s = 0.0          # the newest frame's send time (the sender's clock)
         self.last_counter: int | None = None
         self.wake = wake
+        self._latency_us: deque = deque(maxlen=5000)   # sender's send time (frame stamp) -> poll
 
     def wake_on(self, event: threading.Event) -> None:
         if self.wake:
             self.port.start_reader(event)
 
+    def latencies(self):
+        return self._latency_us
+
     def poll(self, now_ns: int) -> list[Any]:
         self.port.pump()
         out = []
+        now_s = time.time() if self.queue else 0.0
         while self.queue:
             sig, ts = self.queue.popleft()
+            if ts:
+                self._latency_us.append((now_s - ts) * 1e6)
             c = int(sig.get("counter", 0))
+            if self.accept is not None and not self.accept(c):
+                self.refused += 1
+                continue
             out.append(Sample(float(sig[self.fields[0]]), float(sig[self.fields[1]]), c))
             self.last_sent_s = ts
             self.last_counter = c

@@ -2,8 +2,10 @@
 
 This machine's kernel has no SocketCAN/vcan, and python-can's ``virtual`` bus works inside one
 process only, so the rig's services and the virtual bench share a CAN bus through Zenoh: every
-:class:`ZenohCanBus` with the same ``channel`` puts its frames on the key ``can/<channel>`` and
-receives everybody else's. python-can finds the class through the ``can.interface`` entry point
+:class:`ZenohCanBus` with the same ``channel`` puts each frame on the key of its CAN id,
+``can/<channel>/<id>`` (three hex digits, or ``x`` and eight for an extended id), and receives the
+ids its filters ask for (all of them without filters), like a controller's acceptance filters in
+hardware: a node that reads two ids never even receives the other traffic. python-can finds the class through the ``can.interface`` entry point
 declared in ``pyproject.toml``::
 
     bus = can.Bus(interface="zenoh", channel="rig", listen=["tcp/127.0.0.1:7447"])
@@ -11,13 +13,13 @@ declared in ``pyproject.toml``::
 
 Semantics, and why:
 
-* Lossless and ordered per sender: the publisher is ``RELIABLE`` with congestion control
-  ``BLOCK`` (Zenoh's default ``DROP`` loses frames silently when a queue fills). Receiving goes
-  through a bounded :class:`zenoh.handlers.FifoChannel` (no work on Zenoh's receive thread);
-  when a reader falls behind by ``rx_queue_size`` frames, back-pressure slows the senders down
-  instead of dropping. So every bus must be read (or shut down): an unread bus eventually
-  stalls the senders, as an unacknowledged frame would on a real bus. Every frame carries the
-  sender's id and a sequence number; gaps are counted in ``lost`` (0 unless Zenoh misbehaves).
+* Lossless and ordered per sender and id: the publishers are ``RELIABLE`` with congestion control
+  ``BLOCK`` (Zenoh's default ``DROP`` loses frames silently when a queue fills). Received frames
+  wait in a bounded queue (filled on Zenoh's thread, a few us each); when a reader falls behind
+  by ``rx_queue_size`` frames, back-pressure slows the senders down instead of dropping. So every
+  bus must be read (or shut down): an unread bus eventually stalls the senders, as an
+  unacknowledged frame would on a real bus. Every frame carries the sender's id and a sequence
+  number per CAN id; gaps are counted in ``lost`` (0 unless Zenoh misbehaves).
 * A bus never receives its own frames (``Locality.REMOTE`` on both ends), like SocketCAN
   without ``receive_own_messages``.
 * ``Message.timestamp`` of a received frame is the sender's ``time.time()`` at ``send``: the
@@ -43,20 +45,10 @@ Wire format (little-endian, 24-byte header + data)::
 
 flags: bit0 extended id, bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI.
 
-Receiving, three paths, chosen by how the bus is used:
-
-* ``recv(timeout=0)`` (a service polling once per tick) reads Zenoh's FIFO directly with
-  ``try_recv``: no thread, no wake-up per frame.
-* The first ``recv`` that may wait starts one reader thread for the bus. It blocks in the FIFO's
-  ``recv()`` (GIL released: an idle bus costs no CPU, a frame wakes it at once) and only moves
-  payloads into a bounded queue; parsing stays in the caller. From then on every ``recv`` reads
-  that queue, so frame order is kept. Zenoh's ``recv()`` has no timeout, hence the thread;
-  polling the FIFO with sleeps instead cost ~4 % of a core per idle waiting bus and ~30 % while
-  waiting between 1 kHz frames on this VM. A reader left inside Zenoh at interpreter exit would
-  abort the process, so buses not shut down are closed by an ``atexit`` hook.
-* :meth:`ZenohCanBus.set_listener` (a sensor-triggered service): each frame is parsed and handed
-  to a callback on Zenoh's own receive thread; ``recv`` is then refused. No reader thread and no
-  queue: the caller's thread is woken by the callback, two thread handoffs sooner.
+Receiving: ``recv(timeout)`` reads the bus's queue (no thread of its own; an idle bus costs no
+CPU). :meth:`ZenohCanBus.set_listener` (a sensor-triggered service) hands each frame to a
+callback on Zenoh's own receive thread instead: no queue, and the caller's thread is woken by the
+callback, one thread handoff sooner.
 """
 
 from __future__ import annotations
@@ -107,7 +99,7 @@ _IGNORED_KWARGS = frozenset(
 )
 
 # Buses not shut down by their owner are closed at interpreter exit, before Python tears down
-# threads: a reader thread still inside Zenoh's recv() at finalization would abort the process.
+# threads: a Zenoh callback into a finalizing interpreter would abort the process.
 _OPEN_BUSES: weakref.WeakSet[ZenohCanBus] = weakref.WeakSet()
 
 
@@ -213,31 +205,15 @@ def encode_frame(msg: can.Message, sender: int, seq: int, timestamp: float) -> b
     return _HEADER.pack(MAGIC, VERSION, flags, msg.dlc, msg.arbitration_id, sender, seq, timestamp) + bytes(msg.data)
 
 
-def _read_loop(sub: zenoh.Subscriber, rxq: queue.Queue[bytes | None], closing: threading.Event, name: str) -> None:
-    """Reader thread of a bus: move payloads from Zenoh's FIFO to the bus's queue, nothing else.
+def _sample_handler(bus_ref) -> Callable[[zenoh.Sample], None]:
+    """A subscriber callback that holds only a weak reference to its bus (an abandoned bus can
+    still be collected and shut down)."""
 
-    It blocks in ``recv()`` with the GIL released, so an idle bus costs no CPU and a frame
-    wakes the reader at once. It is the only user of the subscriber (a PyO3 object must not be
-    used from two threads at once), and holds no reference to the bus, so an abandoned bus can
-    still be collected (and shut down). A full queue blocks it, which back-pressures Zenoh and,
-    through congestion control BLOCK, the senders: nothing is dropped.
-    """
-    recv = sub.recv
-    put = rxq.put
-    try:
-        while True:
-            payload = recv().payload.to_bytes()
-            while True:
-                try:
-                    put(payload, timeout=0.1)
-                    break
-                except queue.Full:
-                    if closing.is_set():
-                        return
-    except zenoh.ZError:
-        pass  # session closed: the channel is empty and disconnected
-    except Exception:  # never let the thread die silently
-        log.exception("reader of %s stopped", name)
+    def on_sample(sample: zenoh.Sample) -> None:
+        bus = bus_ref()
+        if bus is not None:
+            bus._on_payload(sample.payload.to_bytes())
+    return on_sample
 
 
 def _token_tracker(keys: set[str], lock: threading.Lock, own: str) -> Callable[[zenoh.Sample], None]:
@@ -314,9 +290,9 @@ class ZenohCanBus(can.BusABC):
         self._fd = bool(fd)
         # Random sender id: lets receivers count per-sender sequence gaps.
         self.sender_id: int = secrets.randbits(32)
-        self._seq = 0
+        self._seq: dict[tuple[int, bool], int] = {}         # per CAN id
         self._send_lock = threading.Lock()
-        self._next_seq: dict[int, int] = {}
+        self._next_seq: dict[tuple[int, int, bool], int] = {}   # (sender, id, extended)
         self._peer_keys: set[str] = set()
         self._peer_lock = threading.Lock()
 
@@ -327,25 +303,22 @@ class ZenohCanBus(can.BusABC):
         #: Frames delivered to the caller / put on the bus.
         self.received = 0
         self.sent = 0
+        self._rxq: queue.Queue[bytes | None] = queue.Queue(maxsize=rx_queue_size)
+        self._listener: Callable[[can.Message], None] | None = None
+        self._subs: list[zenoh.Subscriber] = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._sub_lock = threading.Lock()
+        self._closing = threading.Event()
 
         try:
             self._session = zenoh.open(config)
         except zenoh.ZError as e:
             raise can.CanInitializationError(f"cannot open Zenoh session for {self.key!r}: {e}") from e
         try:
-            self._pub = self._session.declare_publisher(
-                self.key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-                allowed_destination=zenoh.Locality.REMOTE,
-            )
-            self._sub = self._session.declare_subscriber(
-                self.key,
-                zenoh.handlers.FifoChannel(rx_queue_size),
-                allowed_origin=zenoh.Locality.REMOTE,
-            )
-            # Declared after the subscriber, so a peer that sees the token also knows the
-            # subscriber (declarations travel in order): wait_for_peers counts these.
+            # The subscriptions follow the filters (python-can calls _apply_filters from __init__).
+            super().__init__(channel=channel, can_filters=can_filters)
+            # Declared after the subscribers, so a peer that sees the token also knows them
+            # (declarations travel in order): wait_for_peers counts these.
             own_token = f"{self._nodes_key}/{self.sender_id:08x}"
             self._token = self._session.liveliness().declare_token(own_token)
             # Tokens appear (PUT) and vanish (DELETE) as buses come and go; history=True also
@@ -362,19 +335,35 @@ class ZenohCanBus(can.BusABC):
         except zenoh.ZError as e:
             self._session.close()
             raise can.CanInitializationError(f"cannot declare Zenoh CAN bus {self.key!r}: {e}") from e
-        self._rx_queue_size = rx_queue_size
-        # Created by the first recv() that may wait (see _start_reader).
-        self._rxq: queue.Queue[bytes | None] | None = None
-        self._reader: threading.Thread | None = None
-        self._reader_lock = threading.Lock()
-        self._closing = threading.Event()
-        self._listening = False
-        try:
-            super().__init__(channel=channel, can_filters=can_filters)
         except Exception:
             self._session.close()
             raise
         _OPEN_BUSES.add(self)
+
+    def frame_key(self, arbitration_id: int, extended: bool = False) -> str:
+        """The key frames of ``arbitration_id`` travel on."""
+        return f"{self.key}/x{arbitration_id:08x}" if extended else f"{self.key}/{arbitration_id:03x}"
+
+    def _apply_filters(self, filters) -> None:
+        """The bus's subscriptions from python-can's filters: one key per exactly matched id (an
+        acceptance filter in hardware), or every id of the channel when a filter is wider (the
+        rest is filtered in software by python-can)."""
+        exact = []
+        for f in filters or ():
+            ext = bool(f.get("extended", False))
+            full = 0x1FFFFFFF if ext else 0x7FF
+            if (f.get("can_mask", 0) & full) != full:
+                exact = None
+                break
+            exact.append(self.frame_key(f["can_id"] & full, ext))
+        keys = sorted(set(exact)) if exact else [f"{self.key}/*"]
+        on_sample = _sample_handler(weakref.ref(self))
+        with self._sub_lock:
+            old = self._subs
+            self._subs = [self._session.declare_subscriber(k, zenoh.handlers.Callback(on_sample, indirect=False),
+                                                           allowed_origin=zenoh.Locality.REMOTE) for k in keys]
+            for sub in old:
+                sub.undeclare()
 
     # ---------------------------------------------------------------- send
 
@@ -385,15 +374,25 @@ class ZenohCanBus(can.BusABC):
         if self._is_shutdown:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         _check_message(msg, self._fd)
+        frame = (msg.arbitration_id, msg.is_extended_id)
         with self._send_lock:  # sequence numbers must follow put order
-            seq = self._seq
-            self._seq = (seq + 1) & 0xFFFFFFFF
+            seq = self._seq.get(frame, 0)
+            self._seq[frame] = (seq + 1) & 0xFFFFFFFF
             payload = encode_frame(msg, self.sender_id, seq, time.time())
             try:
-                self._pub.put(payload)
+                self._publisher(*frame).put(payload)
             except zenoh.ZError as e:
                 raise can.CanOperationError(f"send on {self.channel_info} failed: {e}") from e
             self.sent += 1
+
+    def _publisher(self, arbitration_id: int, extended: bool) -> zenoh.Publisher:
+        k = self.frame_key(arbitration_id, extended)
+        pub = self._pubs.get(k)
+        if pub is None:
+            pub = self._pubs[k] = self._session.declare_publisher(
+                k, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
+                allowed_destination=zenoh.Locality.REMOTE)
+        return pub
 
     def peers(self) -> int:
         """Number of other buses on this channel that this one currently reaches."""
@@ -408,7 +407,7 @@ class ZenohCanBus(can.BusABC):
         """
         deadline = time.monotonic() + timeout
         while True:
-            if self.peers() >= count and self._pub.matching_status.matching:
+            if self.peers() >= count:
                 return True
             if time.monotonic() >= deadline:
                 return False
@@ -454,12 +453,13 @@ class ZenohCanBus(can.BusABC):
         if not math.isfinite(ts):
             self.rejected["bad_timestamp"] += 1
             return None
-        expected = self._next_seq.get(sender)
+        stream = (sender, arb, extended)
+        expected = self._next_seq.get(stream)
         if expected is not None and seq != expected:
             gap = (seq - expected) & 0xFFFFFFFF
             if gap < 0x80000000:  # forward jump: frames missing; otherwise a restarted sender
                 self.lost += gap
-        self._next_seq[sender] = (seq + 1) & 0xFFFFFFFF
+        self._next_seq[stream] = (seq + 1) & 0xFFFFFFFF
         return can.Message(
             timestamp=ts,
             arbitration_id=arb,
@@ -478,59 +478,42 @@ class ZenohCanBus(can.BusABC):
     def set_listener(self, callback: Callable[[can.Message], None]) -> None:
         """Deliver every frame received from now on to ``callback``, on Zenoh's receive thread,
         instead of to ``recv()``: for a sensor-triggered service, one thread handoff per frame
-        instead of three (Zenoh -> reader thread -> caller's thread). The callback must be short
-        (it holds Zenoh's thread for its duration) and its errors are logged, never raised. Call
-        it before any ``recv()`` that may wait (frames still in the FIFO it replaces are dropped:
-        call it at start-up); afterwards ``recv()`` raises."""
-        with self._reader_lock:
-            if self._rxq is not None:
-                raise can.CanOperationError(f"{self.channel_info}: set_listener after a blocking recv()")
-            name = self.channel_info
-
-            def on_sample(sample: zenoh.Sample) -> None:
-                try:
-                    msg = self._parse(sample.payload.to_bytes())
-                    if msg is not None:
-                        self.received += 1
-                        callback(msg)
-                except Exception:  # noqa: BLE001 - Zenoh's thread must never see an exception
-                    log.exception("listener of %s failed", name)
-
-            old = self._sub
+        less. The callback must be short (it holds Zenoh's thread for its duration) and its
+        errors are logged, never raised. Frames already waiting for ``recv()`` are dropped: call
+        it at start-up; afterwards ``recv()`` raises."""
+        self._listener = callback
+        while True:
             try:
-                self._sub = self._session.declare_subscriber(
-                    self.key, zenoh.handlers.Callback(on_sample, indirect=False),
-                    allowed_origin=zenoh.Locality.REMOTE)
-            except zenoh.ZError as e:
-                raise can.CanOperationError(f"cannot listen on {self.channel_info}: {e}") from e
-            self._listening = True
-            old.undeclare()
+                self._rxq.get_nowait()
+            except queue.Empty:
+                break
 
-    def _start_reader(self) -> queue.Queue[bytes | None]:
-        with self._reader_lock:
-            if self._rxq is None:
-                rxq: queue.Queue[bytes | None] = queue.Queue(maxsize=self._rx_queue_size)
-                reader = threading.Thread(
-                    target=_read_loop,
-                    args=(self._sub, rxq, self._closing, self.channel_info),
-                    name=f"zenoh-can-rx {self.key}",
-                    daemon=True,
-                )
-                reader.start()
-                self._reader, self._rxq = reader, rxq
-            return self._rxq
+    def _on_payload(self, payload: bytes) -> None:
+        """On Zenoh's thread: to the listener, or into the queue (blocking while it is full:
+        back-pressure, nothing dropped)."""
+        listener = self._listener
+        if listener is None:
+            while not self._closing.is_set():
+                try:
+                    self._rxq.put(payload, timeout=0.1)
+                    return
+                except queue.Full:
+                    continue
+            return
+        try:
+            msg = self._parse(payload)
+            if msg is not None and self._matches_filters(msg):
+                self.received += 1
+                listener(msg)
+        except Exception:  # noqa: BLE001 - Zenoh's thread must never see an exception
+            log.exception("listener of %s failed", self.channel_info)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
-        if self._listening:
+        if self._listener is not None:
             raise can.CanOperationError(f"{self.channel_info}: frames go to the listener (set_listener)")
         rxq = self._rxq
-        if rxq is None:
-            if timeout is not None and timeout <= 0:
-                return self._recv_direct(), False
-            # From now on the reader thread is the only user of the FIFO, so order is kept.
-            rxq = self._start_reader()
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             if self._is_shutdown:
@@ -551,21 +534,6 @@ class ZenohCanBus(can.BusABC):
                 return msg, False
             # Malformed (counted in _parse): keep waiting within the same deadline.
 
-    def _recv_direct(self) -> can.Message | None:
-        """Non-blocking read straight from Zenoh's FIFO, for callers that poll once per tick."""
-        try_recv = self._sub.try_recv
-        while True:
-            try:
-                sample = try_recv()
-            except zenoh.ZError as e:
-                raise can.CanOperationError(f"receive on {self.channel_info} failed: {e}") from e
-            if sample is None:
-                return None
-            msg = self._parse(sample.payload.to_bytes())
-            if msg is not None:
-                self.received += 1
-                return msg
-
     # ---------------------------------------------------------------- shutdown
 
     def shutdown(self) -> None:
@@ -583,9 +551,6 @@ class ZenohCanBus(can.BusABC):
                 session.close()
             except zenoh.ZError as e:  # already closed by Zenoh at exit: nothing left to do
                 log.debug("closing %s: %s", self.channel_info, e)
-        reader = getattr(self, "_reader", None)
-        if reader is not None and reader is not threading.current_thread():
-            reader.join(timeout=2.0)
         rxq = getattr(self, "_rxq", None)
         if rxq is not None:
             try:

@@ -56,5 +56,9 @@ class Link:
     def after_steps(self, now_ns: int) -> None:
         """The node's steps of this wake-up are done."""
 
+    def latencies(self) -> Any:
+        """Recent transport latencies of what this link received (us), if it measures them."""
+        return None
+
     def close(self) -> None:
         """Release the device (the host calls it once, at shutdown)."""

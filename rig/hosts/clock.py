@@ -189,6 +189,10 @@ class AnswerGate(_Gate):
         if counter is None or self._counter is None or counter == self._counter:
             self._waiting_since = None
 
+    def expects(self, counter: int) -> bool:
+        """Whether a frame with ``counter`` answers the sample awaited (one answer per sample)."""
+        return self._waiting_since is not None and (self._counter is None or counter == self._counter)
+
     def __call__(self, t_next: int, wall_ns: int) -> bool:
         since = self._waiting_since
         if since is None or wall_ns - since <= self.grace_ns:
@@ -268,7 +272,7 @@ class BenchClock:
     while holding. Without ``tick_every_ns``: every wake-up (followers extrapolate between ticks).
     """
 
-    def __init__(self, max_gap_ns: int = 5_000_000, gates=(), step_ns: int | None = None, announce=None,
+    def __init__(self, max_gap_ns: int | None = 5_000_000, gates=(), step_ns: int | None = None, announce=None,
                  horizon=None, tick_every_ns: int | None = None, idle_tick_ns: int = 50_000_000,
                  source: str = "bench", wall=time.time_ns, epoch: int | None = None, start=None) -> None:
         self.max_gap_ns = max_gap_ns
@@ -312,7 +316,7 @@ class BenchClock:
         else:
             dt = wall_ns - self._last_wall
             nxt = self._t + (self.step_ns if self.step_ns is not None else dt)
-            if dt > self.max_gap_ns:
+            if self.max_gap_ns is not None and dt > self.max_gap_ns:
                 self.stalls += 1
                 self.stall_ns += dt
             elif self._holding(nxt, wall_ns, dt):

@@ -117,6 +117,7 @@ class ZenohTransport:
         self.session = session
         self.rig_id = rig_id
         self.droppable = droppable      # in lockstep nothing is: every tick announces what comes
+        self.hops: dict[str, deque] = {}   # topic -> latencies (us) from publication to receipt
         self._pubs: dict[str, Any] = {}
         self._decl: list[Any] = []
 
@@ -136,7 +137,12 @@ class ZenohTransport:
         self._publisher(topic).put(data)
 
     def subscribe(self, topic: str, on_payload: Callable[[str, bytes], None]):
+        hops = self.hops.setdefault(topic, deque(maxlen=5000))
+
         def on_sample(sample) -> None:
+            ts = sample.timestamp
+            if ts is not None:       # the publication time (HLC, the sender's wall clock here)
+                hops.append((time.time_ns() - ts.get_time_as_ntp64().as_nanos()) / 1e3)
             on_payload(str(sample.key_expr), sample.payload.to_bytes())
         sub = self.session.declare_subscriber(key(self.rig_id, topic), on_sample)
         self._decl.append(sub)
@@ -271,7 +277,8 @@ class ServiceHost:
                 raise ValueError(f"{self.service}: no driver link and no wire topic for {topic!r}")
             q = self._queues.setdefault(topic, deque())
             self.transport.subscribe(topic, self._enqueue(q))
-        self.clock.attach(self.transport, self.wake if self.core.barrier is not None else None, self._undecodable)
+        # Ticks wake the loop: a follower steps as soon as the bench's time has moved.
+        self.clock.attach(self.transport, self.wake, self._undecodable)
         for link in self.links.values():
             link.wake_on(self.wake)
         if self.peers is not None:
@@ -382,6 +389,13 @@ class ServiceHost:
         if st.clock_latency_us:   # on the rig's clock (the same as the wall's on real hardware)
             extra["latency_clock_p50_us"] = st.percentile(st.clock_latency_us, 50)
             extra["latency_clock_p99_us"] = st.percentile(st.clock_latency_us, 99)
+        hops = dict(getattr(self.transport, "hops", {}))
+        for topic, link in self.links.items():
+            lat = link.latencies()
+            if lat:
+                hops[topic] = lat
+        extra["hops_us"] = {t: [st.percentile(q, 50), st.percentile(q, 99)] for t, q in hops.items() if q}
+        extra["cpu_s"] = time.process_time()
         extra["undecodable_by_key"] = dict(st.undecodable)
         extra["overruns"] = (self.grid.overruns if self.grid else 0) + getattr(self.core.plan, "overruns", 0)
         extra["step_errors"] = self.core.step_errors
