@@ -17,7 +17,7 @@ from pathlib import Path
 import zenoh
 
 from rig.core.node import Link
-from rig.core.topics import ALL, RECORDER_CONTROL, key
+from rig.core.topics import ALL, PLOT, RECORDER_CONTROL, key
 from rig.hosts.clock import WallClock, follower_clock
 from rig.hosts.host import Probes, ServiceHost, ZenohTransport
 from rig.logs.mcap import McapRecorder
@@ -111,7 +111,7 @@ class McapLink(Link):
             _, path, compression, metadata = action
             self.close()
             self.rec = McapRecorder(path, compression)
-            for topic in ALL:  # every topic has its channel and schema, as in the in-process trial
+            for topic in ALL + PLOT:  # every topic has its channel and schema, as in the in-process trial
                 self.rec.declare(topic.name, topic.cls)
             for name, data in metadata.items():
                 self.rec.metadata(name, {k: str(v) for k, v in data.items()})
@@ -132,7 +132,7 @@ class McapLink(Link):
 def build(ctx: ServiceContext) -> ServiceHost:
     out_dir = Path(ctx.out_dir or ctx.cfg.services.recorder_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    node = RecorderNode(ctx.rig_id, out_dir, round(1e9 / TICK_HZ), ctx.cfg.log.compression)
+    node = RecorderNode(ctx.rig_id, out_dir, round(1e9 / TICK_HZ), ctx.cfg.log.compression, ctx.cfg.log.plot_rate_hz)
     # Log times are the rig's clock; the recorder itself steps on the wall clock, so that it answers
     # its control queries whatever the rig's time does (a trial's world holds at t = 0 until the
     # recorder has opened the file).

@@ -322,11 +322,11 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
             except ValueError as exc:
                 warnings.append(f"{ax}: no H1 curve ({exc})")
 
-    dropped, reordered = _sequence_gaps(log)
+    dropped, reordered = sequence_gaps(log)
     res = TrialAnalysis(
         path=str(log.path), trial_id=Path(log.path).stem, controller=controller, config=config, waveform=waveform,
         stimulus_hz=[float(f) for f in stimulus], duration_s=_float(duration), settle_s=float(settle_s), axes=axes,
-        curves=curves, timing=_timing(log), dropped=dropped, reordered=reordered, faults=_faults(log),
+        curves=curves, timing=_timing(log), dropped=dropped, reordered=reordered, faults=fault_counts(log),
         undecodable=log.undecodable, counts={k: len(v) for k, v in log.messages.items()}, complete=complete,
         truncated=log.truncated, covered_s=covered, warnings=warnings, metadata=meta)
     if log.undecodable:
@@ -603,7 +603,7 @@ def _timing(log: LogContents) -> Timing:
     return tm
 
 
-def _sequence_gaps(log: LogContents) -> tuple[dict[str, int], dict[str, int]]:
+def sequence_gaps(log: LogContents) -> tuple[dict[str, int], dict[str, int]]:
     """Missing header sequence numbers per topic and source (stride: the smallest step seen)."""
     dropped: dict[str, int] = {}
     reordered: dict[str, int] = {}
@@ -632,7 +632,7 @@ def _sequence_gaps(log: LogContents) -> tuple[dict[str, int], dict[str, int]]:
     return dropped, reordered
 
 
-def _faults(log: LogContents) -> dict[str, int]:
+def fault_counts(log: LogContents) -> dict[str, int]:
     out: dict[str, int] = {}
     for f in log.messages.get(FAULTS.name, []):
         key = f"{f.header.source}.{f.code}"

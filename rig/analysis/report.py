@@ -33,6 +33,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rig.analysis.analyze import (  # noqa: E402
@@ -158,19 +159,28 @@ def fig_etf(curves: list[SweepCurve], title: str, phase: bool = True):
         pf = [p.freq_hz for p in c.points]
         axs[0, 0].semilogx(pf, [p.db for p in c.points], "o", color=color, ms=5, mfc="none")
         if phase:
-            axs[1, 0].semilogx(f, np.degrees(np.angle(h)), _style(k), color=color, lw=1.2)
-            axs[1, 0].semilogx(pf, [p.phase_deg for p in c.points], "o", color=color, ms=5, mfc="none")
+            ph = np.degrees(np.unwrap(np.angle(h)))
+            axs[1, 0].semilogx(f, ph, _style(k), color=color, lw=1.2)
+            axs[1, 0].semilogx(pf, unwrap_onto(pf, [p.phase_deg for p in c.points], f, ph), "o", color=color,
+                               ms=5, mfc="none")
     axs[0, 0].set_ylabel("|E/R| [dB]")
     axs[0, 0].set_title(title + " (lines: analytic; circles: measured)")
     axs[0, 0].legend(fontsize=8, loc="lower right")
     axs[0, 0].grid(True, which="both", alpha=0.3)
     if phase:
-        axs[1, 0].set_ylabel("phase [deg]")
-        axs[1, 0].set_ylim(-180, 180)
+        axs[1, 0].set_ylabel("phase [deg] (unwrapped)")
+        axs[1, 0].yaxis.set_major_locator(matplotlib.ticker.MultipleLocator(90))
         axs[1, 0].grid(True, which="both", alpha=0.3)
     axs[-1, 0].set_xlabel("frequency [Hz]")
     fig.tight_layout()
     return fig
+
+
+def unwrap_onto(freqs, phases_deg, grid, curve_deg) -> np.ndarray:
+    """Measured phases shifted by whole turns onto an unwrapped curve (the nearest branch)."""
+    ref = np.interp(np.log(np.asarray(freqs, float)), np.log(grid), curve_deg)
+    ph = np.asarray(phases_deg, float)
+    return ph + 360.0 * np.round((ref - ph) / 360.0)
 
 
 def fig_h1(curves: list[SweepCurve]):
@@ -280,7 +290,7 @@ def fig_residuals(analyses: list[TrialAnalysis], baseline: list[SweepCurve]):
             a, ax = trials[f]
             sel = _periods(a, f, 2)
             axp.plot(a.traces.t[sel], a.traces[f"error_{ax}"][sel] * 1e6, color=COLORS[kind], lw=1,
-                     label=f"{NAMES[kind]} (rms {a.axes[ax].rms * 1e6:.3g} urad)")
+                     label=f"{NAMES[kind]} (rms {human(a.axes[ax].rms * 1e6)} urad)")
         axp.set_title(f"{f:g} Hz, 1 mrad", fontsize=9)
         axp.set_xlabel("t [s]")
         axp.set_ylabel("R - Y [urad]")
@@ -326,8 +336,8 @@ def fig_manoeuvre(man: dict[str, TrialAnalysis], errors: bool):
         tr = a.traces
         if errors:
             panels[0].plot(tr.t, tr[f"error_{ax_name}"] * 1e6, color=COLORS[k], lw=1,
-                           label=f"{NAMES[k]} (rms {a.axes[ax_name].rms * 1e6:.3g}, peak "
-                                 f"{a.axes[ax_name].peak * 1e6:.3g} urad)")
+                           label=f"{NAMES[k]} (rms {human(a.axes[ax_name].rms * 1e6)}, peak "
+                                 f"{human(a.axes[ax_name].peak * 1e6)} urad)")
         else:
             for axp in panels:
                 axp.plot(tr.t, tr[f"mirror_{ax_name}"] * 1e3, "--", color=COLORS[k], lw=1.2, label=f"{NAMES[k]} mirror")
@@ -406,12 +416,14 @@ def fig_montecarlo(cells: list[Cell]):
 # ----------------------------------------------------------------------------- HTML
 
 _CSS = """
-body { font-family: sans-serif; margin: 2em; max-width: 1200px; color: #222; }
+body { font-family: sans-serif; margin: 2em auto; padding: 0 1em; max-width: 1200px; color: #222; }
+img { max-width: 100%; height: auto; display: block; }
+.wide { max-width: 100%; overflow-x: auto; }
 table { border-collapse: collapse; font-size: 12px; }
-th, td { border: 1px solid #ccc; padding: 2px 6px; text-align: right; }
-th { background: #eee; } td.l { text-align: left; }
-tr.fail td { background: #fdd; } tr.refused td { color: #777; }
-pre { background: #f6f6f6; padding: 1em; overflow-x: auto; font-size: 12px; }
+th, td { border: 1px solid #ccc; padding: 2px 6px; text-align: right; vertical-align: top; }
+th { background: #eee; } td.l { text-align: left; } td.warn { max-width: 28em; overflow-wrap: anywhere; }
+tr.fail td { background: #fdd; } tr.refused td { color: #777; } td.bad { color: #b00; font-weight: bold; }
+pre { background: #f6f6f6; padding: 1em; overflow-x: auto; font-size: 12px; white-space: pre-wrap; }
 figure { margin: 1.5em 0; } figcaption { font-size: 13px; color: #444; max-width: 900px; }
 .warn { color: #a40; }
 """
@@ -425,6 +437,20 @@ def _num(x, spec: str = ".2f") -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "–"
     return format(x, spec)
+
+
+def human(x, digits: int = 3) -> str:
+    """A number as people write it: ``digits`` significant digits without an exponent in the usual
+    range (2110, 21.1, 0.0211), thousands grouped; exponents only far out (1.2e-07)."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–" if x is None or math.isnan(x) else ("∞" if x > 0 else "-∞")
+    if x == 0:
+        return "0"
+    mag = math.floor(math.log10(abs(x)))
+    if mag < -4 or mag >= 9:
+        return f"{x:.{digits - 1}e}"
+    decimals = max(0, digits - 1 - mag)
+    return f"{x:,.{decimals}f}"
 
 
 def _html(src: Path, analyses: list[TrialAnalysis], index: dict | None, figs, curves: list[SweepCurve],
@@ -488,8 +514,8 @@ def _sweep_table(curves: list[SweepCurve]) -> str:
             else:
                 cells.append("<td>–</td>")
         rows.append(f"<tr><td>{f:g}</td>{''.join(cells)}</tr>")
-    return ("<h2>ETF |E/R| [dB]: measured (analytic)</h2><table><tr><th>f [Hz]</th>" + head + "</tr>"
-            + "".join(rows) + "</table>")
+    return ("<h2>ETF |E/R| [dB]: measured (analytic)</h2><div class='wide'><table><tr><th>f [Hz]</th>" + head
+            + "</tr>" + "".join(rows) + "</table></div>")
 
 
 _STATUS = {"skipped": "complete (earlier run)", "ran": "ran"}
@@ -497,7 +523,9 @@ _STATUS = {"skipped": "complete (earlier run)", "ran": "ran"}
 
 def _trial_table(analyses: list[TrialAnalysis], index: dict | None) -> str:
     by_id = {r["id"]: r for r in (index or {}).get("trials", [])}
-    head = ("<tr><th>trial</th><th>controller</th><th>status</th><th>pass</th><th>axis</th><th>f [Hz]</th>"
+    settings = varying_settings(list(by_id.values()))
+    head = ("<tr><th>trial</th><th>controller</th><th>settings</th><th>status</th><th>pass</th><th>axis</th>"
+            "<th>f [Hz]</th>"
             "<th>ETF [dB]</th><th>phase [deg]</th><th>rms [urad]</th><th>peak [urad]</th><th>pred rms [urad]</th>"
             "<th>frame lat. [ms]</th><th>tick jitter [ms]</th><th>dropped</th><th>faults</th><th>notes</th></tr>")
     rows = []
@@ -512,8 +540,9 @@ def _trial_table(analyses: list[TrialAnalysis], index: dict | None) -> str:
         for ax in axes:
             for p in ax.points or [None]:
                 lead = (f"<td class='l'>{_e(a.trial_id)}</td><td class='l'>{_e(a.controller)}</td>"
+                        f"<td class='l'>{_e(settings.get(a.trial_id, ''))}</td>"
                         f"<td class='l'>{_e(_STATUS.get(r.get('status', ''), r.get('status', '')))}</td><td>{'yes' if ok else 'NO'}</td>") if first else \
-                    "<td></td><td></td><td></td><td></td>"
+                    "<td></td>" * 5
                 tm = a.timing
                 tail = (f"<td>{_num(tm.frame_latency.mean if tm.frame_latency else None, '.2f')}</td>"
                         f"<td>{_num(tm.tick_interval.std if tm.tick_interval else None, '.4f')}</td>"
@@ -521,31 +550,67 @@ def _trial_table(analyses: list[TrialAnalysis], index: dict | None) -> str:
                         f"<td class='l warn'>{_e('; '.join(a.warnings))}</td>") if first else "<td></td>" * 5
                 rows.append(f"<tr{cls}>{lead}<td>{ax.axis}</td><td>{_num(p.freq_hz if p else None, 'g')}</td>"
                             f"<td>{_num(p.db if p else None)}</td><td>{_num(p.phase_deg if p else None, '.1f')}</td>"
-                            f"<td>{_num(ax.rms * 1e6, '.3g')}</td><td>{_num(ax.peak * 1e6, '.3g')}</td>"
-                            f"<td>{_num(ax.pred_rms * 1e6 if ax.pred_rms is not None else None, '.3g')}</td>{tail}</tr>")
+                            f"<td>{human(ax.rms * 1e6)}</td><td>{human(ax.peak * 1e6)}</td>"
+                            f"<td>{human(ax.pred_rms * 1e6 if ax.pred_rms is not None else None)}</td>{tail}</tr>")
                 first = False
     for tid, r in by_id.items():
         if tid not in seen:   # refused or failed trials have no log
             rows.append(f"<tr class='refused'><td class='l'>{_e(tid)}</td><td class='l'>{_e(r.get('controller'))}</td>"
+                        f"<td class='l'>{_e(settings.get(tid, ''))}</td>"
                         f"<td class='l'>{_e(r.get('status'))}</td><td>{'yes' if r.get('pass') else 'NO'}</td>"
                         f"<td colspan='11'></td><td class='l'>{_e(r.get('reason', ''))}</td></tr>")
-    return "<h2>Trials</h2><table>" + head + "".join(rows) + "</table>"
+    return "<h2>Trials</h2><div class='wide'><table>" + head + "".join(rows) + "</table></div>"
 
 
 def _criteria_table(index: dict | None) -> str:
+    """One row per criterion: how many checks, how many failed, the measured range; then only the
+    failed checks, one row each (a criterion that holds on every trial is one line, not forty)."""
     if not index:
         return ""
-    rows = []
+    by_crit: dict[int, list[tuple[str, dict]]] = {}
     for r in index.get("trials", []):
         for c in r.get("checks", []):
-            v = c.get("value")
-            rows.append(f"<tr{'' if c['ok'] else ' class=fail'}><td class='l'>{_e(r['id'])}</td>"
-                        f"<td class='l'>{_e(c['what'])}</td><td class='l'>{_e(c['where'])}</td>"
-                        f"<td>{_num(v, '.3f')}</td><td>{'pass' if c['ok'] else 'FAIL'}</td></tr>")
-    if not rows:
+            by_crit.setdefault(c["criterion"], []).append((r["id"], c))
+    if not by_crit:
         return ""
-    return ("<h2>Criteria</h2><table><tr><th>trial</th><th>criterion</th><th>where</th><th>value</th><th></th></tr>"
-            + "".join(rows) + "</table>")
+    rows, failed = [], []
+    for k in sorted(by_crit):
+        checks = by_crit[k]
+        values = [c["value"] for _, c in checks if isinstance(c.get("value"), (int, float))]
+        bad = [(tid, c) for tid, c in checks if not c["ok"]]
+        span = "–" if not values else (human(min(values)) if min(values) == max(values)
+                                       else f"{human(min(values))} … {human(max(values))}")
+        trials = len({tid for tid, _ in checks})
+        rows.append(f"<tr{' class=fail' if bad else ''}><td class='l'>{_e(checks[0][1]['what'])}</td>"
+                    f"<td>{trials}</td><td>{len(checks)}</td><td{' class=bad' if bad else ''}>{len(bad)}</td>"
+                    f"<td>{span}</td></tr>")
+        failed += [(tid, c) for tid, c in bad]
+    out = ("<h2>Criteria</h2><div class='wide'><table><tr><th>criterion</th><th>trials</th><th>checks</th>"
+           "<th>failed</th><th>measured (min … max)</th></tr>" + "".join(rows) + "</table></div>")
+    if failed:
+        out += ("<h3>Failed checks</h3><div class='wide'><table><tr><th>trial</th><th>criterion</th><th>where</th>"
+                "<th>measured</th></tr>"
+                + "".join(f"<tr class='fail'><td class='l'>{_e(tid)}</td><td class='l'>{_e(c['what'])}</td>"
+                          f"<td class='l'>{_e(c['where'])}</td><td>{human(c.get('value'), 4)}</td></tr>"
+                          for tid, c in failed)
+                + "</table></div>")
+    else:
+        out += "<p>Every check passed.</p>"
+    return out
+
+
+def varying_settings(rows: list[dict]) -> dict[str, str]:
+    """{trial id: the settings that differ between the trials, as 'key=value, ...'} from index rows."""
+    params = [r.get("params", {}) for r in rows]
+    keys = sorted({k for p in params for k in p})
+    varying = [k for k in keys if len({json.dumps(p.get(k), sort_keys=True) for p in params}) > 1
+               and not k.startswith("waveform") and k != "controller.kind" and k != "seed"]
+    return {r["id"]: ", ".join(f"{k.rsplit('.', 1)[-1]}={_setting_value(r['params'][k])}"
+                               for k in varying if k in r.get("params", {})) for r in rows}
+
+
+def _setting_value(v) -> str:
+    return human(v, 4) if isinstance(v, float) else str(v)
 
 
 def _provenance(analyses: list[TrialAnalysis], index: dict | None) -> str:
@@ -559,7 +624,7 @@ def _provenance(analyses: list[TrialAnalysis], index: dict | None) -> str:
     rows = "".join(f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(', '.join(sorted(v)))}</td></tr>"
                    for k, v in sorted(prov.items()))
     rows += f"<tr><td class='l'>seeds</td><td class='l'>{_e(', '.join(map(str, sorted(seeds))))}</td></tr>"
-    out = "<h2>Provenance</h2><table>" + rows + "</table>"
+    out = "<h2>Provenance</h2><div class='wide'><table>" + rows + "</table></div>"
     if index:
         c = index.get("campaign", {})
         out += (f"<h2>Campaign file</h2><p><code>{_e(c.get('source', ''))}</code> (sha256 {_e(c.get('sha256', ''))})"

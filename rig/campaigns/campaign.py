@@ -79,6 +79,7 @@ from rig.core.config import (
 from rig.campaigns.cluster import DASHBOARD_DEFAULT, Cluster, ClusterSpec, local_workers
 from rig.campaigns.montecarlo import MonteCarlo, noise_seed, parse_montecarlo
 from rig.campaigns.tasks import check_trial_log, config_json, run_trial_task, trial_config
+from rig.core.provenance import identification
 from rig.signals.waveforms import WaveformError, make_waveform
 
 BUILTIN_DIR = Path(__file__).resolve().parent   # the built-in campaign files sit beside this module
@@ -570,45 +571,6 @@ def _criterion(i: int, c: dict) -> Criterion:
                      nums["freq"], axis, _flatten(_table(c.get("where", {}), f"{where}.where")))
 
 
-# ----------------------------------------------------------------------------- progress
-
-class Progress:
-    """A one-line progress bar with ETA (redrawn on a terminal; a line per trial otherwise)."""
-
-    def __init__(self, stream: TextIO | None, total_cost: float, n: int) -> None:
-        self.stream = stream
-        self.total = max(total_cost, 1e-9)
-        self.n = n
-        self.done_cost = 0.0
-        self.done = 0
-        self.t0 = time.monotonic()
-        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
-
-    def update(self, cost: float, label: str) -> None:
-        self.done_cost += cost
-        self.done += 1
-        if self.stream is None:
-            return
-        el = time.monotonic() - self.t0
-        frac = self.done_cost / self.total
-        eta = el * (1 - frac) / frac if frac > 0 else float("nan")
-        bar = "#" * int(round(24 * frac))
-        line = (f"[{bar:<24}] {self.done}/{self.n} trials, {_hms(el)} elapsed, ETA {_hms(eta)}"
-                + ("" if self.tty else f"  {label}"))
-        if self.tty:
-            self.stream.write("\r" + line + ("\n" if self.done == self.n else ""))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-
-def _hms(s: float) -> str:
-    if not math.isfinite(s):
-        return "--:--"
-    s = int(round(s))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
-
-
 # ----------------------------------------------------------------------------- running
 
 @dataclass
@@ -646,7 +608,7 @@ class CampaignResult:
 
 
 def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = None, force: bool = False,
-                 progress: TextIO | None = None, log: Callable[[str], None] | None = None,
+                 progress: Callable[[float, int], Any] | None = None, log: Callable[[str], None] | None = None,
                  distributed: bool = False, scheduler: str | None = None,
                  dashboard: str | None = DASHBOARD_DEFAULT) -> CampaignResult:
     """Run (or resume) ``campaign`` into ``out_dir``; write the index; evaluate the criteria.
@@ -656,7 +618,11 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
     ``scheduler``, whose workers must see ``out_dir`` at the same path. ``dashboard``: the local
     cluster's dashboard address (None: off). ``distributed``: one trial at a time in this process,
     across the live services (they share the machine). An interruption (Ctrl-C) cancels the
-    trials, closes the cluster and removes the partial logs."""
+    trials, closes the cluster and removes the partial logs.
+
+    ``progress(total_cost, n)`` makes a progress display for the trials to run: an object with
+    ``update(cost, trial_id)`` (after each trial; a trial's cost is :attr:`TrialSpec.cost`, so that
+    the ETA weighs long trials) and ``close()``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     where = out.resolve()                # the workers open the same absolute path
@@ -679,6 +645,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
     start_s = time.perf_counter() - t0
     sim_s = 0.0
     todo: list[tuple[TrialSpec, str]] = []
+    bar = None
     try:
         if engine is not None:
             if engine.workers == 0:
@@ -706,7 +673,7 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
                 say(f"  redo {t.id}: {why}")
         # 2. Run what is left, longest first (better packing on the workers, honest ETA).
         todo.sort(key=lambda x: -x[0].cost)
-        bar = Progress(progress, sum(t.cost for t, _ in todo), len(todo)) if todo else None
+        bar = progress(sum(t.cost for t, _ in todo), len(todo)) if progress is not None and todo else None
         reasons = {t.id: why for t, why in todo}
         specs = {t.id: t for t, _ in todo}
         for r in _execute(engine, [t for t, _ in todo], where, distributed):
@@ -720,8 +687,11 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
             else:
                 outcomes[t.id] = TrialOutcome(t, "error", r["error"], None, r["wall_s"])
                 say(f"  trial {t.id} failed: {r['error']}")
-            bar.update(t.cost, t.id)
+            if bar is not None:
+                bar.update(t.cost, t.id)
     finally:
+        if bar is not None:
+            bar.close()
         if engine is not None:
             engine.close()           # on Ctrl-C too: no worker process outlives the campaign
         if not distributed:
@@ -823,6 +793,8 @@ def write_index(result: CampaignResult) -> tuple[Path, Path]:
                     "wall_s": result.wall_s, "workers": result.workers, "simulated_s_run": result.sim_s,
                     "cluster_start_s": result.start_s},
         "trials": rows,
+        # What ran it: software (package version, git revision, Python) and machine (host, CPUs).
+        "provenance": identification(),
     }
     jpath = result.out_dir / "index.json"
     jpath.write_text(json.dumps(doc, indent=1, default=_json_default))

@@ -49,16 +49,45 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(line, file=sys.stderr, flush=True)
 
+    junit = Path(args.junit) if args.junit else None
+    if junit is not None and junit.is_dir():
+        raise ConfigError(f"--junit {junit}: a directory (give a file name, e.g. {junit / 'junit.xml'})")
+
+    def bar(total_cost: float, n: int):
+        return _TrialsBar(total_cost, n)
+
     result = run_campaign(campaign, out, workers=args.workers, force=args.force,
-                          progress=None if args.quiet else sys.stderr, log=say, distributed=args.distributed,
+                          progress=None if args.quiet else bar, log=say, distributed=args.distributed,
                           scheduler=scheduler, dashboard=dashboard)
     print_summary(result)
+    if junit is not None:
+        from rig.campaigns.junit import write_junit
+
+        write_junit(result, junit)
+        print(f"  JUnit: {junit}")
     if result.failures:
         names = ", ".join(o.spec.id for o in result.failures)
         print(f"rig: campaign {campaign.name} failed: {len(result.failures)} trial(s) did not pass: {names}",
               file=sys.stderr)
         return 1
     return 0
+
+
+class _TrialsBar:
+    """The campaign's progress: the CLI's one bar, over trial cost (simulated s, frames weigh double)."""
+
+    def __init__(self, total_cost: float, n: int) -> None:
+        from rig.cli.common import Bar
+
+        self.n, self.done = n, 0
+        self.bar = Bar(total_cost, "s", "campaign", "{desc}: {percentage:3.0f}% {bar} {postfix} [{elapsed}<{remaining}]")
+
+    def update(self, cost: float, trial_id: str) -> None:
+        self.done += 1
+        self.bar.advance(cost, f"{self.done}/{self.n} trials, last {trial_id}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def _log_paths(items: list[str]) -> list[Path]:
@@ -109,6 +138,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     src = Path(args.dir)
     if not src.is_dir():
         raise ConfigError(f"no such directory: {src}")
+    if not any(src.glob("*.mcap")) and not (src / "index.json").is_file():
+        raise ConfigError(f"{src}: no campaign here (no index.json and no trial logs *.mcap); give the output "
+                          "directory of `rig campaign` or a directory of trial logs")
     out = Path(args.out or (src / "report"))
     t0 = time.perf_counter()
     rep = build_report(src, out, workers=args.workers or os.cpu_count() or 1)
@@ -169,6 +201,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="redo every trial, complete or not")
     p.add_argument("--list", action="store_true", help="list the trials and exit")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--junit", metavar="FILE",
+                   help="also write the checks as JUnit XML (one test case per trial and criterion, with the "
+                        "measured value and the limit) for CI (GitLab, Jenkins)")
     p.add_argument("--distributed", action="store_true", help="run each trial across the live services, on the rig's clock (one at a time; "
                         "the services are started for each trial)")
     p.set_defaults(func=cmd_campaign)

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
-import time
 from pathlib import Path
+
+from rig.cli.common import parse_speed, simulated_progress
 
 from rig.core.config import (
     CONTROLLERS,
@@ -92,20 +94,6 @@ def _load_trial_config(args: argparse.Namespace) -> TrialConfig:
     return base
 
 
-def _progress(stream):
-    last = {"t": 0.0}
-    tty = stream.isatty()
-
-    def show(sim_s: float, total_s: float) -> None:
-        now = time.monotonic()
-        if tty or now - last["t"] > 5.0 or sim_s >= total_s:
-            end = "\r" if tty and sim_s < total_s else "\n"
-            stream.write(f"  {sim_s:6.1f} / {total_s:g} s simulated ({100 * sim_s / total_s:3.0f}%){end}")
-            stream.flush()
-            last["t"] = now
-    return show
-
-
 def _fmt(x: float | None, scale: float = 1.0, spec: str = "9.3f") -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return f"{'-':>9}"
@@ -126,10 +114,23 @@ def cmd_trial(args: argparse.Namespace) -> int:
     out = None if args.no_log else Path(args.out)
     if out is not None and out.exists() and not args.force:
         raise ConfigError(f"{out} exists (use --force to overwrite)")
-    show = None if args.quiet or cfg.duration_s < 5 else _progress(sys.stderr)
+    show, bar = simulated_progress(cfg.duration_s) if not args.quiet and cfg.duration_s >= 5 else (None, None)
     if args.distributed:
-        return _distributed_trial(args, prep, out, show)
-    res = run_trial(prep, out, show)
+        if args.live:
+            raise ConfigError("--live serves an in-process trial; for a distributed rig run `rig live` beside it")
+        try:
+            return _distributed_trial(args, prep, out, show)
+        finally:
+            if bar is not None:
+                bar.close()
+    live = _live_view(args, cfg) if args.live else None
+    try:
+        res = run_trial(prep, out, show, live=live)
+    finally:
+        if bar is not None:
+            bar.close()
+        if live is not None:
+            live.close()
     print(f"trial: {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s simulated in "
           f"{res.wall_s:.2f} s ({res.realtime_factor:.1f}x real time), {res.messages} messages"
           + (f" -> {out}" if out else ""))
@@ -137,6 +138,30 @@ def cmd_trial(args: argparse.Namespace) -> int:
     if res.faults:
         print("  faults: " + ", ".join(f"{k}={v}" for k, v in sorted(res.faults.items())))
     return 0
+
+
+def _live_view(args: argparse.Namespace, cfg: TrialConfig):
+    """Start the live view's server (and wait for a viewer with --live-wait)."""
+    from rig.core.topics import ALL, PLOT
+    from rig.logs.live import LiveView
+
+    speed = parse_speed(args.live_speed, "--live-speed")
+    if not 0 <= args.live_port <= 65535:
+        raise ConfigError(f"--live-port must be 0..65535, got {args.live_port}")
+    live = LiveView(args.live_host, args.live_port, speed, frame_crop=args.live_crop)
+    live.declare(ALL + PLOT)
+    pace = "as fast as it runs" if speed is None else f"at {speed:g}x real time"
+    print(f"live view: {live.url} (Foxglove: open connection, Foxglove WebSocket; layout deploy/foxglove/"
+          f"pts-rig.json); the trial runs {pace}", file=sys.stderr, flush=True)
+    if args.live_wait:
+        print("live view: waiting for a viewer to subscribe (Ctrl-C to stop)", file=sys.stderr, flush=True)
+        try:
+            while not live.wait_for_viewer(0.5):
+                pass
+        except BaseException:
+            live.close()
+            raise
+    return live
 
 
 def _print_metrics(metrics, settle_s: float) -> None:
@@ -179,6 +204,12 @@ def cmd_design(args: argparse.Namespace) -> int:
     from rig.control.sampled import lifted_loop
     from rig.nodes.design import design
 
+    try:
+        freqs = [float(x) for x in args.freqs_out.split(",")]
+    except ValueError:
+        raise ConfigError(f"--freqs-out expects frequencies in Hz separated by commas, got {args.freqs_out!r}") from None
+    if not freqs or any(not (f > 0 and math.isfinite(f)) for f in freqs):
+        raise ConfigError(f"--freqs-out frequencies must be > 0, got {args.freqs_out!r}")
     cfg = _load_trial_config(args)
     d = design(cfg)
     g = d.gains
@@ -190,7 +221,6 @@ def cmd_design(args: argparse.Namespace) -> int:
     print("  " + d.velocity_loop.summary())
     loop = lifted_loop(cfg, g)
     print(f"  sampled loop: spectral radius {loop.spectral_radius:.4f} ({'stable' if loop.stable else 'UNSTABLE'})")
-    freqs = [float(x) for x in args.freqs.split(",")]
     e = loop.etf(freqs)
     print("  f [Hz]   |E/R| [dB]   phase [deg]")
     for fi, ei in zip(freqs, e):
@@ -224,8 +254,11 @@ def _add_trial_options(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rig", description="pts-rig: HIL test rig for a CCD-based photoelectric tracking "
                                              "system (DCCC control, virtual bench, MCAP logs).")
+    parser.add_argument("--version", action=_Version, help="print the package version and git revision, and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
+    from rig.cli.common import add_live_options
+
     p = sub.add_parser("trial", help="run one virtual trial (in-process, simulated time) and log it to MCAP",
                        description="Run the whole loop (target -> bench -> camera -> centroid -> controller -> "
                                    "velocity loop -> bench) on a simulated clock and log every message to MCAP.")
@@ -243,21 +276,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attach", action="store_true", help="with --distributed: use services already running")
     p.add_argument("--zenoh-config", metavar="FILE", help="with --distributed: Zenoh JSON5 config")
     p.add_argument("--log-dir", metavar="DIR", help="with --distributed: write service logs to DIR")
+    p.add_argument("--live", action="store_true",
+                   help="serve the trial's channels to Foxglove over WebSocket while it runs (frames cropped around "
+                        "the spot, boresight, true error, angles, prediction, drive, faults); the trial is then paced "
+                        "to --live-speed")
+    add_live_options(p, "with --live: ")
+    p.add_argument("--live-speed", default="1", metavar="N|max",
+                   help="with --live: run at N times real time (default 1, so that it can be watched) or 'max'")
+    p.add_argument("--live-wait", action="store_true",
+                   help="with --live: start the trial only when a viewer has subscribed")
     p.set_defaults(func=cmd_trial)
     p = sub.add_parser("design", help="print gains, velocity-loop margins and the analytic ETF of a config",
                        description="Resolve the controller gains (Section V auto-tune), design C_v for the servo "
                                    "rate and compute the exact ETF of the sampled-data loop.")
     _add_trial_options(p)
-    p.add_argument("--freqs-out", dest="freqs", default="0.1,0.2,0.5,1,2,5,10", metavar="LIST",
+    p.add_argument("--freqs-out", default="0.1,0.2,0.5,1,2,5,10", metavar="LIST",
                    help="frequencies to print (default 0.1,0.2,0.5,1,2,5,10)")
     p.set_defaults(func=cmd_design)
     # Commands of other modules register themselves here (campaigns/analysis; services).
     from rig.cli import campaign as campaign_cli
     from rig.cli import services as services_cli
+    from rig.cli import tools as tools_cli
 
     campaign_cli.add_commands(sub)
     services_cli.add_commands(sub)
+    tools_cli.add_commands(sub)
     return parser
+
+
+class _Version(argparse.Action):
+    """--version, computed only when asked (the git revision costs a subprocess)."""
+
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from rig.core.provenance import git_revision, package_version
+
+        print(f"rig (pts-rig) {package_version()}, git {git_revision()}, python {sys.version.split()[0]}")
+        parser.exit(0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -271,6 +328,18 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rig: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of our output went away (`rig analyze --json ... | head`): stop quietly, as
+        # a shell tool does; point stdout at /dev/null so that the exit flush cannot fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        # A file-system problem (permissions, a full disk, a directory where a file was meant).
+        print(f"rig: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

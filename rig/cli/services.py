@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+from rig.cli.common import Bar, parse_speed
 from rig.core.config import ConfigError, load_config, parse_set
 from rig.nodes.graph import NAMES as SERVICE_NAMES
 
@@ -83,8 +84,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ConfigError(f"cannot write {pidfile}: {exc.strerror}") from None
     sup.start()
-    print(f"rig up: rig {rig_id!r} with {', '.join(names)}; Ctrl-C (or `rig down --rig {rig_id}`) stops all",
-          file=sys.stderr)
+    viewer = _start_live(args, config, rig_id) if args.live else None
+    print(f"rig up: rig {rig_id!r} with {', '.join(names)}" + (" and the live view" if viewer else "")
+          + f"; Ctrl-C (or `rig down --rig {rig_id}`) stops all", file=sys.stderr)
     try:
         while True:
             failed = sup.poll()
@@ -96,11 +98,35 @@ def cmd_up(args: argparse.Namespace) -> int:
         print("rig up: stopping", file=sys.stderr)
         return 0
     finally:
+        if viewer is not None:
+            _stop_live(viewer)
         codes = sup.stop()
         pidfile.unlink(missing_ok=True)
         bad = {k: v for k, v in codes.items() if v not in (0, -15)}
         if bad:
             print(f"rig up: exit codes {bad}", file=sys.stderr)
+
+
+def _start_live(args, config: Path, rig_id: str):
+    """`rig live` beside the services (its own process: a Zenoh client like any tool)."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "rig.cli", "live", "--config", str(config), "--rig", rig_id,
+           "--live-host", args.live_host, "--live-port", str(args.live_port), "--live-crop", str(args.live_crop)]
+    if args.zenoh_config:
+        cmd += ["--zenoh-config", args.zenoh_config]
+    return subprocess.Popen(cmd)
+
+
+def _stop_live(proc) -> None:
+    import subprocess
+
+    proc.terminate()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def _services_for(cfg, only: str | None) -> list[str]:
@@ -294,15 +320,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
-    speed = None if args.speed in ("max", "0") else float(args.speed.rstrip("x"))
-    if speed is not None and speed <= 0:
-        raise ConfigError(f"--speed must be > 0 or 'max', got {args.speed!r}")
+    speed = parse_speed(args.speed)
+    if not Path(args.file).is_file():
+        raise ConfigError(f"no such file: {args.file}")
     topics = set(args.topics.split(",")) if args.topics else None
     session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
     try:
         time.sleep(0.5)   # let the links to the live services come up before the first put
-        show = None if args.quiet else (lambda n, total: print(f"  {n}/{total} messages", end="\r", file=sys.stderr))
-        res = replay(args.file, session, rig_id, speed, topics, show)
+        bar = None if args.quiet else Bar(0, "msg", "replayed")
+        show = None if bar is None else (lambda n, total: bar.to(n, total=total))
+        try:
+            res = replay(args.file, session, rig_id, speed, topics, show)
+        finally:
+            if bar is not None:
+                bar.close()
         time.sleep(0.2)
     finally:
         session.close()
@@ -337,6 +368,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--services", metavar="LIST", help="only these services, comma-separated")
     p.add_argument("--out-dir", metavar="DIR", help="recorder output folder")
     p.add_argument("--log-dir", metavar="DIR", help="write each service's log to DIR/NAME.log (default: terminal)")
+    p.add_argument("--live", action="store_true", help="also serve the rig to Foxglove over WebSocket (`rig live`)")
+    from rig.cli.common import add_live_options
+
+    add_live_options(p, "with --live: ")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("status", help="list the live services of a rig with rate, jitter and latency")

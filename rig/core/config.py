@@ -146,6 +146,7 @@ class LogConfig:
     frame_crop: int = 0                  # 0: full frame; N: NxN crop around the spot
     compression: str = "lz4"             # lz4 | zstd | none
     block_s: float = 0.02                # length of logged sample blocks (kHz streams)
+    plot_rate_hz: float = 500.0          # per-sample plot channels (plot/*) derived from the blocks; 0: none
 
 
 LOCKSTEPS = ("loop", "servo", "off")
@@ -433,7 +434,7 @@ def _validate(obj: Any, where: str) -> None:
         if obj.compression not in ("lz4", "zstd", "none"):
             raise ConfigError(f"{where}compression must be lz4, zstd or none, got {obj.compression!r}")
         _positive(obj, where, "frame_decimation", "block_s")
-        _positive(obj, where, "frame_crop", allow_zero=True)
+        _positive(obj, where, "frame_crop", "plot_rate_hz", allow_zero=True)
     elif isinstance(obj, TrialConfig):
         _positive(obj, where, "duration_s")
         _positive(obj, where, "settle_s", "seed", allow_zero=True)

@@ -161,6 +161,14 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         # No frame not announced yet becomes available before this instant (0: unknown).
         ("horizon_ns", 7, _INT64, _ONE, None),
     ],
+    # One sample of a per-axis signal (true error, angles, prediction, drive), one message per
+    # sample at a decimated rate: what Foxglove's Plot panel draws over time (it cannot draw the
+    # arrays of a block). Derived from the blocks where they are logged (rig.logs.plot).
+    "PlotSample": [
+        _hdr(),                                   # stamp_ns: the sample's time
+        ("x", 2, _DOUBLE, _ONE, None),
+        ("y", 3, _DOUBLE, _ONE, None),
+    ],
     "Fault": [
         _hdr(),
         ("code", 2, _STRING, _ONE, None),         # machine-readable, e.g. "velocity_cmd_nan"
@@ -242,11 +250,12 @@ TrialEvent = _cls("rig.TrialEvent")
 Fault = _cls("rig.Fault")
 ServiceStatus = _cls("rig.ServiceStatus")
 BenchClock = _cls("rig.BenchClock")
+PlotSample = _cls("rig.PlotSample")
 CameraFrame = _cls("foxglove.RawImage")
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     BoresightError, VelocityCommand, GyroRateBlock, MotorCommandBlock, TargetSetpointBlock,
-    ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus, BenchClock,
+    ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus, BenchClock, PlotSample,
 )
 _BY_NAME = {cls.DESCRIPTOR.full_name: cls for cls in MESSAGE_TYPES}
 
@@ -279,6 +288,11 @@ def file_descriptor_set(cls: type[Message]) -> bytes:
     fds = descriptor_pb2.FileDescriptorSet()
     fds.file.extend(_FILES)  # three small files: including all keeps the set self-contained
     return fds.SerializeToString()
+
+
+def file_descriptors() -> tuple[descriptor_pb2.FileDescriptorProto, ...]:
+    """The schema's files (protobuf's timestamp, rig/messages.proto, foxglove/RawImage.proto)."""
+    return _FILES
 
 
 def header(stamp_ns: int, seq: int, source: str) -> Any:

@@ -51,6 +51,15 @@ LINK_DRIVE = Topic("link/drive", None, "servo -> bench: (drive_x, drive_y)")
 LINK_TARGET = Topic("link/target", None, "target -> bench: a TargetSetpointBlock for the target-mirror driver")
 LINK_FRAME = Topic("link/frame", None, "camera driver -> camera node: a RawFrame (image and timing)")
 
+# Per-sample scalar channels derived from the blocks where messages are logged (rig/logs/plot.py):
+# in the MCAP and the live view only, never on the wire (the blocks are the data).
+PLOT_ERROR = Topic("plot/true_error", m.PlotSample, "true error R - Y per axis (rad), one message per sample")
+PLOT_TARGET = Topic("plot/target", m.PlotSample, "true target angle R per axis (rad)")
+PLOT_MIRROR = Topic("plot/mirror", m.PlotSample, "tracking-mirror angle Y per axis (rad)")
+PLOT_PREDICTION = Topic("plot/prediction", m.PlotSample, "Kalman prediction rhat of the target per axis (rad)")
+PLOT_DRIVE = Topic("plot/drive", m.PlotSample, "motor drive per axis (drive units)")
+PLOT = (PLOT_ERROR, PLOT_TARGET, PLOT_MIRROR, PLOT_PREDICTION, PLOT_DRIVE)
+
 ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS)
 BY_NAME = {t.name: t for t in ALL}
 # Topics that exist on the wire of a distributed rig only (the in-process trial has no services).

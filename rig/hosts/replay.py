@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 
 from rig.core.config import ConfigError
 from rig.core.topics import WIRE, key
+from rig.logs.mcap import DERIVED_PREFIX
 
 
 @dataclass
@@ -44,13 +45,17 @@ def replay(path: str | Path, session: zenoh.Session, rig_id: str, speed: float |
         try:
             reader = make_reader(fh)
             summary = reader.get_summary()
-            total = sum(summary.statistics.channel_message_counts.values()) if summary and summary.statistics else 0
+            total = sum(n for cid, n in summary.statistics.channel_message_counts.items()
+                        if not summary.channels[cid].topic.lstrip("/").startswith(DERIVED_PREFIX)
+                        ) if summary and summary.statistics else 0
             messages = reader.iter_messages(log_time_order=True)
         except Exception as exc:  # noqa: BLE001 - any mcap error is a bad file for the user
             raise ConfigError(f"{path}: not a readable MCAP ({exc}); `rig analyze` reads damaged logs") from None
         wall_start = time.monotonic()
         for _schema, channel, message in messages:
             topic = channel.topic.lstrip("/")
+            if topic.startswith(DERIVED_PREFIX):
+                continue   # plot channels are derived from the blocks, never on the wire (rig.logs.plot)
             if topic not in WIRE or (topics is not None and topic not in topics):
                 skipped += 1
                 continue

@@ -29,14 +29,21 @@ from rig.core import messages as m
 log = logging.getLogger("rig.mcap")
 
 PROFILE = "pts-rig"
+# Metadata record of a log whose log and publish times were shifted: ``offset_ns`` was added to
+# the time of every message (an in-process trial anchors its simulated t = 0 at its real start
+# time, so viewers show when it ran); header stamps keep the simulated time.
+TIME_METADATA = "log_time"
 _STOP = object()
 
 
 class McapRecorder:
     """Thread-backed MCAP writer: one channel per topic, one protobuf schema per message type."""
 
-    def __init__(self, path: str | Path, compression: str = "lz4", queue_size: int = 256) -> None:
+    def __init__(self, path: str | Path, compression: str = "lz4", queue_size: int = 256,
+                 time_offset_ns: int = 0) -> None:
+        """``time_offset_ns`` is added to every log and publish time (and recorded as metadata)."""
         self.path = Path(path)
+        self.time_offset_ns = time_offset_ns
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
@@ -54,6 +61,9 @@ class McapRecorder:
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
         self._closed = False
+        if time_offset_ns:
+            self.metadata(TIME_METADATA, {"offset_ns": str(time_offset_ns),
+                                          "meaning": "log time = header stamp (simulated) + offset_ns"})
 
     def channel_for(self, topic: str, cls: type) -> int:
         """Register (once) the schema of ``cls`` and a channel for ``topic``; call from the writer thread."""
@@ -78,6 +88,7 @@ class McapRecorder:
                 kind = item[0]
                 if kind == "batch":
                     t0 = time.perf_counter()
+                    off = self.time_offset_ns
                     for topic, cls, log_ns, pub_ns, data in item[1]:
                         ch = self.channel_for(topic, cls)
                         if log_ns < 0 or pub_ns < 0:
@@ -85,7 +96,7 @@ class McapRecorder:
                             # (messages.decode): counted and logged, the file and the rest go on.
                             self._reject(topic, f"time before the epoch (log {log_ns} ns, stamp {pub_ns} ns)")
                             continue
-                        self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
+                        self._writer.add_message(ch, log_time=log_ns + off, data=data, publish_time=pub_ns + off,
                                                  sequence=self._seq[topic])
                         self._seq[topic] += 1
                         self.count += 1
@@ -164,7 +175,10 @@ class McapRecorder:
 
 @dataclass
 class LogContents:
-    """Decoded messages of one log, by topic (no leading slash), in log-time order."""
+    """Decoded messages of one log, by topic (no leading slash), in log-time order.
+
+    ``log_times`` are on the trial's own clock: the offset of a log with anchored log times
+    (:data:`TIME_METADATA`) is taken off, so old and new logs read alike."""
 
     path: Path
     messages: dict[str, list[Any]] = field(default_factory=dict)
@@ -174,14 +188,44 @@ class LogContents:
     undecodable: int = 0
     truncated: bool = False
     warning: str | None = None
+    log_time_offset_ns: int = 0      # subtracted from log_times already (TIME_METADATA)
 
     def count(self, topic: str) -> int:
         return len(self.messages.get(topic, ()))
 
 
-def read_messages(path: str | Path, topics: set[str] | None = None) -> LogContents:
-    """Read a log through the ``mcap`` library; tolerate truncation (warn, keep complete chunks)."""
-    path = Path(path)
+DERIVED_PREFIX = "plot/"   # per-sample copies of the blocks (rig.logs.plot): for viewers, not for analysis
+
+
+def read_messages(path: str | Path, topics: set[str] | None = None, derived: bool = False) -> LogContents:
+    """Read a log through the ``mcap`` library; tolerate truncation (warn, keep complete chunks).
+
+    The per-sample plot channels (``plot/*``) are passed over unless ``derived`` (or named in
+    ``topics``): they repeat what the blocks hold, and decoding them would double the reading time."""
+    if topics is None and not derived:
+        topics = _NotDerived()
+    return _unshift(_read_messages(Path(path), topics))
+
+
+class _NotDerived:
+    """Every topic but the derived ones (a set-like filter for :func:`_collect`)."""
+
+    def __contains__(self, topic: str) -> bool:
+        return not topic.startswith(DERIVED_PREFIX)
+
+
+def _unshift(out: LogContents) -> LogContents:
+    try:
+        off = int(out.metadata.get(TIME_METADATA, {}).get("offset_ns", 0))
+    except ValueError:
+        off = 0
+    if off:
+        out.log_time_offset_ns = off
+        out.log_times = {k: [t - off for t in v] for k, v in out.log_times.items()}
+    return out
+
+
+def _read_messages(path: Path, topics) -> LogContents:
     out = LogContents(path)
     try:
         with open(path, "rb") as fh:
@@ -231,7 +275,7 @@ def _stream(reader: StreamReader, out: LogContents):
                 yield schemas.get(ch.schema_id), ch, record
 
 
-def _collect(out: LogContents, schema, channel, message, topics: set[str] | None) -> None:
+def _collect(out: LogContents, schema, channel, message, topics) -> None:
     topic = channel.topic.lstrip("/")
     if topics is not None and topic not in topics:
         return

@@ -13,6 +13,7 @@ import math
 from rig.core import messages as m
 from rig.core.config import CameraConfig, LogConfig
 from rig.core.faults import FaultCounter
+from rig.core.frames import crop_origin
 from rig.core.node import Out
 from rig.core.topics import BORESIGHT, CAMERA_FRAME, LINK_FRAME
 from rig.vision.centroid import CentroidConfig, RoiTracker
@@ -66,9 +67,7 @@ class Camera:
         x0 = y0 = 0
         crop = self.log.frame_crop
         if crop and crop < min(w, h):
-            cx, cy = (res.cx, res.cy) if res.ok else ((w - 1) / 2, (h - 1) / 2)
-            x0 = int(min(max(round(cx) - crop // 2, 0), w - crop))
-            y0 = int(min(max(round(cy) - crop // 2, 0), h - crop))
+            x0, y0 = crop_origin(w, h, res.cx, res.cy, crop) if res.ok else crop_origin(w, h, math.nan, math.nan, crop)
             img = img[y0:y0 + crop, x0:x0 + crop]
         hh, ww = img.shape
         msg = m.CameraFrame(frame_id="ccd", width=ww, height=hh, encoding="mono8", step=ww,

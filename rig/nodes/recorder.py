@@ -22,6 +22,7 @@ from typing import Any
 from rig.core import messages as m
 from rig.core.node import Out
 from rig.core.topics import ALL, ESTOP, EVENTS, RECORDER_CONTROL, STATUS, topic_of_key
+from rig.logs.plot import PlotDeriver
 
 RECORDED = ALL + (STATUS, ESTOP)
 RAW, CONTROL, MCAP = "link/raw", "link/control", "link/mcap"
@@ -51,7 +52,9 @@ class RecorderNode:
     name = "recorder"
     subscriptions = (RAW, CONTROL)
 
-    def __init__(self, rig_id: str, out_dir: Path, period_ns: int = 1_000_000, compression: str = "lz4") -> None:
+    def __init__(self, rig_id: str, out_dir: Path, period_ns: int = 1_000_000, compression: str = "lz4",
+                 plot_rate_hz: float = 500.0) -> None:
+        self.plot_rate_hz = plot_rate_hz
         self.rig_id = rig_id
         self.out_dir = Path(out_dir)
         self.period_ns = period_ns
@@ -66,6 +69,7 @@ class RecorderNode:
         self.unknown: Counter[str] = Counter()
         self.written = 0
         self.start_ns = 0
+        self.plots = PlotDeriver(self.plot_rate_hz)   # plot/* channels, as the in-process trial logs them
 
     # -- decisions --------------------------------------------------------------------
     def _start(self, t_ns: int, name: str | None, metadata: dict) -> list[Out]:
@@ -126,6 +130,8 @@ class RecorderNode:
         self.streams.setdefault((topic.name, msg.header.source), StreamStats()).see(msg.header.seq)
         self.written += 1
         outs.append(Out(MCAP, ("write", topic.name, topic.cls, data, t_ns, msg.header.stamp_ns)))
+        for plot_topic, plot_ns, plot_data in self.plots.derive(topic.name, msg):
+            outs.append(Out(MCAP, ("write", plot_topic, m.PlotSample, plot_data, plot_ns, plot_ns)))
         # A TRIAL_STOP event is recorded like any message: the file closes on the stop query, once the
         # data still in flight has landed.
         return outs

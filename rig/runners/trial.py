@@ -12,11 +12,9 @@ is written; :func:`run_trial` runs a prepared trial.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Callable
 
@@ -25,8 +23,10 @@ import numpy as np
 from rig.control.sampled import lifted_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict
-from rig.core.topics import ALL, BY_NAME, EVENTS, TRUTH
+from rig.core.provenance import git_revision, package_version
+from rig.core.topics import ALL, BY_NAME, EVENTS, PLOT, TRUTH
 from rig.logs.mcap import McapRecorder
+from rig.logs.plot import PlotDeriver
 from rig.nodes.design import RigDesign, design
 from rig.nodes.graph import in_process_nodes
 from rig.runners.scheduler import Scheduler
@@ -69,25 +69,6 @@ class TrialResult:
     @property
     def realtime_factor(self) -> float:
         return self.cfg.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
-
-
-def package_version() -> str:
-    try:
-        return importlib_metadata.version("pts-rig")
-    except importlib_metadata.PackageNotFoundError:
-        return "unknown"
-
-
-def git_revision() -> str:
-    root = Path(__file__).resolve().parents[2]
-    try:
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=5)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def prepare(cfg: TrialConfig) -> PreparedTrial:
@@ -138,9 +119,13 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
 
 def run_trial(prep: PreparedTrial, out: str | Path | None = None,
               progress: Callable[[float, float], None] | None = None,
-              keep_payloads: bool = False, profile: bool = False) -> TrialResult:
+              keep_payloads: bool = False, profile: bool = False, live=None) -> TrialResult:
     """Run a prepared trial; log to ``out`` if given. Always finishes the MCAP.
 
+    The MCAP's log times start at the trial's real start time (the simulated time plus that
+    offset; header stamps stay simulated), and the blocks are also logged as per-sample plot
+    channels (``log.plot_rate_hz``). ``live`` (a :class:`rig.logs.live.LiveView`) gets every
+    message too, and paces the simulation (``live.pace(t_ns)``, every 10 ms simulated).
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
     """
     cfg = prep.cfg
@@ -153,7 +138,12 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     encode_s = 0.0
     truth_blocks: list = []
     payloads: list[tuple[str, int, bytes]] | None = [] if keep_payloads else None
-    recorder = McapRecorder(out, cfg.log.compression) if out is not None else None
+    start_ns = time.time_ns()
+    recorder = McapRecorder(out, cfg.log.compression, time_offset_ns=start_ns) if out is not None else None
+    plots = PlotDeriver(cfg.log.plot_rate_hz) if recorder is not None or live is not None else None
+    if live is not None:
+        live.declare(ALL + PLOT)
+        live.start(start_ns)
     count = 0
 
     def tap(t_ns: int, topic: str, msg) -> None:
@@ -161,7 +151,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         count += 1
         if topic == TRUTH.name:
             truth_blocks.append(msg)
-        if recorder is not None or payloads is not None:
+        if recorder is not None or payloads is not None or live is not None:
             if profile:
                 t0 = time.perf_counter()
                 data = msg.SerializeToString()
@@ -170,8 +160,16 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
                 data = msg.SerializeToString()
             if recorder is not None:
                 recorder.put(topic, msg, t_ns, data)
+            if live is not None:
+                live.put(topic, msg, t_ns, data)
             if payloads is not None:
                 payloads.append((topic, t_ns, data))
+            if plots is not None:
+                for plot_topic, plot_ns, plot_data in plots.derive(topic, msg):
+                    if recorder is not None:
+                        recorder.put_bytes(plot_topic, m.PlotSample, plot_data, plot_ns, plot_ns)
+                    if live is not None:
+                        live.put_bytes(plot_topic, m.PlotSample, plot_data, plot_ns)
 
     # Link topics (CAN-level stand-ins) are not tapped: they are logged through their consumers' blocks.
     sched.tap(tap, BY_NAME)
@@ -179,17 +177,23 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     t_wall = time.perf_counter()
     try:
         if recorder is not None:
-            for topic in ALL:
+            for topic in ALL + (PLOT if plots is not None else ()):
                 recorder.declare(topic.name, topic.cls)
             for name, data in trial_metadata(prep).items():
                 recorder.metadata(name, data)
         _event(sched, tap, 0, m.EventKind.TRIAL_START, "trial start", prep)
         every = max(1, round(cfg.bench.physics_rate_hz))  # once per simulated second
-        sched.run_until(end_ns, (lambda t: progress(t * 1e-9, cfg.duration_s)) if progress else None, every)
+        tick = progress and (lambda t: progress(t * 1e-9, cfg.duration_s))
+        if live is not None:
+            every = max(1, every // 100)       # every 10 ms simulated: the live view paces the run
+            tick = _paced(live, tick, every * sched.base_period_ns)
+        sched.run_until(end_ns, tick, every)
         sched.finish()
         _event(sched, tap, sched.t_ns, m.EventKind.TRIAL_STOP, "trial stop", prep)
     finally:
         t_close = time.perf_counter()
+        if live is not None:
+            live.finish(sched.t_ns)
         if recorder is not None:
             recorder.close()
         close_s = time.perf_counter() - t_close
@@ -212,6 +216,15 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
                 faults[f"{node.name}.{code}"] = n
     return TrialResult(cfg, metrics, Path(out) if out else None, count, wall, prep.warnings, faults, truth, payloads,
                        timing)
+
+
+def _paced(live, progress: Callable[[int], None] | None, every_ns: int) -> Callable[[int], None]:
+    """The scheduler's callback with a live view: pace the run, and show progress once a second."""
+    def tick(t_ns: int) -> None:
+        live.pace(t_ns)
+        if progress is not None and t_ns % 1_000_000_000 < every_ns:
+            progress(t_ns)
+    return tick
 
 
 _event_seq = {"n": 0}

@@ -1,0 +1,75 @@
+"""What every ``rig`` command shares: progress bars (tqdm) and option parsing helpers."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from tqdm import tqdm
+
+from rig.core.config import ConfigError
+
+
+class Bar:
+    """The one progress bar of the CLI (campaign, trial, replay): tqdm on stderr, drawn only when
+    stderr is a terminal (tqdm's ``disable=None``), so logs and pipes stay clean."""
+
+    def __init__(self, total: float, unit: str, desc: str, fmt: str | None = None) -> None:
+        # A terminal that reports no size (a bare pty, some CI consoles) would get no bar at all.
+        try:
+            sized = os.get_terminal_size(sys.stderr.fileno()).columns > 0
+        except (OSError, ValueError, AttributeError):
+            sized = False
+        self._bar = tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, disable=None, leave=True,
+                         bar_format=fmt, dynamic_ncols=sized, ncols=None if sized else 80, nrows=None if sized else 24)
+
+    def to(self, done: float, note: str | None = None, total: float | None = None) -> None:
+        """Move the bar to ``done`` (of total, which may be given or corrected here)."""
+        if total is not None and total != self._bar.total:
+            self._bar.total = total
+        self._bar.update(done - self._bar.n)
+        if note is not None:
+            self._bar.set_postfix_str(note, refresh=False)
+
+    def advance(self, amount: float, note: str | None = None) -> None:
+        if note is not None:
+            self._bar.set_postfix_str(note, refresh=False)
+        self._bar.update(amount)
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+def simulated_progress(total_s: float):
+    """A callback ``show(sim_s, total_s)`` for a trial's simulated time, and the bar to close."""
+    bar = Bar(total_s, "s", "simulated", "{desc}: {n:.0f}/{total:g} s {bar} [{elapsed}<{remaining}]")
+
+    def show(sim_s: float, _total_s: float) -> None:
+        bar.to(min(sim_s, total_s))
+    return show, bar
+
+
+def parse_speed(text: str, option: str = "--speed") -> float | None:
+    """``1``, ``10``, ``10x`` -> times real time; ``max`` or ``0`` -> None (as fast as possible)."""
+    t = text.strip().lower()
+    if t in ("max", "0"):
+        return None
+    try:
+        speed = float(t.rstrip("x"))
+    except ValueError:
+        raise ConfigError(f"{option} must be a number > 0 (times real time) or 'max', got {text!r}") from None
+    if not speed > 0 or speed == float("inf"):
+        raise ConfigError(f"{option} must be a number > 0 (times real time) or 'max', got {text!r}")
+    return speed
+
+
+def add_live_options(p: argparse.ArgumentParser, when: str = "") -> None:
+    """The options of the Foxglove WebSocket server (rig live, rig trial --live, rig up --live)."""
+    p.add_argument("--live-host", default="127.0.0.1", metavar="ADDR",
+                   help=f"{when}address the Foxglove WebSocket server listens on (default 127.0.0.1: this machine "
+                        "only)")
+    p.add_argument("--live-port", type=int, default=8765, metavar="N",
+                   help=f"{when}its port (default 8765; 0: any free port, printed)")
+    p.add_argument("--live-crop", type=int, default=128, metavar="N",
+                   help=f"{when}frames served as NxN crops around the spot (default 128; 0: as published)")

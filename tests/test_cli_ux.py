@@ -1,0 +1,323 @@
+"""The rough edges a new user hits, through the CLI: `rig design`, `--version`, `rig info`,
+`rig schema`, `rig campaign --junit`, and bad input that must be one line and a non-zero exit."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import subprocess
+import sys
+import textwrap
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from rig.cli.main import main
+from rig.core import messages as m
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def rig(*argv: str, **kw) -> subprocess.CompletedProcess:
+    """The real `rig` entry point in a subprocess (exit status, stdout, stderr)."""
+    return subprocess.run([sys.executable, "-m", "rig.cli", *argv], capture_output=True, text=True, cwd=kw.pop("cwd", None),
+                          timeout=600, **kw)
+
+
+@pytest.fixture(scope="module")
+def chirp_log(tmp_path_factory):
+    """A short chirp trial (ideal camera, no frames): its analysis JSON is long (H1 curves)."""
+    out = tmp_path_factory.mktemp("ux") / "chirp.mcap"
+    assert main(["trial", "--waveform", "chirp", "--f0", "0.5", "--f1", "5", "--amplitude", "1mrad", "--camera", "ideal", "--frames", "none",
+                 "--duration", "4", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def one_error_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err
+    assert len(lines) == 1 and lines[0].startswith("rig: error: "), err
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------- rig design
+
+def test_rig_design_prints_gains_margins_and_the_etf_at_the_asked_frequencies(capsys):
+    assert main(["design", "--controller", "dccc", "--freqs-out", "0.5,2"]) == 0
+    out = capsys.readouterr().out
+    assert "controller dccc at 1000 Hz: C_p = 50" in out and "PM" in out and "spectral radius" in out
+    rows = [ln.split() for ln in out.splitlines() if ln.strip() and ln.split()[0] in ("0.5", "2")]
+    assert [r[0] for r in rows] == ["0.5", "2"]
+    assert float(rows[0][1]) == pytest.approx(-40.8, abs=0.1)      # README's table: DCCC at 0.5 Hz
+
+
+def test_rig_design_defaults_to_the_readme_frequencies_and_takes_the_trial_options(capsys):
+    # --freqs (a trial option, multisine lines) and --freqs-out (what to print) are different options.
+    assert main(["design", "--controller", "sp", "--freqs", "0.1,0.5"]) == 0
+    out = capsys.readouterr().out
+    assert [ln.split()[0] for ln in out.splitlines()[-7:]] == ["0.1", "0.2", "0.5", "1", "2", "5", "10"]
+
+
+@pytest.mark.parametrize("freqs", ["a,b", "0,1", "-1"])
+def test_rig_design_refuses_bad_frequencies_in_one_line(freqs):
+    r = rig("design", "--freqs-out", freqs)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "--freqs-out" in one_error_line(r.stderr)
+
+
+# ----------------------------------------------------------------------------- --version
+
+def test_version_names_the_package_version_and_the_git_revision():
+    from rig.core.provenance import git_revision, package_version
+
+    r = rig("--version")
+    assert r.returncode == 0 and r.stderr == ""
+    assert r.stdout.startswith(f"rig (pts-rig) {package_version()}, git {git_revision()[:12]}")
+
+
+# ----------------------------------------------------------------------------- bad input
+
+def test_replay_with_a_speed_that_is_no_number_is_one_line_and_exit_2(chirp_log):
+    r = rig("replay", str(chirp_log), "--speed", "fast")
+    assert r.returncode == 2
+    assert "--speed" in one_error_line(r.stderr) and "'fast'" in r.stderr
+
+
+def test_replay_of_a_missing_file_is_one_line_and_exit_2(tmp_path):
+    r = rig("replay", str(tmp_path / "nope.mcap"))
+    assert r.returncode == 2 and "no such file" in one_error_line(r.stderr)
+
+
+def test_analyze_json_into_a_pipe_closed_early_stops_quietly(chirp_log):
+    # `rig analyze --json ... | head -n 3`: head leaves after three lines, the rest hits a closed pipe.
+    out = subprocess.run(["bash", "-c", f'set -o pipefail; "{sys.executable}" -m rig.cli analyze --json '
+                          f'"{chirp_log}" "{chirp_log}" 2>"$0" | head -n 3', str(chirp_log) + ".err"],
+                         capture_output=True, text=True, timeout=600)
+    err = Path(str(chirp_log) + ".err").read_text()
+    assert len(out.stdout.splitlines()) == 3
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert out.returncode == 141       # as a shell tool killed by SIGPIPE
+
+
+def test_report_of_a_folder_that_is_no_campaign_is_one_line_and_exit_2(tmp_path):
+    (tmp_path / "notes.txt").write_text("no logs here")
+    r = rig("report", str(tmp_path))
+    assert r.returncode == 2
+    assert "no campaign here" in one_error_line(r.stderr)
+    assert not (tmp_path / "report").exists()
+
+
+def test_a_file_system_problem_is_one_line_and_exit_2(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = rig("trial", "--duration", "0.2", "--camera", "ideal", "--frames", "none", "--out", str(blocker / "t.mcap"))
+    assert r.returncode == 2 and str(blocker) in one_error_line(r.stderr)
+
+
+# ----------------------------------------------------------------------------- progress
+
+def test_progress_is_drawn_on_a_terminal_and_silent_in_a_pipe(tmp_path):
+    argv = [sys.executable, "-m", "rig.cli", "trial", "--duration", "5", "--camera", "ideal", "--frames", "none",
+            "--no-log"]
+    piped = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert piped.returncode == 0 and piped.stderr == ""
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=slave)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:          # the pty closes when the process exits
+            break
+        if not data:
+            break
+        chunks.append(data)
+    assert proc.wait(timeout=600) == 0
+    os.close(master)
+    tty = b"".join(chunks).decode(errors="replace")
+    assert "simulated: 5/5 s" in tty and "\r" in tty
+
+
+# ----------------------------------------------------------------------------- rig info
+
+def test_info_describes_the_trial_its_channels_and_its_integrity(chirp_log):
+    r = rig("info", str(chirp_log))
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    out = r.stdout
+    assert "trial:      dccc, x: chirp" in out and "4 s" in out and "ideal camera" in out
+    assert "finished:   yes" in out and "dropped:    0" in out and "faults:     0" in out
+    assert "duration:   4.000 s" in out
+    assert "software:   pts-rig" in out and "UTC (simulated time in the headers)" in out
+    rows = {ln.split()[0]: ln.split() for ln in out.splitlines() if ln.startswith("  /")}
+    assert rows["/plot/true_error"][1] == "rig.PlotSample" and int(rows["/plot/true_error"][2]) == 2000
+    assert int(rows["/controller/velocity_cmd"][2]) == 4000
+
+
+def test_info_of_a_truncated_log_warns_in_one_line_and_describes_what_is_left(chirp_log, tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = chirp_log.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    r = rig("info", str(cut))
+    assert r.returncode == 0
+    warnings = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(warnings) == 1 and warnings[0].startswith("rig: warning: ") and "Traceback" not in r.stderr
+    assert "finished:   NO" in r.stdout and "/plot/true_error" in r.stdout and "trial:      dccc" in r.stdout
+
+
+def test_info_of_a_file_that_is_no_mcap_exits_1_in_one_line(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap at all")
+    r = rig("info", str(junk))
+    assert r.returncode == 1 and r.stdout == ""
+    assert "nothing readable" in one_error_line(r.stderr)
+
+
+def test_info_of_a_missing_file_is_exit_2(tmp_path):
+    r = rig("info", str(tmp_path / "nope.mcap"))
+    assert r.returncode == 2 and "no such file" in one_error_line(r.stderr)
+
+
+# ----------------------------------------------------------------------------- rig schema
+
+def _our_fields() -> dict[str, list[tuple[str, int, str]]]:
+    out = {}
+    for fd in m.file_descriptors():
+        if fd.name.startswith("google/"):
+            continue
+        for msg in fd.message_type:
+            out[f"{fd.package}.{msg.name}"] = [(f.name, f.number, f.type_name.lstrip(".") or str(f.type))
+                                               for f in msg.field]
+    return out
+
+
+def test_schema_writes_proto_files_that_parse_back_to_the_same_messages(tmp_path):
+    from proto_schema_parser import ast
+    from proto_schema_parser.parser import Parser
+
+    r = rig("schema", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.proto"))
+    assert files == ["foxglove/RawImage.proto", "rig/messages.proto"]
+    ours = _our_fields()
+    parsed = {}
+    for name in files:
+        tree = Parser().parse((tmp_path / name).read_text())
+        pkg = next(e.name for e in tree.file_elements if isinstance(e, ast.Package))
+        for e in tree.file_elements:
+            if isinstance(e, ast.Message):
+                parsed[f"{pkg}.{e.name}"] = [(f.name, f.number) for f in e.elements if isinstance(f, ast.Field)]
+    assert parsed == {k: [(n, i) for n, i, _ in v] for k, v in ours.items()}
+    assert "message PlotSample" in (tmp_path / "rig/messages.proto").read_text()
+
+
+def test_protoc_compiles_the_exported_schema_to_the_rigs_descriptors(tmp_path):
+    protoc = pytest.importorskip("grpc_tools.protoc", reason="grpcio-tools (protoc) not installed")
+    from google.protobuf import descriptor_pb2
+
+    assert main(["schema", "--out", str(tmp_path)]) == 0
+    include = Path(protoc.__file__).parent / "_proto"      # google/protobuf/timestamp.proto
+    out = tmp_path / "set.pb"
+    rc = protoc.main(["protoc", f"-I{tmp_path}", f"-I{include}", f"--descriptor_set_out={out}",
+                      "rig/messages.proto", "foxglove/RawImage.proto"])
+    assert rc == 0
+    fds = descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes())
+    compiled = {f"{fd.package}.{msg.name}": [(f.name, f.number, f.type_name.lstrip(".") or str(f.type))
+                                             for f in msg.field]
+                for fd in fds.file for msg in fd.message_type}
+    assert compiled == _our_fields()
+
+
+def test_schema_into_a_path_that_is_a_file_is_one_line_and_exit_2(tmp_path):
+    f = tmp_path / "f"
+    f.write_text("x")
+    r = rig("schema", "--out", str(f))
+    assert r.returncode == 2 and "not a directory" in one_error_line(r.stderr)
+
+
+# ----------------------------------------------------------------------------- campaign --junit
+
+CAMPAIGN = """
+[campaign]
+name = "ci"
+
+[base]
+settle_s = 0.5
+log.frames = "none"
+bench.camera.backend = "ideal"
+
+[[group]]
+name = "g"
+controllers = ["sp", "dccc"]
+waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, duration_s = 1.5}]
+
+[[group]]
+name = "r"
+controllers = ["sp"]
+waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, duration_s = 1.5}]
+variants = [{label = "bad", controller = {cp = 4000.0}, expect = "refused"}]
+
+[[group]]
+name = "h"
+controllers = ["dccc"]
+waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, duration_s = 1.5}]
+
+[[criteria]]
+group = "g"
+metric = "rms_urad"
+max = 100
+
+[[criteria]]
+group = "g"
+controller = "dccc"
+freq = 1
+metric = "etf_db"
+min = -30
+max = -20
+"""
+
+
+def test_campaign_junit_has_a_case_per_trial_and_check_with_value_and_limit(tmp_path):
+    src = tmp_path / "ci.toml"
+    src.write_text(textwrap.dedent(CAMPAIGN))
+    junit = tmp_path / "ci" / "junit.xml"
+    r = rig("campaign", str(src), "-o", str(tmp_path / "runs"), "--junit", str(junit), "--quiet")
+    assert r.returncode == 1, r.stderr            # sp's rms is over 100 urad: a failure, named
+    suite = ET.parse(junit).getroot().find("testsuite")
+    cases = suite.findall("testcase")
+    by = {(c.get("classname"), c.get("name")): c for c in cases}
+    # sp: rms x, y (fail); dccc: rms x, y, etf x, y (pass); the refused trial; h: no criterion.
+    assert len(cases) == 2 + 4 + 1 + 1 and suite.get("tests") == "8" and suite.get("failures") == "2"
+    sp = by[("ci.g-sp-sine1hz-s1", "criterion 0: rms_urad <= 100 [group=g] [x]")]
+    props = {p.get("name"): p.get("value") for p in sp.find("properties")}
+    assert props["max"] == "100" and float(props["value"]) > 100 and props["metric"] == "rms_urad"
+    assert "limit <= 100" in sp.find("failure").get("message")
+    etf = by[("ci.g-dccc-sine1hz-s1", "criterion 1: etf_db at 1 Hz >= -30 and <= -20 [controller=dccc, group=g] [x 1 Hz]")]
+    eprops = {p.get("name"): p.get("value") for p in etf.find("properties")}
+    assert etf.find("failure") is None and -30 <= float(eprops["value"]) <= -20
+    assert eprops["min"] == "-30" and eprops["max"] == "-20"
+    assert ("ci.r-sp-sine1hz-bad-s1", "refused as expected") in by
+    assert ("ci.h-dccc-sine1hz-s1", "trial completes") in by
+    sprops = {p.get("name"): p.get("value") for p in suite.find("properties")}
+    assert {"version", "git_revision", "python", "host"} <= set(sprops)
+
+
+def test_the_campaign_index_identifies_the_software_and_the_machine(tmp_path):
+    src = tmp_path / "ci.toml"
+    src.write_text(textwrap.dedent(CAMPAIGN))
+    main(["campaign", str(src), "-o", str(tmp_path / "runs"), "--quiet"])
+    prov = json.loads((tmp_path / "runs" / "index.json").read_text())["provenance"]
+    from rig.core.provenance import git_revision, package_version
+
+    assert prov["version"] == package_version() and prov["git_revision"] == git_revision()
+    assert prov["python"] == sys.version.split()[0] and prov["host"] and int(prov["cpus"]) >= 1
+
+
+def test_junit_into_a_directory_is_one_line_and_exit_2_before_anything_runs(tmp_path):
+    src = tmp_path / "ci.toml"
+    src.write_text(textwrap.dedent(CAMPAIGN))
+    r = rig("campaign", str(src), "-o", str(tmp_path / "runs"), "--junit", str(tmp_path))
+    assert r.returncode == 2 and "--junit" in one_error_line(r.stderr)
+    assert not (tmp_path / "runs").exists()
