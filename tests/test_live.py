@@ -138,6 +138,7 @@ def _free_port_block(n: int) -> int:
 
 
 def test_rig_live_forwards_a_rigs_zenoh_traffic_with_plot_channels(tmp_path):
+    from rig.core.topics import key
     from rig.hosts.session import endpoint, make_config, open_session
     from rig.runners.trial import prepare, run_trial
     from tests.conftest import trial_cfg
@@ -157,7 +158,7 @@ def test_rig_live_forwards_a_rigs_zenoh_traffic_with_plot_channels(tmp_path):
             for topic, _, data in payloads:
                 if stop.is_set():
                     return
-                pub = pubs.get(topic) or pubs.setdefault(topic, session.declare_publisher(f"rig/sim/{topic}"))
+                pub = pubs.get(topic) or pubs.setdefault(topic, session.declare_publisher(key("sim", topic)))
                 pub.put(data)
                 time.sleep(0.0001)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import zenoh
 
 from rig.core import messages as m
-from rig.core.topics import ALL, PLOT, Topic
+from rig.core.topics import ALL, PLOT, Topic, key
 from rig.logs.live import LiveView
 from rig.logs.plot import PlotDeriver
 
@@ -38,7 +38,7 @@ def forward(session: zenoh.Session, rig_id: str, live: LiveView, stop: threading
     """Forward the rig's samples to ``live`` until ``stop`` is set (or ``max_s`` seconds pass)."""
     live.declare(topics + PLOT)
     plots = PlotDeriver(plot_rate_hz)
-    subs = [(t, session.declare_subscriber(t.key(rig_id), zenoh.handlers.FifoChannel(4096))) for t in topics]
+    subs = [(t, session.declare_subscriber(key(rig_id, t), zenoh.handlers.FifoChannel(4096))) for t in topics]
     stats = ForwardStats()
     deadline = None if max_s is None else time.monotonic() + max_s
     try:
