@@ -73,3 +73,10 @@ def add_live_options(p: argparse.ArgumentParser, when: str = "") -> None:
                    help=f"{when}its port (default 8765; 0: any free port, printed)")
     p.add_argument("--live-crop", type=int, default=128, metavar="N",
                    help=f"{when}frames served as NxN crops around the spot (default 128; 0: as published)")
+
+
+def check_live_options(args: argparse.Namespace) -> None:
+    if not 0 <= args.live_port <= 65535:
+        raise ConfigError(f"--live-port must be 0..65535, got {args.live_port}")
+    if args.live_crop < 0:
+        raise ConfigError(f"--live-crop must be >= 0 (0: frames as published), got {args.live_crop}")

@@ -15,8 +15,7 @@ import os
 import sys
 from pathlib import Path
 
-from rig.cli.common import parse_speed, simulated_progress
-
+from rig.cli.common import check_live_options, parse_speed, simulated_progress
 from rig.core.config import (
     CONTROLLERS,
     ConfigError,
@@ -114,16 +113,16 @@ def cmd_trial(args: argparse.Namespace) -> int:
     out = None if args.no_log else Path(args.out)
     if out is not None and out.exists() and not args.force:
         raise ConfigError(f"{out} exists (use --force to overwrite)")
+    if args.distributed and args.live:
+        raise ConfigError("--live serves an in-process trial; for a distributed rig run `rig live` beside it")
+    live = _live_view(args, cfg) if args.live else None
     show, bar = simulated_progress(cfg.duration_s) if not args.quiet and cfg.duration_s >= 5 else (None, None)
     if args.distributed:
-        if args.live:
-            raise ConfigError("--live serves an in-process trial; for a distributed rig run `rig live` beside it")
         try:
             return _distributed_trial(args, prep, out, show)
         finally:
             if bar is not None:
                 bar.close()
-    live = _live_view(args, cfg) if args.live else None
     try:
         res = run_trial(prep, out, show, live=live)
     finally:
@@ -146,8 +145,7 @@ def _live_view(args: argparse.Namespace, cfg: TrialConfig):
     from rig.logs.live import LiveView
 
     speed = parse_speed(args.live_speed, "--live-speed")
-    if not 0 <= args.live_port <= 65535:
-        raise ConfigError(f"--live-port must be 0..65535, got {args.live_port}")
+    check_live_options(args)
     live = LiveView(args.live_host, args.live_port, speed, frame_crop=args.live_crop)
     live.declare(ALL + PLOT)
     pace = "as fast as it runs" if speed is None else f"at {speed:g}x real time"

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from rig.cli.common import Bar, parse_speed
+from rig.cli.common import Bar, check_live_options, parse_speed
 from rig.core.config import ConfigError, load_config, parse_set
 from rig.nodes.graph import NAMES as SERVICE_NAMES
 
@@ -77,6 +77,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     def terminate(signum, frame):  # noqa: ARG001 - SIGTERM stops the rig like Ctrl-C
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, terminate)
+    if args.live:
+        check_live_options(args)
     pidfile = _pidfile(args, rig_id)
     try:
         pidfile.parent.mkdir(parents=True, exist_ok=True)

@@ -50,6 +50,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_live(args: argparse.Namespace) -> int:
+    from rig.cli.common import check_live_options
     from rig.cli.services import _cfg
     from rig.hosts.live import forward
     from rig.hosts.session import client_config, open_session
@@ -57,8 +58,7 @@ def cmd_live(args: argparse.Namespace) -> int:
 
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
-    if not 0 <= args.live_port <= 65535:
-        raise ConfigError(f"--live-port must be 0..65535, got {args.live_port}")
+    check_live_options(args)
     if args.duration is not None and args.duration <= 0:
         raise ConfigError("--duration must be > 0")
     session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
