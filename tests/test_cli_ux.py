@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import pty
@@ -18,6 +19,7 @@ from rig.cli.main import main
 from rig.core import messages as m
 
 ROOT = Path(__file__).resolve().parents[1]
+F_SETPIPE_SZ = 1031        # Linux fcntl: set a pipe's capacity
 
 
 def rig(*argv: str, **kw) -> subprocess.CompletedProcess:
@@ -55,7 +57,8 @@ def test_rig_design_prints_gains_margins_and_the_etf_at_the_asked_frequencies(ca
 
 def test_rig_design_defaults_to_the_readme_frequencies_and_takes_the_trial_options(capsys):
     # --freqs (a trial option, multisine lines) and --freqs-out (what to print) are different options.
-    assert main(["design", "--controller", "sp", "--freqs", "0.1,0.5"]) == 0
+    assert main(["design", "--controller", "sp", "--waveform", "multisine", "--freqs", "0.1,0.5",
+                 "--amplitude", "1mrad"]) == 0
     out = capsys.readouterr().out
     assert [ln.split()[0] for ln in out.splitlines()[-7:]] == ["0.1", "0.2", "0.5", "1", "2", "5", "10"]
 
@@ -70,11 +73,12 @@ def test_rig_design_refuses_bad_frequencies_in_one_line(freqs):
 # ----------------------------------------------------------------------------- --version
 
 def test_version_names_the_package_version_and_the_git_revision():
-    from rig.core.provenance import git_revision, package_version
+    from rig.core.provenance import package_version
 
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     r = rig("--version")
     assert r.returncode == 0 and r.stderr == ""
-    assert r.stdout.startswith(f"rig (pts-rig) {package_version()}, git {git_revision()[:12]}")
+    assert r.stdout.startswith(f"rig (pts-rig) {package_version()}, git {head or 'unknown'}")
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -90,15 +94,23 @@ def test_replay_of_a_missing_file_is_one_line_and_exit_2(tmp_path):
     assert r.returncode == 2 and "no such file" in one_error_line(r.stderr)
 
 
-def test_analyze_json_into_a_pipe_closed_early_stops_quietly(chirp_log):
-    # `rig analyze --json ... | head -n 3`: head leaves after three lines, the rest hits a closed pipe.
-    out = subprocess.run(["bash", "-c", f'set -o pipefail; "{sys.executable}" -m rig.cli analyze --json '
-                          f'"{chirp_log}" "{chirp_log}" 2>"$0" | head -n 3', str(chirp_log) + ".err"],
-                         capture_output=True, text=True, timeout=600)
-    err = Path(str(chirp_log) + ".err").read_text()
-    assert len(out.stdout.splitlines()) == 3
-    assert "Traceback" not in err and "BrokenPipe" not in err, err
-    assert out.returncode == 141       # as a shell tool killed by SIGPIPE
+def test_analyze_json_into_a_pipe_closed_early_stops_quietly(chirp_log, tmp_path):
+    # `rig analyze --json ... | head -c 100`: the reader leaves after 100 bytes. The pipe is made
+    # small (one page) before rig starts, and the output is several pages, so a write after the
+    # reader left must fail: deterministic, whatever the machine's speed.
+    read_end, write_end = os.pipe()
+    fcntl.fcntl(write_end, F_SETPIPE_SZ, 4096)
+    err = tmp_path / "err"
+    with open(err, "w") as err_fh:
+        proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "analyze", "--json", *[str(chirp_log)] * 4],
+                                stdout=write_end, stderr=err_fh)
+    os.close(write_end)
+    head = os.read(read_end, 100)
+    os.close(read_end)
+    rc = proc.wait(timeout=600)
+    assert head.startswith(b"{")
+    assert "Traceback" not in err.read_text() and "BrokenPipe" not in err.read_text(), err.read_text()
+    assert rc == 141       # as a shell tool killed by SIGPIPE
 
 
 def test_report_of_a_folder_that_is_no_campaign_is_one_line_and_exit_2(tmp_path):
