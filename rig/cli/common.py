@@ -6,7 +6,6 @@ import argparse
 import os
 import sys
 
-from tqdm import tqdm
 
 from rig.core.config import ConfigError
 
@@ -16,6 +15,8 @@ class Bar:
     stderr is a terminal (tqdm's ``disable=None``), so logs and pipes stay clean."""
 
     def __init__(self, total: float, unit: str, desc: str, fmt: str | None = None) -> None:
+        from tqdm import tqdm   # here, not at import: it costs every `rig serve` start ~0.1-0.5 s otherwise
+
         # A terminal that reports no size (a bare pty, some CI consoles) would get no bar at all.
         try:
             sized = os.get_terminal_size(sys.stderr.fileno()).columns > 0
