@@ -117,14 +117,20 @@ def processes():
 
 
 def mcap_digest(path) -> str:
-    """Every message of a log (topic, log time, payload), in the order it was written."""
+    """Every message of a log (topic, log time on the trial's own clock, payload), in the order it
+    was written. An in-process trial's log times are anchored at when it ran (the offset is in the
+    ``log_time`` metadata, rig.logs.mcap.TIME_METADATA): taken off, two runs compare alike."""
     from mcap.reader import make_reader
+
+    from rig.logs.mcap import TIME_METADATA
 
     h = hashlib.sha256()
     with open(path, "rb") as fh:
-        for _, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
+        reader = make_reader(fh)
+        offset = next((int(md.metadata["offset_ns"]) for md in reader.iter_metadata() if md.name == TIME_METADATA), 0)
+        for _, channel, msg in reader.iter_messages(log_time_order=False):
             h.update(channel.topic.encode())
-            h.update(msg.log_time.to_bytes(8, "little"))
+            h.update((msg.log_time - offset).to_bytes(8, "little"))
             h.update(msg.data)
     return h.hexdigest()
 
