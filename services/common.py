@@ -46,7 +46,7 @@ def can_port(ctx: ServiceContext) -> CanPort:
     s = ctx.cfg.services
     kwargs: dict = {}
     if s.can_interface == "zenoh":
-        kwargs["zenoh_config"] = (make_config(ctx.zenoh_config_path) if ctx.zenoh_config_path
+        kwargs["zenoh_config"] = (make_config(ctx.zenoh_config_path) if ctx.zenoh_config_path and s.can_zenoh == "auto"
                                   else can_bus_config(ctx.name, s.base_port))
     try:
         return CanPort(s.can_interface, s.can_channel, **kwargs)

@@ -161,6 +161,10 @@ class ServicesConfig:
     # (drivers.check_names) by the commands that open them.
     can_interface: str = "zenoh"         # socketcan (lab) | zenoh (across processes) | virtual (one process)
     can_channel: str = "pts0"            # vcan0 / can0 for socketcan; the bus name for zenoh
+    # The zenoh CAN bus's sessions: "auto" = the service's --zenoh-config file when given (a lab's
+    # router), else the loopback mesh on base_port + 20; "loopback" = always that mesh (the CAN
+    # members share one host while the rig's data goes across hosts).
+    can_zenoh: str = "auto"
     camera_driver: str = "virtual"       # virtual (frames from the bench process) | opencv
     camera_device: str = "0"             # opencv: V4L2 index or a video file
     camera_fps: float | None = None
@@ -417,6 +421,8 @@ def _validate(obj: Any, where: str) -> None:
         if obj.clock not in ("bench", "wall"):
             raise ConfigError(f"unknown services.clock {obj.clock!r} (valid: bench = the virtual bench's time, "
                               "wall = real hardware)")
+        if obj.can_zenoh not in ("auto", "loopback"):
+            raise ConfigError(f"unknown services.can_zenoh {obj.can_zenoh!r} (valid: auto, loopback)")
         if obj.mode not in ("rig", "trial"):
             raise ConfigError(f"unknown services.mode {obj.mode!r} (valid: rig = a standing rig, trial = services "
                               "started for one trial)")
