@@ -129,7 +129,12 @@ def cmd_trial(args: argparse.Namespace) -> int:
     show = None if args.quiet or cfg.duration_s < 5 else _progress(sys.stderr)
     if args.distributed:
         return _distributed_trial(args, prep, out, show)
-    res = run_trial(prep, out, show)
+    from rig.logs.durable import RecordingError
+
+    try:
+        res = run_trial(prep, out, show)
+    except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
+        raise ConfigError(f"the trial stopped: {exc}") from None
     print(f"trial: {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s simulated in "
           f"{res.wall_s:.2f} s ({res.realtime_factor:.1f}x real time), {res.messages} messages"
           + (f" -> {out}" if out else ""))
@@ -260,6 +265,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def os_error(exc: OSError) -> str:
+    """An OSError as one line: the file and the system's reason."""
+    if exc.filename is not None and exc.strerror and str(exc.filename) not in exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
+    return str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -267,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"rig: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:   # a file-system problem (unwritable, missing, full, /proc): one line
+        print(f"rig: error: {os_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rig: interrupted", file=sys.stderr)

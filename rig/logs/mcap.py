@@ -2,9 +2,12 @@
 
 :class:`McapRecorder` writes on its own thread behind a bounded queue, so chunk compression
 stays off the control loop; ``put`` blocks when the queue is full rather than drop anything.
-``close`` always finishes the file (summary and index), also after an error.
-:func:`read_messages` reads a log back through the ``mcap`` library only; a truncated file
-yields every complete chunk and reports what was lost instead of raising.
+Chunks reach the file every 50 ms of log time, and a failed write stops the recorder at once
+with the file sealed at its last complete chunk (:mod:`rig.logs.durable`). ``close`` finishes
+the file (summary and index), also after an error of the caller.
+:func:`read_messages` reads a log back (records parsed by the ``mcap`` library): a damaged
+file yields every intact chunk and names what was lost (:mod:`rig.logs.salvage`), a trial
+recorded in segments reads as one (:mod:`rig.logs.segments`).
 """
 
 from __future__ import annotations
@@ -18,30 +21,41 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from rig.core import messages as m
+from rig.logs.durable import DurableFile, RecordingError, seal
+from rig.logs.salvage import Loss, ScanReport, scan
+from rig.logs.segments import segments_of
 
 log = logging.getLogger("rig.mcap")
 
 PROFILE = "pts-rig"
 _STOP = object()
+# A crash loses at most this much of the log (with what was in flight): chunks go to the file at
+# this span of log time (or after as much wall time without new messages).
+FLUSH_NS = 50_000_000
 
 
 class McapRecorder:
-    """Thread-backed MCAP writer: one channel per topic, one protobuf schema per message type."""
+    """Thread-backed MCAP writer: one channel per topic, one protobuf schema per message type.
 
-    def __init__(self, path: str | Path, compression: str = "lz4", queue_size: int = 256) -> None:
+    Durable like a flight recorder: a chunk goes to the file (the kernel) as soon as it spans
+    ``flush_ns`` of log time, or when nothing new arrived for ``flush_ns`` of wall time, so a
+    killed writer loses at most that much; a failed write (disk full, read-only, ``ulimit -f``)
+    is caught on the writer thread, the file is sealed at its last complete chunk
+    (:func:`rig.logs.durable.seal`) and the next ``put`` raises :class:`RecordingError` (which
+    file, why, what is safe in it): the caller stops at once instead of running on unrecorded."""
+
+    def __init__(self, path: str | Path, compression: str = "lz4", queue_size: int = 256,
+                 flush_ns: int = FLUSH_NS) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb")
+        self._file = DurableFile(self.path)
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
-        self._writer = Writer(self._fh, compression=comp, chunk_size=1024 * 1024)
-        self._writer.start(profile=PROFILE, library="pts-rig")
+        self._writer = Writer(self._file, compression=comp, chunk_size=1024 * 1024)
+        self.flush_ns = flush_ns
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -49,11 +63,31 @@ class McapRecorder:
         self._batch: list[tuple] = []
         self.busy_s = 0.0          # time the writer thread spent writing (compression included)
         self._error: BaseException | None = None
-        self.count = 0
+        self._reported = False
+        self.count = 0             # messages handed to the MCAP writer
+        self.safe_messages = 0     # of them, in complete chunks in the file
+        self.safe_until_ns: int | None = None
+        self.lost = 0              # accepted but never written (after a write error)
+        self._chunk_t0: int | None = None
+        self._newest_ns: int | None = None
         self.rejected: Counter[str] = Counter()   # messages that cannot be logged, by topic
+        try:
+            self._writer.start(profile=PROFILE, library="pts-rig")
+        except OSError:
+            self._file.close()
+            raise
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
         self._closed = False
+
+    @property
+    def safe_bytes(self) -> int:
+        return self._file.safe_bytes
+
+    @property
+    def error(self) -> BaseException | None:
+        """The write error that stopped this recorder, if any."""
+        return self._error
 
     def channel_for(self, topic: str, cls: type) -> int:
         """Register (once) the schema of ``cls`` and a channel for ``topic``; call from the writer thread."""
@@ -72,41 +106,85 @@ class McapRecorder:
     def _run(self) -> None:
         try:
             while True:
+                try:
+                    item = self._queue.get(timeout=self.flush_ns * 1e-9)
+                except queue.Empty:     # nothing new for a while: what is there goes to the file
+                    self._flush()
+                    continue
+                if item is _STOP:
+                    return
+                self._handle(item)
+        except BaseException as exc:  # noqa: BLE001 - seal the file, keep the error, keep draining
+            self._fail(exc)
+            while True:
                 item = self._queue.get()
                 if item is _STOP:
                     return
-                kind = item[0]
-                if kind == "batch":
-                    t0 = time.perf_counter()
-                    for topic, cls, log_ns, pub_ns, data in item[1]:
-                        ch = self.channel_for(topic, cls)
-                        if log_ns < 0 or pub_ns < 0:
-                            # MCAP times are unsigned, and a negative stamp is malformed
-                            # (messages.decode): counted and logged, the file and the rest go on.
-                            self._reject(topic, f"time before the epoch (log {log_ns} ns, stamp {pub_ns} ns)")
-                            continue
-                        self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
-                                                 sequence=self._seq[topic])
-                        self._seq[topic] += 1
-                        self.count += 1
-                    self.busy_s += time.perf_counter() - t0
-                elif kind == "channel":
-                    self.channel_for(item[1], item[2])
-                elif kind == "meta":
-                    self._writer.add_metadata(item[1], item[2])
-                elif kind == "attach":
-                    _, name, log_ns, media, data = item
-                    self._writer.add_attachment(log_ns, log_ns, name, media, data)
-        except BaseException as exc:  # keep the error for close(); keep draining so put() never deadlocks
-            self._error = exc
-            while self._queue.get() is not _STOP:
-                pass
+                if item[0] == "batch":
+                    self.lost += len(item[1])
+
+    def _handle(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "batch":
+            t0 = time.perf_counter()
+            for topic, cls, log_ns, pub_ns, data in item[1]:
+                ch = self.channel_for(topic, cls)
+                if log_ns < 0 or pub_ns < 0:
+                    # MCAP times are unsigned, and a negative stamp is malformed
+                    # (messages.decode): counted and logged, the file and the rest go on.
+                    self._reject(topic, f"time before the epoch (log {log_ns} ns, stamp {pub_ns} ns)")
+                    continue
+                if self._chunk_t0 is None:
+                    self._chunk_t0 = log_ns
+                elif log_ns - self._chunk_t0 >= self.flush_ns:
+                    self._flush()
+                    self._chunk_t0 = log_ns
+                before = self._file.safe_bytes
+                self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
+                                         sequence=self._seq[topic])
+                self._seq[topic] += 1
+                self.count += 1
+                self._newest_ns = log_ns if self._newest_ns is None else max(self._newest_ns, log_ns)
+                if self._file.safe_bytes != before:   # the writer closed a full chunk, this message in it
+                    self._safe()
+                    self._chunk_t0 = None
+            self.busy_s += time.perf_counter() - t0
+        elif kind == "channel":
+            self.channel_for(item[1], item[2])
+        elif kind == "meta":
+            self._writer.add_metadata(item[1], item[2])
+        elif kind == "attach":
+            _, name, log_ns, media, data = item
+            self._writer.add_attachment(log_ns, log_ns, name, media, data)
+
+    def _flush(self) -> None:
+        """The open chunk to the file (the mcap writer's own flush)."""
+        if self.count != self.safe_messages:
+            self._writer.flush()
+            self._safe()
+
+    def _safe(self) -> None:
+        self.safe_messages = self.count
+        self.safe_until_ns = self._newest_ns
+
+    def _fail(self, exc: BaseException) -> None:
+        cause = exc if isinstance(exc, OSError) else OSError(0, f"{type(exc).__name__}: {exc}")
+        self.lost += self.count - self.safe_messages
+        err = RecordingError(self.path, cause, self._file.safe_bytes, self.safe_messages, self.safe_until_ns,
+                             self.lost)
+        seal(self.path, self._file.safe_bytes, err.note(), fd=self._file.fd)
+        self._error = err      # the caller reports it (the next put raises it)
 
     def _reject(self, topic: str, why: str) -> None:
         self.rejected[topic] += 1
         n = sum(self.rejected.values())
         if n == 1 or n % 1000 == 0:
             log.warning("%s: not logged on %s (%d so far): %s", self.path.name, topic, n, why)
+
+    def _check(self) -> None:
+        if self._error is not None:
+            self._reported = True
+            raise self._error
 
     def put(self, topic: str, msg: Any, log_ns: int, data: bytes | None = None) -> None:
         """Log ``msg`` (encoded once here unless its wire bytes ``data`` are given)."""
@@ -115,10 +193,18 @@ class McapRecorder:
         self.put_bytes(topic, type(msg), data, log_ns, msg.header.stamp_ns)
 
     def put_bytes(self, topic: str, cls: type, data: bytes, log_ns: int, pub_ns: int) -> None:
-        # Messages travel to the writer thread in batches: one queue hand-off per 64 messages.
+        """Raises :class:`RecordingError` once a write has failed."""
+        self._check()
+        # Messages travel to the writer thread in batches: one queue hand-off per 64 messages
+        # (a service hands off each tick too: what is batched here dies with the process).
         self._batch.append((topic, cls, log_ns, pub_ns, data))
         if len(self._batch) >= 64:
             self._flush_batch()
+
+    def handoff(self) -> None:
+        """Hand what is batched to the writer thread now (a service calls it once per tick)."""
+        self._check()
+        self._flush_batch()
 
     def _flush_batch(self) -> None:
         if self._batch:
@@ -126,6 +212,7 @@ class McapRecorder:
             self._batch = []
 
     def _put(self, item: tuple) -> None:
+        self._check()
         self._flush_batch()  # keep the order of messages, channels and metadata
         self._queue.put(item)
 
@@ -140,18 +227,24 @@ class McapRecorder:
         self._put(("attach", name, log_ns, media_type, data))
 
     def close(self) -> None:
+        """Finish the file (summary and index). After a write error the file is sealed already;
+        the error is raised here unless a ``put`` raised it before."""
         if self._closed:
             return
         self._closed = True
         self._flush_batch()
         self._queue.put(_STOP)
         self._thread.join()
-        try:
-            self._writer.finish()
-        finally:
-            self._fh.close()
-        if self._error is not None:
-            raise RuntimeError(f"MCAP writer failed: {self._error}") from self._error
+        if self._error is None:
+            try:
+                self._writer.finish()
+                self._safe()
+            except BaseException as exc:  # noqa: BLE001 - the summary did not fit: seal what is there
+                self._fail(exc)
+        self._file.close()
+        if self._error is not None and not self._reported:
+            self._reported = True
+            raise self._error
 
     def __enter__(self) -> "McapRecorder":
         return self
@@ -164,7 +257,7 @@ class McapRecorder:
 
 @dataclass
 class LogContents:
-    """Decoded messages of one log, by topic (no leading slash), in log-time order."""
+    """Decoded messages of one log (all its segments), by topic (no leading slash), in log-time order."""
 
     path: Path
     messages: dict[str, list[Any]] = field(default_factory=dict)
@@ -172,76 +265,139 @@ class LogContents:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     schemas: dict[str, str] = field(default_factory=dict)       # topic -> schema name
     undecodable: int = 0
-    truncated: bool = False
-    warning: str | None = None
+    truncated: bool = False          # damaged: something of the log could not be read (see losses)
+    warning: str | None = None       # one line naming every loss: how many messages, which time span
+    losses: list[Loss] = field(default_factory=list)
+    segments: list[Path] = field(default_factory=list)
+    origin_ns: int | None = None     # log time of the trial's TRIAL_START, if it was read
 
     def count(self, topic: str) -> int:
         return len(self.messages.get(topic, ()))
 
 
 def read_messages(path: str | Path, topics: set[str] | None = None) -> LogContents:
-    """Read a log through the ``mcap`` library; tolerate truncation (warn, keep complete chunks)."""
+    """Read a trial's log (and its later segments, :mod:`rig.logs.segments`); never raises on a
+    damaged or foreign file: every intact chunk is read and every loss is named in ``warning``
+    (:mod:`rig.logs.salvage`)."""
     path = Path(path)
-    out = LogContents(path)
-    try:
-        with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary")
-            for md in reader.iter_metadata():
-                out.metadata[md.name] = dict(md.metadata)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                _collect(out, schema, channel, message, topics)
-        return out
-    except (McapError, EOFError, ValueError, OSError, AssertionError, KeyError) as exc:
-        first_error = exc
-    # Seeking failed (no summary / truncated / corrupt): stream whatever complete records there are.
-    out = LogContents(path, truncated=True)
-    try:
-        with open(path, "rb") as fh:
-            # Records one by one: metadata sits at the start of the file and survives truncation.
-            for schema, channel, message in _stream(StreamReader(fh, validate_crcs=True), out):
-                _collect(out, schema, channel, message, topics)
-    except Exception as exc:  # noqa: BLE001 - any damage ends the stream; report it, keep what was read
-        out.warning = (f"{path}: damaged log ({type(first_error).__name__}: {first_error}); "
-                       f"read {sum(map(len, out.messages.values()))} messages before {type(exc).__name__}: {exc}")
-    else:
-        out.warning = f"{path}: log has no index ({first_error}); read sequentially"
+    out = LogContents(path, segments=segments_of(path))
+    notes: list[str] = []
+    previous: dict | None = None
+    for i, seg in enumerate(out.segments):
+        report = ScanReport()
+        first_ns: int | None = None
+        streams: dict[tuple[str, str], tuple[int, int]] = {}    # (topic, source) -> (first, last) seq
+        schemas: dict[int, Any] = {}
+        channels: dict[int, Any] = {}
+        orphans = 0
+        for kind, rec in scan(seg, report):
+            if kind == "schema":
+                schemas[rec.id] = rec
+            elif kind == "channel":
+                channels[rec.id] = rec
+            elif kind == "metadata":
+                if i == 0 or rec.name not in out.metadata:
+                    out.metadata[rec.name] = dict(rec.metadata)
+            else:
+                for message in rec:
+                    channel = channels.get(message.channel_id)
+                    if channel is None:
+                        orphans += 1
+                        continue
+                    if first_ns is None:
+                        first_ns = message.log_time
+                    _collect(out, schemas.get(channel.schema_id), channel, message, topics, streams)
+        name = seg.name if len(out.segments) > 1 else str(seg)
+        if report.not_mcap:
+            notes.append(f"{name}: {report.not_mcap}; nothing read")
+            out.losses.append(Loss(report.not_mcap))
+            continue
+        if previous is not None and first_ns is not None and previous["last_ns"] is not None:
+            gap = Loss(f"not recorded between {out.segments[i - 1].name} and {seg.name} (the recorder restarted)",
+                       _gap_messages(previous["streams"], streams), previous["last_ns"], first_ns)
+            out.losses.append(gap)
+            notes.append(_describe(gap, out))
+        if orphans:
+            lost = Loss(f"{orphans} messages of channels whose definition was in a damaged chunk", orphans)
+            report.losses.append(lost)
+        _account(report)
+        if report.sealed is not None:
+            why = report.sealed.get("reason", "its writer stopped early")
+            notes.append(f"{name}: {why}" if len(out.segments) > 1 else why)
+        out.losses += report.losses
+        notes += [f"{name}: {_describe(loss, out)}" if len(out.segments) > 1 else _describe(loss, out)
+                  for loss in report.losses]
+        previous = {"last_ns": report.last_ns, "streams": streams}
+    out.truncated = bool(out.losses) or any(n for n in notes)
+    if notes:
+        read = sum(map(len, out.messages.values()))
+        out.warning = f"{path}: damaged log: " + "; ".join(notes) + f" ({read} messages read)"
     return out
 
 
-def _stream(reader: StreamReader, out: LogContents):
-    """Every complete record in file order: messages (with their schema and channel), and the
-    Metadata records the message iterators skip."""
-    from mcap.records import Channel, Message, Metadata, Schema
-
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    for record in reader.records:
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Metadata):
-            out.metadata[record.name] = dict(record.metadata)
-        elif isinstance(record, Message):
-            ch = channels.get(record.channel_id)
-            if ch is not None:
-                yield schemas.get(ch.schema_id), ch, record
-
-
-def _collect(out: LogContents, schema, channel, message, topics: set[str] | None) -> None:
+def _collect(out: LogContents, schema, channel, message, topics: set[str] | None,
+             streams: dict[tuple[str, str], tuple[int, int]]) -> None:
     topic = channel.topic.lstrip("/")
-    if topics is not None and topic not in topics:
+    wanted = topics is None or topic in topics
+    if not wanted and topic != "trial/events":
         return
     name = schema.name if schema is not None else ""
-    out.schemas[topic] = name
     try:
         msg = m.decode(name, message.data)
     except m.DecodeError:
-        out.undecodable += 1
+        if wanted:
+            out.schemas[topic] = name
+            out.undecodable += 1
         return
+    header = getattr(msg, "header", None)
+    if header is not None:
+        key = (topic, header.source)
+        first, _ = streams.get(key, (header.seq, header.seq))
+        streams[key] = (first, header.seq)
+    if topic == "trial/events" and out.origin_ns is None and msg.kind == m.EventKind.TRIAL_START:
+        out.origin_ns = message.log_time
+    if not wanted:
+        return
+    out.schemas[topic] = name
     out.messages.setdefault(topic, []).append(msg)
     out.log_times.setdefault(topic, []).append(message.log_time)
 
+
+def _gap_messages(before: dict, after: dict) -> int | None:
+    """Messages missing between two segments, from the publishers' sequence numbers."""
+    missing = [after[k][0] - before[k][1] - 1 for k in before.keys() & after.keys()]
+    return sum(x for x in missing if x > 0) if missing else None
+
+
+def _account(report: ScanReport) -> None:
+    """Counts the file's own statistics give: the messages of losses nothing else counted."""
+    stats = report.statistics
+    if stats is None:
+        return
+    unknown = [loss for loss in report.losses if loss.messages is None]
+    left = stats.message_count - report.read_messages - sum(loss.messages or 0 for loss in report.losses)
+    if len(unknown) == 1 and left >= 0:
+        unknown[0].messages = left
+    elif unknown and left >= 0:
+        unknown[-1].what += f" (together with the other unreadable bytes: {left} messages, per the file's statistics)"
+
+
+def _describe(loss: Loss, out: LogContents) -> str:
+    """One loss as the warning names it: what, how many messages, which time span."""
+    origin = out.origin_ns
+
+    def t(ns: int) -> str:
+        return f"{(ns - origin) * 1e-9:.3f}" if origin is not None else f"{ns * 1e-9:.3f}"
+
+    base = "t = " if origin is not None else "log time "
+    if loss.start_ns is not None and loss.end_ns is not None:
+        span = f"{base}{t(loss.start_ns)}-{t(loss.end_ns)} s"
+    elif loss.start_ns is not None:
+        span = f"from {base}{t(loss.start_ns)} s on"
+    elif loss.end_ns is not None:
+        span = f"before {base}{t(loss.end_ns)} s"
+    else:
+        span = "time unknown"
+    count = ("an unknown number of messages" if loss.messages is None else
+             f"{loss.messages} message{'s' if loss.messages != 1 else ''}")
+    return f"{loss.what}: {count} lost, {span}"
