@@ -281,7 +281,7 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
         warnings.append(log.warning)
     meta = log.metadata
     trial_md = meta.get("trial", {})
-    config = _json(trial_md.get("config_json"))
+    config = _valid_config(_json(trial_md.get("config_json")), warnings)
     waveform = _json(trial_md.get("waveform_json"))
     stimulus = _json(trial_md.get("stimulus_hz")) or []
     duration = _float(trial_md.get("duration_s")) or (config or {}).get("duration_s")
@@ -345,6 +345,22 @@ def _json(text: str | None) -> Any:
         return None
 
 
+def _valid_config(config: Any, warnings: list[str]) -> dict | None:
+    """The logged config if it still is one (damaged metadata can parse as JSON and be none)."""
+    if config is None:
+        return None
+    from rig.core.config import ConfigError, load_config
+
+    try:
+        if not isinstance(config, dict):
+            raise ConfigError("not a JSON object")
+        load_config(cli=config, environ={})
+    except (ConfigError, TypeError, ValueError) as exc:
+        warnings.append(f"the trial config in the log's metadata is damaged ({exc}): left out of comparisons")
+        return None
+    return config
+
+
 def _float(x: Any) -> float | None:
     try:
         return float(x) if x not in (None, "", "None") else None
@@ -384,9 +400,9 @@ def _loss_note(log: LogContents, covered: float, duration: float | None, complet
     stop = "" if complete else ", no TRIAL_STOP event"
     if duration:
         lost = max(0.0, 1.0 - covered / float(duration))
-        return (f"{what}: the data cover {covered:.2f} s of the {float(duration):g} s trial "
+        return (f"{what}: the data cover t = 0-{covered:.2f} s of the {float(duration):g} s trial "
                 f"({100 * lost:.0f}% lost{stop}); results are from what is left")
-    return f"{what}: the data cover {covered:.2f} s (trial length unknown{stop}); results are from what is left"
+    return f"{what}: the data cover t = 0-{covered:.2f} s (trial length unknown{stop}); results are from what is left"
 
 
 # Per axis: (stimulus lines, H1 spec or None). An H1 spec is ("chirp", band) or ("multisine", lines).

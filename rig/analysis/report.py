@@ -43,6 +43,7 @@ from rig.analysis.analyze import (  # noqa: E402
     sweep,
 )
 from rig.analysis.distribution import Cell, montecarlo_cells  # noqa: E402
+from rig.logs.segments import trial_logs  # noqa: E402
 
 COLORS = {"dual": "tab:gray", "sp": "tab:blue", "sp_tp": "tab:green", "sp_vff": "tab:orange", "dccc": "tab:red"}
 NAMES = {"dual": "dual loop", "sp": "SP", "sp_tp": "SP+TP", "sp_vff": "SP+VFF", "dccc": "DCCC"}
@@ -54,17 +55,20 @@ class Report:
     figures: list[Path] = field(default_factory=list)
     trials: int = 0
     warnings: list[str] = field(default_factory=list)
+    damaged: list[str] = field(default_factory=list)     # trials whose logs are damaged (listed, drawn as far as read)
 
 
 def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
     src, out = Path(src), Path(out)
-    paths = sorted(src.glob("*.mcap"))
+    paths = trial_logs(src)        # a trial recorded in segments is one trial
     index = _read_index(src)
     analyses = analyze_paths(paths, traces=True, workers=workers)
     out.mkdir(parents=True, exist_ok=True)
     rep = Report(out / "index.html", trials=len(analyses))
     for a in analyses:
         rep.warnings += [f"{a.trial_id}: {w}" for w in a.warnings]
+        if a.truncated:
+            rep.damaged.append(a.trial_id)
     cells = montecarlo_cells(index)
     drawn = {r["id"] for r in (index or {}).get("trials", []) if "montecarlo" in r}
     curves = sweep([a for a in analyses if a.trial_id not in drawn])
@@ -440,6 +444,7 @@ def _html(src: Path, analyses: list[TrialAnalysis], index: dict | None, figs, cu
                      f"{s.get('skipped', 0)} complete from before, {s.get('refused', 0)} refused as expected); "
                      f"<b>{_e(verdict)}</b>.</p>")
     parts.append(f"<p>{len(analyses)} logs analysed from <code>{_e(src)}</code>.</p>")
+    parts.append(_damaged_table(analyses))
     for title, caption, path in figs:
         data = base64.b64encode(path.read_bytes()).decode()
         parts.append(f"<figure><h2>{_e(title)}</h2><img src='data:image/png;base64,{data}' alt='{_e(path.name)}'>"
@@ -451,6 +456,16 @@ def _html(src: Path, analyses: list[TrialAnalysis], index: dict | None, figs, cu
     parts.append(_provenance(analyses, index))
     parts.append("</body></html>")
     return "\n".join(parts)
+
+
+def _damaged_table(analyses: list[TrialAnalysis]) -> str:
+    """The trials whose logs are damaged: what was lost; they are drawn as far as they read."""
+    rows = [f"<tr class='fail'><td class='l'>{_e(a.trial_id)}</td><td class='l warn'>{_e('; '.join(a.warnings))}</td></tr>"
+            for a in analyses if a.truncated]
+    if not rows:
+        return ""
+    return (f"<h2>Damaged logs ({len(rows)})</h2><p>What could not be read of each; the figures use what could.</p>"
+            "<table><tr><th>trial</th><th>what was lost</th></tr>" + "".join(rows) + "</table>")
 
 
 def _montecarlo_table(cells: list[Cell]) -> str:
@@ -558,7 +573,7 @@ def _provenance(analyses: list[TrialAnalysis], index: dict | None) -> str:
             seeds.add(a.config["seed"])
     rows = "".join(f"<tr><td class='l'>{_e(k)}</td><td class='l'>{_e(', '.join(sorted(v)))}</td></tr>"
                    for k, v in sorted(prov.items()))
-    rows += f"<tr><td class='l'>seeds</td><td class='l'>{_e(', '.join(map(str, sorted(seeds))))}</td></tr>"
+    rows += f"<tr><td class='l'>seeds</td><td class='l'>{_e(', '.join(sorted(map(str, seeds))))}</td></tr>"
     out = "<h2>Provenance</h2><table>" + rows + "</table>"
     if index:
         c = index.get("campaign", {})

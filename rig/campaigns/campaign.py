@@ -75,6 +75,7 @@ from rig.core.config import (
     load_config,
     loop_part,
     merge,
+    read_text_file,
 )
 from rig.campaigns.cluster import DASHBOARD_DEFAULT, Cluster, ClusterSpec, local_workers
 from rig.campaigns.montecarlo import MonteCarlo, noise_seed, parse_montecarlo
@@ -267,7 +268,7 @@ def load_campaign(name_or_path: str, distributed: bool = False) -> Campaign:
     ``distributed``: the trials are for the live services, with the distributed defaults
     (:func:`rig.distributed.distributed_defaults`) applied to each trial's config."""
     path = resolve_source(name_or_path)
-    text = path.read_text()
+    text = read_text_file(path, "campaign")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from rig.core.config import CONTROLLERS, ConfigError
+from rig.logs.segments import trial_logs
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -33,7 +34,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print(f"{len(campaign.trials)} trials, {sum(t.cfg.duration_s for t in campaign.trials):g} s simulated, "
               f"{len(campaign.criteria)} criteria")
         return 0
-    out = Path(args.out or f"campaign-{campaign.name}")
+    out = writable_dir(Path(args.out or f"campaign-{campaign.name}"))
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
     if args.scheduler and args.workers is not None:
@@ -61,12 +62,26 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def writable_dir(path: Path) -> Path:
+    """``path`` as an output folder, made if missing and checked by writing to it: a read-only
+    or otherwise unwritable folder is one line before any work is done."""
+    import tempfile
+
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".rig-write-check-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"cannot write to {path}: {exc.strerror}") from None
+    return path
+
+
 def _log_paths(items: list[str]) -> list[Path]:
     paths: list[Path] = []
     for item in items:
         p = Path(item)
         if p.is_dir():
-            found = sorted(p.glob("*.mcap"))
+            found = trial_logs(p)       # a trial recorded in segments is one trial
             if not found:
                 raise ConfigError(f"{p}: no .mcap files in this directory")
             paths += found
@@ -109,12 +124,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     src = Path(args.dir)
     if not src.is_dir():
         raise ConfigError(f"no such directory: {src}")
-    out = Path(args.out or (src / "report"))
+    out = writable_dir(Path(args.out or (src / "report")))
     t0 = time.perf_counter()
     rep = build_report(src, out, workers=args.workers or os.cpu_count() or 1)
     for w in rep.warnings:
         print(f"rig: warning: {w}", file=sys.stderr)
-    print(f"report: {len(rep.figures)} figures, {rep.trials} trials -> {rep.html} ({time.perf_counter() - t0:.1f} s)")
+    damaged = ""
+    if rep.damaged:
+        names = ", ".join(rep.damaged[:10]) + (", ..." if len(rep.damaged) > 10 else "")
+        damaged = f" ({len(rep.damaged)} damaged: {names})"
+    print(f"report: {len(rep.figures)} figures, {rep.trials} trials{damaged} -> {rep.html} "
+          f"({time.perf_counter() - t0:.1f} s)")
     return 0
 
 

@@ -289,9 +289,10 @@ def _pidfile(args, rig_id: str) -> Path:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from rig.hosts.replay import replay
+    from rig.hosts.replay import check_log, replay
     from rig.hosts.session import client_config, open_session
 
+    check_log(args.file)     # before any session: a wrong file is a one-line error
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     speed = None if args.speed in ("max", "0") else float(args.speed.rstrip("x"))
@@ -306,6 +307,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         time.sleep(0.2)
     finally:
         session.close()
+    if res.warning:
+        print(f"rig: warning: {res.warning}", file=sys.stderr)
     print(f"replayed {res.messages} messages ({res.log_span_s:.1f} s of log) in {res.wall_s:.1f} s on rig {rig_id!r}"
           + (f"; {res.skipped} skipped" if res.skipped else ""))
     return 0

@@ -289,12 +289,23 @@ def merge(base: dict, over: Mapping) -> dict:
     return out
 
 
+def read_text_file(path: str | Path, what: str = "config") -> str:
+    """A text file's contents; a missing, unreadable or binary file is a ConfigError (one line)."""
+    p = Path(path)
+    try:
+        return p.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{what} file not found: {p}") from None
+    except OSError as exc:
+        raise ConfigError(f"{what} file {p}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} file {p}: not a UTF-8 text (TOML) file (byte {exc.start} is 0x{exc.object[exc.start]:02x})") from None
+
+
 def read_toml(path: str | Path) -> dict:
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {p}") from None
+        return tomllib.loads(read_text_file(p))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {p}: {exc}") from None
 

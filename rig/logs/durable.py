@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
 from mcap.records import DataEnd, Footer, Metadata
 
 from rig.logs.salvage import MAGIC
@@ -26,10 +27,11 @@ class DurableFile:
     it returns (so a killed process loses nothing it wrote), ``safe_bytes`` is where the last
     complete write ended."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, on_chunk=None) -> None:
         self.path = Path(path)
         self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
         self.safe_bytes = 0
+        self.on_chunk = on_chunk     # called once a chunk record is wholly in the file
 
     def write(self, data) -> int:
         view = memoryview(data)
@@ -37,6 +39,9 @@ class DurableFile:
         while done < len(view):
             done += os.write(self.fd, view[done:])
         self.safe_bytes += done
+        # The mcap writer hands a chunk over alone, as one record: its messages are now safe.
+        if done and view[0] == Opcode.CHUNK and self.on_chunk is not None:
+            self.on_chunk()
         return done
 
     def tell(self) -> int:

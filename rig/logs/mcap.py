@@ -26,7 +26,7 @@ from mcap.writer import CompressionType, Writer
 
 from rig.core import messages as m
 from rig.logs.durable import DurableFile, RecordingError, seal
-from rig.logs.salvage import Loss, ScanReport, scan
+from rig.logs.salvage import Loss, ScanReport, log_records
 from rig.logs.segments import segments_of
 
 log = logging.getLogger("rig.mcap")
@@ -52,9 +52,9 @@ class McapRecorder:
                  flush_ns: int = FLUSH_NS) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = DurableFile(self.path)
+        self._file = DurableFile(self.path, on_chunk=self._safe)
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
-        self._writer = Writer(self._file, compression=comp, chunk_size=1024 * 1024)
+        self._writer = Writer(self._file, compression=comp, chunk_size=1024 * 1024, enable_data_crcs=True)
         self.flush_ns = flush_ns
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -139,14 +139,13 @@ class McapRecorder:
                 elif log_ns - self._chunk_t0 >= self.flush_ns:
                     self._flush()
                     self._chunk_t0 = log_ns
-                before = self._file.safe_bytes
+                # Counted first: a chunk the writer closes in add_message holds this message too.
+                self.count += 1
+                self._newest_ns = log_ns if self._newest_ns is None else max(self._newest_ns, log_ns)
                 self._writer.add_message(ch, log_time=log_ns, data=data, publish_time=pub_ns,
                                          sequence=self._seq[topic])
                 self._seq[topic] += 1
-                self.count += 1
-                self._newest_ns = log_ns if self._newest_ns is None else max(self._newest_ns, log_ns)
-                if self._file.safe_bytes != before:   # the writer closed a full chunk, this message in it
-                    self._safe()
+                if self.safe_messages == self.count:    # it did (a full chunk): a new one begins
                     self._chunk_t0 = None
             self.busy_s += time.perf_counter() - t0
         elif kind == "channel":
@@ -161,9 +160,9 @@ class McapRecorder:
         """The open chunk to the file (the mcap writer's own flush)."""
         if self.count != self.safe_messages:
             self._writer.flush()
-            self._safe()
 
     def _safe(self) -> None:
+        """A chunk is wholly in the file: every message handed to the writer so far is in it."""
         self.safe_messages = self.count
         self.safe_until_ns = self._newest_ns
 
@@ -238,7 +237,6 @@ class McapRecorder:
         if self._error is None:
             try:
                 self._writer.finish()
-                self._safe()
             except BaseException as exc:  # noqa: BLE001 - the summary did not fit: seal what is there
                 self._fail(exc)
         self._file.close()
@@ -287,26 +285,15 @@ def read_messages(path: str | Path, topics: set[str] | None = None) -> LogConten
         report = ScanReport()
         first_ns: int | None = None
         streams: dict[tuple[str, str], tuple[int, int]] = {}    # (topic, source) -> (first, last) seq
-        schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
-        orphans = 0
-        for kind, rec in scan(seg, report):
-            if kind == "schema":
-                schemas[rec.id] = rec
-            elif kind == "channel":
-                channels[rec.id] = rec
-            elif kind == "metadata":
+        for kind, rec in log_records(seg, report):
+            if kind == "metadata":
                 if i == 0 or rec.name not in out.metadata:
                     out.metadata[rec.name] = dict(rec.metadata)
-            else:
-                for message in rec:
-                    channel = channels.get(message.channel_id)
-                    if channel is None:
-                        orphans += 1
-                        continue
-                    if first_ns is None:
-                        first_ns = message.log_time
-                    _collect(out, schemas.get(channel.schema_id), channel, message, topics, streams)
+                continue
+            topic, schema, message = rec
+            if first_ns is None:
+                first_ns = message.log_time
+            _collect(out, topic, schema, message, topics, streams)
         name = seg.name if len(out.segments) > 1 else str(seg)
         if report.not_mcap:
             notes.append(f"{name}: {report.not_mcap}; nothing read")
@@ -317,9 +304,6 @@ def read_messages(path: str | Path, topics: set[str] | None = None) -> LogConten
                        _gap_messages(previous["streams"], streams), previous["last_ns"], first_ns)
             out.losses.append(gap)
             notes.append(_describe(gap, out))
-        if orphans:
-            lost = Loss(f"{orphans} messages of channels whose definition was in a damaged chunk", orphans)
-            report.losses.append(lost)
         _account(report)
         if report.sealed is not None:
             why = report.sealed.get("reason", "its writer stopped early")
@@ -335,13 +319,11 @@ def read_messages(path: str | Path, topics: set[str] | None = None) -> LogConten
     return out
 
 
-def _collect(out: LogContents, schema, channel, message, topics: set[str] | None,
+def _collect(out: LogContents, topic: str, name: str, message, topics: set[str] | None,
              streams: dict[tuple[str, str], tuple[int, int]]) -> None:
-    topic = channel.topic.lstrip("/")
     wanted = topics is None or topic in topics
     if not wanted and topic != "trial/events":
         return
-    name = schema.name if schema is not None else ""
     try:
         msg = m.decode(name, message.data)
     except m.DecodeError:
@@ -384,6 +366,8 @@ def _account(report: ScanReport) -> None:
 
 def _describe(loss: Loss, out: LogContents) -> str:
     """One loss as the warning names it: what, how many messages, which time span."""
+    if loss.messages == 0:
+        return f"{loss.what} (no messages lost)"
     origin = out.origin_ns
 
     def t(ns: int) -> str:
@@ -396,6 +380,8 @@ def _describe(loss: Loss, out: LogContents) -> str:
         span = f"from {base}{t(loss.start_ns)} s on"
     elif loss.end_ns is not None:
         span = f"before {base}{t(loss.end_ns)} s"
+    elif loss.messages is None:
+        return f"{loss.what}: all of the log from there on is lost (nothing read tells how much)"
     else:
         span = "time unknown"
     count = ("an unknown number of messages" if loss.messages is None else

@@ -215,6 +215,35 @@ def scan(path: str | Path, report: ScanReport) -> Iterator[tuple[str, object]]:
         buf.close()
 
 
+def log_records(path: str | Path, report: ScanReport) -> Iterator[tuple[str, object]]:
+    """The log's metadata and messages, resolved to their channels: ``("metadata", Metadata)``
+    and ``("message", (topic, schema name, Message))`` (topic without its leading slash), one
+    chunk's messages after the other in log-time order. A message whose channel definition is
+    lost is counted as a :class:`Loss`."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    orphans: list[int] = []
+    for kind, rec in scan(path, report):
+        if kind == "schema":
+            schemas[rec.id] = rec
+        elif kind == "channel":
+            channels[rec.id] = rec
+        elif kind == "metadata":
+            yield kind, rec
+        else:
+            for message in rec:
+                channel = channels.get(message.channel_id)
+                if channel is None:
+                    orphans.append(message.log_time)
+                    continue
+                schema = schemas.get(channel.schema_id)
+                yield "message", (channel.topic.lstrip("/"), schema.name if schema is not None else "", message)
+    if orphans:
+        report.read_messages -= len(orphans)
+        report.losses.append(Loss("messages of channels whose definition was in a damaged chunk", len(orphans),
+                                  min(orphans), max(orphans)))
+
+
 def _walk(buf: _Bytes, report: ScanReport) -> Iterator[tuple[str, object]]:
     report.size = n = buf.size
     if n < len(MAGIC) or buf[0:len(MAGIC)] != MAGIC:
@@ -264,6 +293,8 @@ def _walk(buf: _Bytes, report: ScanReport) -> Iterator[tuple[str, object]]:
                     yield "messages", [msg]
                 elif op in (Opcode.DATA_END, Opcode.FOOTER):
                     report.finished = True
+                    if op == Opcode.DATA_END:
+                        _check_data_crc(buf, pos, body, report)
                     return
                 record_ok = True
             except Exception:  # noqa: BLE001 - a record that does not parse is damage like any other
@@ -309,6 +340,22 @@ def _chunk_records(records: list, report: ScanReport) -> Iterator[tuple[str, obj
         report.read_messages += len(messages)
         report.last_ns = max(report.last_ns or 0, messages[-1].log_time)
         yield "messages", messages
+
+
+def _check_data_crc(buf: _Bytes, pos: int, body: bytes, report: ScanReport) -> None:
+    """The data section's CRC (the writer's ``enable_data_crcs``): with every chunk intact, a
+    mismatch means a record outside the chunks (metadata, a channel, an index) is damaged."""
+    import zlib
+
+    expected = struct.unpack_from("<I", body)[0]
+    if expected == 0 or report.losses:
+        return
+    crc = 0
+    for start in range(0, pos, 1 << 24):
+        crc = zlib.crc32(buf[start:min(pos, start + (1 << 24))], crc)
+    if crc != expected:
+        report.losses.append(Loss("the data section's CRC does not match: a record outside the chunks (metadata, "
+                                  "a channel or an index) is damaged, the trial's metadata may be wrong", 0))
 
 
 def _first_time(records: list) -> int | None:

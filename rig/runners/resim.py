@@ -46,7 +46,12 @@ def recorded_config(path: str | Path, overrides: list[str] | None = None, contro
     if not text:
         raise ConfigError(f"{path}: no trial config in the log's metadata"
                           + (" (damaged log)" if log.truncated else ""))
-    data = json.loads(text)
+    try:
+        data = json.loads(text)
+    except ValueError:
+        data = None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the trial config in the log's metadata is damaged (not a JSON object)")
     over = parse_set(overrides or [])
     if controller:
         over = _deep_merge(over, {"controller": {"kind": controller}})
@@ -128,8 +133,11 @@ def open_loop(path: str | Path, overrides: list[str] | None = None) -> OpenLoopR
     truth = concat_blocks(log.messages.get(TRUTH.name, []))
     if tel.t.size < 2 or truth.t.size < 2:
         raise ConfigError(f"{path}: the log has no controller telemetry or bench truth to replay against")
-    blocks = log.messages[TELEMETRY.name]
-    t0_ns, dt_ns = min(b.t0_ns for b in blocks), blocks[0].dt_ns
+    blocks = _contiguous_blocks(log.messages[TELEMETRY.name])
+    if len(blocks) < len(log.messages[TELEMETRY.name]):
+        rep.warnings.append(f"controller/telemetry has a gap after {len(blocks)} blocks: replaying the part before it")
+        tel = concat_blocks(blocks)
+    t0_ns, dt_ns = blocks[0].t0_ns, blocks[0].dt_ns
     ticks_ns = t0_ns + np.arange(tel.t.size, dtype=np.int64) * dt_ns
     tau_m_ns = round(cfg.controller.tau_m_s * 1e9)
     every_tick = cfg.controller.kalman.propagate == "tick"
@@ -166,6 +174,18 @@ def open_loop(path: str | Path, overrides: list[str] | None = None) -> OpenLoopR
         rep.axes[ax] = OpenLoopAxis(ax, int(sel.sum()), rms(p - rec), rms(p - r), rms(rec - r), rms(past - r),
                                     float(np.max(np.abs(p - rec))))
     return rep
+
+
+def _contiguous_blocks(blocks: list) -> list:
+    """The blocks from the first one up to the first gap (a damaged log's lost chunk), in order."""
+    blocks = sorted(blocks, key=lambda b: b.t0_ns)
+    out = blocks[:1]
+    for b in blocks[1:]:
+        prev = out[-1]
+        if b.t0_ns != prev.t0_ns + len(prev.r_x) * prev.dt_ns:
+            break
+        out.append(b)
+    return out
 
 
 def format_open_loop(rep: OpenLoopReport) -> str:

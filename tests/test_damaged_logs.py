@@ -1,0 +1,213 @@
+"""Damaged and wrong files through every reading tool: no traceback, and every loss named.
+
+A bounded fuzz: 200 damaged copies of two real trial logs (truncations, bit flips, zeroed ranges,
+combinations, files that are no MCAP at all), made from a fixed seed, each through ``rig analyze``,
+``rig resim`` (closed and open loop), ``rig replay`` and, all in one folder with an intact trial,
+``rig report``, by the CLI's own entry point. A tool may refuse a file (one line, exit 1 or 2); it
+may never raise, and each warning it gives about a damaged log names how many messages were lost
+(or that the number is unknown) and over which time span.
+"""
+
+from __future__ import annotations
+
+import random
+import re
+import shutil
+
+import pytest
+
+from rig.cli.main import main
+from rig.logs.mcap import McapRecorder, read_messages
+from rig.runners.trial import prepare, run_trial
+from tests.conftest import trial_cfg
+
+N_LOGS = 200
+SEED = 20261216
+# A loss as the tools name it: a count (or "an unknown number") and a span, or why nothing was read.
+LOSS = re.compile(r"(\d+ messages? lost|an unknown number of messages lost|no messages lost|all of the log from there on "
+                  r"is lost)")
+SPAN = re.compile(r"(t = -?[\d.]+(-[\d.-]+)? s|log time -?[\d.]+|no messages lost|all of the log from there on)")
+NOTHING = re.compile(r"not an MCAP file|nothing read|nothing readable|no such file|Is a directory")
+
+
+def base_cfg(**over):
+    return trial_cfg(duration_s=1.0, settle_s=0.25, seed=3, log={"frame_crop": 24},
+                     bench={"camera": {"read_noise_sigma": 2.0}},
+                     waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "2"}}, **over)
+
+
+@pytest.fixture(scope="module")
+def originals(tmp_path_factory):
+    d = tmp_path_factory.mktemp("orig")
+    out = []
+    for name, cfg in (("dccc", base_cfg()), ("sp", base_cfg(controller={"kind": "sp"}))):
+        run_trial(prepare(cfg), d / f"{name}.mcap")
+        out.append((d / f"{name}.mcap").read_bytes())
+    return out
+
+
+def damage(data: bytes, rng: random.Random, i: int) -> tuple[str, bytes]:
+    """The ``i``-th damaged file: (what was done, its bytes)."""
+    b = bytearray(data)
+    n = len(b)
+    kind = i % 8
+    if kind == 0:
+        cut = rng.choice([0, 3, 8, 9, 40, rng.randrange(n), rng.randrange(n), n - 1, n - 30])
+        return f"truncated to {cut} of {n} bytes", bytes(b[:cut])
+    if kind in (1, 2):
+        flips = rng.choice([1, 5, 50, 200])
+        for _ in range(flips):
+            j = rng.randrange(n)
+            b[j] ^= 1 << rng.randrange(8)
+        return f"{flips} bit flips", bytes(b)
+    if kind == 3:
+        size = rng.choice([16, 512, 4096, 65536])
+        a = rng.randrange(max(1, n - size))
+        b[a:a + size] = bytes(len(b[a:a + size]))
+        return f"{size} bytes zeroed at {a}", bytes(b)
+    if kind == 4:
+        a = rng.randrange(n)
+        b[a:] = bytes(n - a)
+        return f"zeroed from {a} to the end", bytes(b)
+    if kind == 5:
+        cut = rng.randrange(n // 4, n)
+        for _ in range(20):
+            j = rng.randrange(cut)
+            b[j] ^= 1 << rng.randrange(8)
+        return f"20 bit flips, truncated to {cut}", bytes(b[:cut])
+    if kind == 6:
+        a, size = rng.randrange(n), rng.randrange(1, 20000)
+        junk = bytes(rng.randrange(256) for _ in range(min(size, n - a)))
+        b[a:a + len(junk)] = junk
+        return f"{len(junk)} random bytes at {a}", bytes(b)
+    choices = [b"", b"hello, not a log\n" * 50, bytes(rng.randrange(256) for _ in range(5000)),
+               b"\x89MCAP0\r\n" + bytes(rng.randrange(256) for _ in range(3000)), b"\x89PNG\r\n\x1a\n" + bytes(100),
+               b"\x89MCAP0\r\n" + bytes(2000)]
+    return "not an MCAP log", choices[i // 8 % len(choices)]
+
+
+@pytest.fixture(scope="module")
+def damaged(originals, tmp_path_factory):
+    d = tmp_path_factory.mktemp("damaged")
+    rng = random.Random(SEED)
+    out = []
+    for i in range(N_LOGS):
+        what, data = damage(originals[i % 2], rng, i)
+        p = d / f"d{i:03d}.mcap"
+        p.write_bytes(data)
+        out.append((p, what))
+    return out
+
+
+def run(capsys, argv) -> tuple[int, str]:
+    try:
+        code = main(argv)
+    except SystemExit as exc:   # argparse; never expected here
+        code = exc.code
+    out = capsys.readouterr()
+    return code, out.out + out.err
+
+
+def check_names_the_loss(text: str, path, what: str) -> None:
+    """Every line that warns about ``path`` names the loss (count and span), or why nothing was read."""
+    lines = [ln for ln in text.splitlines() if "warning" in ln and ("damaged" in ln or "lost" in ln)]
+    for ln in lines:
+        for part in ln.split("; "):
+            if "lost" in part:
+                assert SPAN.search(part), f"{path} ({what}): a loss without its span: {part!r}"
+    if lines:
+        assert any(LOSS.search(ln) or NOTHING.search(ln) for ln in lines), f"{path} ({what}): {lines!r}"
+
+
+def test_the_reader_names_every_loss_and_never_raises(damaged):
+    unnamed = []
+    for p, what in damaged:
+        log = read_messages(p)          # raising fails the test
+        if log.warning is not None and not (LOSS.search(log.warning) or NOTHING.search(log.warning)):
+            unnamed.append((p.name, what, log.warning))
+    assert not unnamed, unnamed[:3]
+    assert sum(read_messages(p).warning is not None for p, _ in damaged) > N_LOGS * 0.8
+
+
+def test_analyze_survives_every_damaged_log(damaged, capsys):
+    for p, what in damaged:
+        code, text = run(capsys, ["analyze", str(p)])
+        assert "Traceback" not in text and code in (0, 1), f"{p.name} ({what}): exit {code}: {text[-500:]}"
+        check_names_the_loss(text, p, what)
+
+
+def test_resim_survives_every_damaged_log(damaged, capsys, tmp_path):
+    for p, what in damaged:
+        code, text = run(capsys, ["resim", str(p), "--open-loop"])
+        assert "Traceback" not in text and code in (0, 1, 2), f"{p.name} ({what}): open loop exit {code}: {text[-500:]}"
+        check_names_the_loss(text, p, what)
+        # The re-run itself is kept short: what is under test is reading the damaged original.
+        code, text = run(capsys, ["resim", str(p), "--controller", "sp", "-o", str(tmp_path / "r.mcap"), "--force",
+                                  "--set", "duration_s=0.2", "--set", "log.frames=none"])
+        assert "Traceback" not in text and code in (0, 1, 2), f"{p.name} ({what}): closed loop exit {code}: {text[-500:]}"
+        check_names_the_loss(text, p, what)
+        if code != 0:
+            assert text.strip().startswith("rig: error:") and text.strip().count("\n") == 0, text
+
+
+@pytest.mark.zenoh
+def test_replay_survives_every_damaged_log(damaged, capsys):
+    from tests.test_distributed import free_base_port
+
+    base = free_base_port()
+    for p, what in damaged:
+        code, text = run(capsys, ["replay", str(p), "--speed", "max", "--quiet", "--rig", f"fuzz{base}",
+                                  "--set", f"services.base_port={base}"])
+        assert "Traceback" not in text and code in (0, 2), f"{p.name} ({what}): exit {code}: {text[-500:]}"
+        check_names_the_loss(text, p, what)
+
+
+def test_report_renders_the_intact_trials_and_lists_the_damaged_ones(damaged, originals, tmp_path, capsys):
+    d = tmp_path / "campaign"
+    d.mkdir()
+    (d / "intact.mcap").write_bytes(originals[0])
+    for p, _ in damaged:
+        shutil.copy(p, d / p.name)
+    code, text = run(capsys, ["report", str(d), "-o", str(tmp_path / "report")])
+    assert code == 0 and "Traceback" not in text, text[-2000:]
+    html = (tmp_path / "report" / "index.html").read_text()
+    assert "intact" in html and "Damaged logs" in html
+    summary = [ln for ln in text.splitlines() if ln.startswith("report:")][0]
+    n_damaged = int(re.search(r"(\d+) damaged", summary).group(1))
+    assert n_damaged >= N_LOGS * 0.8, summary
+    for p, what in damaged:
+        check_names_the_loss("\n".join(ln for ln in text.splitlines() if p.stem in ln), p, what)
+
+
+def test_a_log_whose_writes_fail_is_sealed_readable_and_says_where_it_ends(tmp_path):
+    """A write refused by the system (here the file size limit, as ``ulimit -f``) stops the
+    recorder at the next put; the file is a valid MCAP again (the library reads it through) and
+    every message of its complete chunks is in it."""
+    import resource
+
+    from mcap.reader import make_reader
+
+    from rig.core import messages as m
+    from rig.logs.durable import RecordingError
+
+    out = tmp_path / "s.mcap"
+    rec = McapRecorder(out)
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, hard))
+    try:
+        with pytest.raises(RecordingError) as err:
+            for i in range(100_000):
+                rec.put("servo/estop", m.TrialEvent(header=m.header(i * 1_000_000, i, "t"), text="x" * 50),
+                        log_ns=i * 1_000_000)
+            rec.close()
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    rec.close()                                   # already reported: closing again is quiet
+    assert "File too large" in str(err.value) and err.value.safe_messages > 0
+    with open(out, "rb") as fh:
+        n = sum(1 for _ in make_reader(fh).iter_messages())
+    log = read_messages(out)
+    assert n == log.count("servo/estop") == err.value.safe_messages
+    assert [e.header.seq for e in log.messages["servo/estop"]] == list(range(n))
+    assert "File too large" in log.warning and re.search(r"at least \d+ messages after log time [\d.]+ s were not "
+                                                         r"written", log.warning), log.warning

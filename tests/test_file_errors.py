@@ -1,0 +1,94 @@
+"""File-system problems on the command line: one line ``rig: error: ...``, exit 2, no traceback.
+
+A full disk, a read-only folder and the file size limit (``ulimit -f``) mid-trial stop the
+in-process trial at once; the log is sealed at its last complete chunk and reads back. The full
+and read-only file systems are tmpfs mounts the test makes (root only; skipped elsewhere).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rig.logs.mcap import read_messages
+
+TRIAL = ["--duration", "30", "--frames", "none", "--camera", "ideal", "--quiet"]
+
+
+def rig(*argv, limit_fsize: int | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    def limits():
+        if limit_fsize is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit_fsize, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+    return subprocess.run([sys.executable, "-m", "rig.cli", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, preexec_fn=limits)
+
+
+def one_line_error(p: subprocess.CompletedProcess) -> str:
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr and p.stderr.startswith("rig: error: ") and p.stderr.count("\n") == 1, p.stderr
+    return p.stderr
+
+
+@contextlib.contextmanager
+def tmpfs(path: Path, size: str, read_only: bool = False):
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    path.mkdir()
+    opts = f"size={size}" + (",ro" if read_only else "")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def test_a_full_disk_stops_the_trial_at_once_and_keeps_everything_before_it(tmp_path):
+    with tmpfs(tmp_path / "full", "400k") as d:
+        p = rig("trial", *TRIAL, "--out", d / "t.mcap")
+        err = one_line_error(p)
+        assert "the trial stopped" in err and "No space left on device" in err and "safe in it" in err
+        safe = int(re.search(r"(\d+) messages up to log time", err).group(1))
+        log = read_messages(d / "t.mcap")
+    # Everything the error calls safe reads back, gap-free, from t = 0.
+    assert sum(log.count(t) for t in log.messages) == safe > 100
+    cmds = log.messages["controller/velocity_cmd"]
+    assert [c.header.seq for c in cmds] == list(range(len(cmds)))
+    assert "No space left on device" in log.warning and "were not written" in log.warning
+
+
+def test_the_file_size_limit_stops_the_trial_at_once(tmp_path):
+    out = tmp_path / "t.mcap"
+    err = one_line_error(rig("trial", *TRIAL, "--out", out, limit_fsize=300_000))
+    assert "File too large" in err
+    assert read_messages(out).count("controller/velocity_cmd") > 100
+
+
+def test_a_read_only_folder_is_refused_before_the_trial_runs(tmp_path):
+    with tmpfs(tmp_path / "ro", "100k", read_only=True) as d:
+        assert "Read-only file system" in one_line_error(rig("trial", *TRIAL, "--out", d / "t.mcap"))
+        assert "Read-only file system" in one_line_error(rig("campaign", "example", "-o", d))
+        assert "Read-only file system" in one_line_error(rig("campaign", "example", "-o", d / "sub"))
+        assert "Read-only file system" in one_line_error(rig("report", tmp_path, "-o", d / "report"))
+
+
+def test_proc_and_a_directory_as_output_are_one_line_errors(tmp_path):
+    one_line_error(rig("trial", *TRIAL, "--out", "/proc/x.mcap"))
+    one_line_error(rig("trial", *TRIAL, "--out", tmp_path, "--force"))
+    one_line_error(rig("report", tmp_path, "-o", "/proc/x"))
+
+
+def test_a_binary_file_as_campaign_or_config_is_one_line(tmp_path):
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(bytes(range(256)) * 8)
+    assert "not a UTF-8 text" in one_line_error(rig("campaign", binary))
+    assert "not a UTF-8 text" in one_line_error(rig("trial", "--config", binary, "--no-log"))
+    assert "not a UTF-8 text" in one_line_error(rig("campaign", binary, "--list"))
