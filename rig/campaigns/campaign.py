@@ -82,6 +82,7 @@ from rig.core.config import (
     load_config,
     loop_part,
     merge,
+    read_text_file,
 )
 from rig.core.provenance import identification
 from rig.signals.waveforms import WaveformError, make_waveform
@@ -272,7 +273,7 @@ def load_campaign(name_or_path: str, distributed: bool = False) -> Campaign:
     ``distributed``: the trials are for the live services, with the distributed defaults
     (:func:`rig.distributed.distributed_defaults`) applied to each trial's config."""
     path = resolve_source(name_or_path)
-    text = path.read_text()
+    text = read_text_file(path, "campaign")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

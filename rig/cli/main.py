@@ -124,8 +124,12 @@ def cmd_trial(args: argparse.Namespace) -> int:
         finally:
             if bar is not None:
                 bar.close()
+    from rig.logs.durable import RecordingError
+
     try:
         res = run_trial(prep, out, show, live=live)
+    except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
+        raise ConfigError(f"the trial stopped: {exc}") from None
     finally:
         if bar is not None:
             bar.close()
@@ -319,6 +323,13 @@ class _Version(argparse.Action):
         parser.exit(0)
 
 
+def os_error(exc: OSError) -> str:
+    """An OSError as one line: the file and the system's reason."""
+    if exc.filename is not None and exc.strerror and str(exc.filename) not in exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
+    return str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -326,6 +337,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"rig: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:   # a file-system problem (unwritable, missing, full, /proc): one line
+        print(f"rig: error: {os_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rig: interrupted", file=sys.stderr)
