@@ -57,7 +57,7 @@ def test_a_full_disk_stops_the_trial_at_once_and_keeps_everything_before_it(tmp_
         err = one_line_error(p)
         assert "the trial stopped" in err and "No space left on device" in err and "safe in it" in err
         safe = int(re.search(r"(\d+) messages up to log time", err).group(1))
-        log = read_messages(d / "t.mcap")
+        log = read_messages(d / "t.mcap", derived=True)     # (the plot channels too)
     # Everything the error calls safe reads back, gap-free, from t = 0.
     assert sum(log.count(t) for t in log.messages) == safe > 100
     cmds = log.messages["controller/velocity_cmd"]
@@ -77,6 +77,7 @@ def test_a_read_only_folder_is_refused_before_the_trial_runs(tmp_path):
         assert "Read-only file system" in one_line_error(rig("trial", *TRIAL, "--out", d / "t.mcap"))
         assert "Read-only file system" in one_line_error(rig("campaign", "example", "-o", d))
         assert "Read-only file system" in one_line_error(rig("campaign", "example", "-o", d / "sub"))
+        (tmp_path / "index.json").write_text("{}")      # a campaign to report on, so the output is checked
         assert "Read-only file system" in one_line_error(rig("report", tmp_path, "-o", d / "report"))
 
 

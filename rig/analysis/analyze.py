@@ -433,7 +433,7 @@ def _axis_stimuli(waveform: dict | None, truth: Signals, settle_s: float, stimul
             f = estimate_frequency(truth.t, truth[f"target_{ax}"])
             if f is not None:
                 out[ax] = ([f], None)
-                warnings.append(f"{ax}: stimulus frequency estimated from the target: {f:g} Hz (metadata lost)")
+                warnings.append(f"{ax}: stimulus frequency estimated from the target: {f:g} Hz (the metadata naming it is unreadable)")
     elif waveform is None and stimulus:
         out = {ax: ([float(f) for f in stimulus], None) for ax in AXES}
     return out
