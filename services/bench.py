@@ -86,10 +86,12 @@ def build(ctx: ServiceContext) -> ServiceHost:
         clock = WallClock()
     drive = CanInput(port, "MotorCommand", ("drive_x", "drive_y"), wake=servo_gate is not None,
                      on_receive=servo_gate.answered if servo_gate else None,
-                     accept=servo_gate.expects if exact else None)
+                     accept=servo_gate.expects if exact else None, repeats=exact)
+    # In exact lockstep a gyro frame unanswered for a while is sent again (AnswerGate.resend_due).
     gyro = LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
                            on_sent=servo_gate.sent if servo_gate else None,
-                           period_ns=period_ns if exact else None)
+                           period_ns=period_ns if exact else None,
+                           resend_due=servo_gate.resend_due if exact and servo_gate else None)
     links = {
         # In lockstep the servo's answer wakes the bench at once: it advances as fast as the round trip.
         # In exact lockstep only the answer to the awaited sample is applied: a motor frame with
@@ -101,7 +103,11 @@ def build(ctx: ServiceContext) -> ServiceHost:
         LINK_GYRO.name: gyro,
         LINK_FRAME.name: FramePublisher(lambda data: h.bulk(RAW_FRAMES.name, data), timed=exact),
     }
-    probes = Probes(status=lambda: {"rejected": port.rejected + drive.refused, "drive_frames_refused": drive.refused,
+    def refused() -> int:      # answers neither awaited nor a duplicate of the last one (forged, stale)
+        return drive.refused - (servo_gate.duplicates if servo_gate else 0)
+
+    probes = Probes(status=lambda: {"rejected": port.rejected + refused(), "drive_frames_refused": refused(),
+                                    "drive_frames_repeated": drive.repeated,
                                     "can_sent": port.sent,
                                     "can_rejected": dict(port.codec.rejected), "lockstep": lockstep,
                                     "target_setpoints": target.received, "target_setpoints_late": target.late})

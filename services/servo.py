@@ -42,9 +42,13 @@ def build(ctx: ServiceContext) -> ServiceHost:
         raise ConfigError(f"servo.drive_limit {cfg.servo.drive_limit:g} exceeds the MotorCommand frame's range "
                           f"+-{min(-lo, hi):g} (drivers/can/pts.dbc)")
     exact = cfg.services.exact
-    gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True)
     drive = CanOutput(port, "MotorCommand", ("drive_x", "drive_y"), limit=cfg.servo.drive_limit, extra={"enable": 1},
                       counter=(lambda: gyro.last_counter or 0) if exact else None)
+    # Exact lockstep: the bench sends a gyro frame again while it waits for its answer; a repeat
+    # of the sample answered last gets that same motor frame again (no second step), a repeat of
+    # one not answered yet (held for its command) nothing: its answer comes when it steps.
+    gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True,
+                    on_repeat=(lambda c: drive.resend(c)) if exact else None)
     links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: drive}
     half_period_s = 0.5 / cfg.servo.rate_hz
 
@@ -82,5 +86,6 @@ def build(ctx: ServiceContext) -> ServiceHost:
     probes = Probes(latency=latency, on_time=answered_in_time, changed=estop_changed,
                     status=lambda: {"rejected": port.rejected + sum(node.faults.counts.values()),
                                     "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
-                                    "timed_out": node.timed_out, "estopped": node.estopped})
+                                    "timed_out": node.timed_out, "estopped": node.estopped,
+                                    "gyro_repeats": gyro.repeated, "motor_resent": drive.resent})
     return attachable(ctx, host(ctx, c, links, clock=clock, probes=probes, peers=peers), rebuild=False)

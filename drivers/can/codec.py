@@ -86,6 +86,16 @@ class CanFrameError(ValueError):
         self.reason = reason
 
 
+class RepeatedFrame(CanFrameError):
+    """A frame repeating the previous one's counter on a message the receiver takes repeats of
+    (:attr:`CanCodec.repeats_ok`): a retransmission, not a fault. Not counted as a rejection."""
+
+    def __init__(self, name: str, counter: int) -> None:
+        super().__init__("repeated_counter", f"{name} counter {counter} repeated (a retransmission)")
+        self.name = name
+        self.counter = counter
+
+
 @dataclass(frozen=True, slots=True)
 class _SignalSpec:
     name: str
@@ -165,6 +175,10 @@ class CanCodec:
     def __init__(self, dbc_path: str | os.PathLike[str] | None = None, *, reject_repeated: bool = True) -> None:
         self.database = _load_database(None if dbc_path is None else os.fspath(dbc_path))
         self.reject_repeated = reject_repeated
+        # Messages whose sender retransmits an unanswered frame (exact lockstep): a repeat is
+        # raised as RepeatedFrame and counted in `repeated`, not as a rejection.
+        self.repeats_ok: set[str] = set()
+        self.repeated: collections.Counter[str] = collections.Counter()
         self._by_name: dict[str, _MessageSpec] = {}
         # Keyed by (arbitration id, is_extended) so that an extended frame never aliases a
         # standard one with the same number.
@@ -326,6 +340,9 @@ class CanCodec:
             if last is not None:
                 gap = (c - last - 1) & 0xFF
                 if gap == 0xFF:  # same counter as the previous frame
+                    if spec.name in self.repeats_ok:
+                        self.repeated[spec.name] += 1
+                        raise RepeatedFrame(spec.name, c)
                     if self.reject_repeated:
                         raise self._refuse("repeated_counter", f"{spec.name} counter {c} repeated")
                 elif gap:

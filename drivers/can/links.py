@@ -21,7 +21,7 @@ import can
 import numpy as np
 
 from drivers.can.bus import open_bus
-from drivers.can.codec import CanCodec, CanFrameError
+from drivers.can.codec import CanCodec, CanFrameError, RepeatedFrame
 from rig.core.node import Link
 
 log = logging.getLogger("rig.links")
@@ -34,6 +34,7 @@ class CanPort:
         self.bus = open_bus(interface, channel, **kwargs)
         self.codec = CanCodec()
         self.queues: dict[str, deque] = {}
+        self.repeats: dict[str, deque] = {}     # message -> counters of its retransmitted frames
         self.sent = 0
         self.send_errors = 0
         self._closed = False
@@ -49,6 +50,12 @@ class CanPort:
                                   for n in self.queues])
         return self.queues[name]
 
+    def accept_repeats(self, name: str) -> deque:
+        """Take retransmissions of ``name`` (a frame repeating the previous counter): the queue
+        of their counters, for the reader to answer again; they are not rejections."""
+        self.codec.repeats_ok.add(name)
+        return self.repeats.setdefault(name, deque(maxlen=256))
+
     def _dispatch(self, msg: can.Message) -> None:
         # A well-known frame nobody here reads (the target hears the gyro) costs no decode; unknown
         # ids still go through the codec, which rejects and counts them.
@@ -57,6 +64,9 @@ class CanPort:
             return
         try:
             name, signals = self.codec.decode(msg)
+        except RepeatedFrame as rep:
+            self.repeats[rep.name].append(rep.counter)
+            return
         except CanFrameError:
             return  # counted by the codec (codec.rejected)
         q = self.queues.get(name)
@@ -162,8 +172,14 @@ class CanInput(Link):
     """A link topic fed by one CAN message: each frame becomes an (x, y) :class:`Sample`."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False,
-                 on_receive=None, accept=None) -> None:
+                 on_receive=None, accept=None, on_repeat=None, repeats: bool = False) -> None:
         self.port, self.name, self.fields = port, name, fields
+        # Retransmissions (repeats or on_repeat): a frame repeating the previous counter is the
+        # sender asking again, not a new sample; on_repeat(counter) answers it again (the servo
+        # re-sends the motor frame of a gyro sample it already answered). Counted in `repeated`.
+        self.on_repeat = on_repeat
+        self._repeats = port.accept_repeats(name) if (repeats or on_repeat is not None) else None
+        self.repeated = 0
         # accept(counter) -> bool: a frame it refuses is counted in `refused` and dropped (the
         # bench in lockstep takes only the answer to the gyro sample it awaits).
         self.accept = accept
@@ -186,6 +202,11 @@ class CanInput(Link):
 
     def poll(self, now_ns: int) -> list[Any]:
         self.port.pump()
+        while self._repeats:
+            c = self._repeats.popleft()
+            self.repeated += 1
+            if self.on_repeat is not None:
+                self.on_repeat(c)
         out = []
         now_s = time.time() if self.queue else 0.0
         while self.queue:
@@ -220,6 +241,8 @@ class CanOutput(Link):
         # None: the codec's rolling counter.
         self.counter = counter
         self._n = 0
+        self._last: tuple[Any, int | None] | None = None     # the newest frame sent (msg, counter)
+        self.resent = 0
 
     def send(self, now_ns: int, msg: Any) -> None:
         self._n += 1
@@ -227,7 +250,17 @@ class CanOutput(Link):
             return
         self._put(msg, self.counter() if self.counter is not None else None)
 
+    def resend(self, counter: int | None = None) -> bool:
+        """Send the newest frame again (a retransmission: same values, same counter), if there is
+        one and, given ``counter``, it carries that counter."""
+        if self._last is None or (counter is not None and self._last[1] != counter & 0xFF):
+            return False
+        self.resent += 1
+        self._put(*self._last)
+        return True
+
     def _put(self, msg: Any, counter: int | None) -> None:
+        self._last = (msg, None if counter is None else counter & 0xFF)
         a, b = msg
         lim = self.limit
         extra = self.extra if counter is None else {**self.extra, "counter": counter & 0xFF}
@@ -242,9 +275,13 @@ class LatestCanOutput(CanOutput):
     """Sends only the newest value of each wake-up, after the node's steps: a 5 kHz physics node
     stepped in batches hands the servo its freshest gyro sample, not the oldest of the batch."""
 
-    def __init__(self, *args, on_sent=None, period_ns: int | None = None, **kwargs) -> None:
+    def __init__(self, *args, on_sent=None, period_ns: int | None = None, resend_due=None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._latest = None
+        # resend_due(wall_ns) -> bool: the newest frame is unanswered for long enough to send it
+        # again (the bench's lockstep: a frame lost on its way, e.g. sent before the servo's
+        # subscription reached the bench, must not hold the world forever).
+        self.resend_due = resend_due
         self.on_sent = on_sent   # called with the wall time and the counter of each frame sent
         # With a period (lockstep), the counter is the sample's period on the rig's clock mod 256:
         # the receiver knows the instant it stands for.
@@ -252,6 +289,11 @@ class LatestCanOutput(CanOutput):
 
     def send(self, now_ns: int, msg: Any) -> None:
         self._latest = msg
+
+    def poll(self, now_ns: int) -> list[Any]:
+        if self.resend_due is not None and self._last is not None and self.resend_due(time.time_ns()):
+            self.resend()
+        return []
 
     def after_steps(self, now_ns: int) -> None:
         if self._latest is not None:

@@ -167,31 +167,59 @@ class AnswerGate(_Gate):
     is alive it is waited for, however long; once its token is gone (``peers``) the plant runs on
     without it (the bench's motor watchdog cuts the drive), counted in ``ran_without``. The CAN
     links call :meth:`sent` and :meth:`answered` (with the sample's counter: a stale answer from
-    before a restart does not count)."""
+    before a restart does not count).
 
-    def __init__(self, name: str = "servo", grace_ns: int = 0, peers: Peers | None = None) -> None:
+    Nothing on the way may hold the world for good: a sample unanswered for ``resend_ns`` of
+    wall time is sent again (:meth:`resend_due`), and again every ``resend_ns``, as a sender
+    retransmits an unacknowledged frame. The servo steps once per sample and answers a repeat
+    of a sample it already answered with the same motor frame, so a frame lost either way (a
+    subscription not yet known to the sender, a dropped link) costs time, never exactness."""
+
+    def __init__(self, name: str = "servo", grace_ns: int = 0, peers: Peers | None = None,
+                 resend_ns: int = 50_000_000) -> None:
         super().__init__()
         self.name = name
         self.grace_ns = grace_ns
         self.peers = peers
+        self.resend_ns = resend_ns
         self._waiting_since: int | None = None
+        self._last_try: int | None = None
         self._counter: int | None = None
+        self._answered: int | None = None
         self.ran_without = 0
+        self.resends = 0
+        self.duplicates = 0
 
     def sent(self, wall_ns: int, counter: int | None = None) -> None:
         """A gyro sample went out: the newest one is the one awaited (older ones, sent while the
         servo was not there, are not answered)."""
         if self._waiting_since is None:
             self._waiting_since = wall_ns
+        self._last_try = wall_ns
         self._counter = counter
 
     def answered(self, counter: int | None = None) -> None:
         if counter is None or self._counter is None or counter == self._counter:
             self._waiting_since = None
+            self._answered = counter
 
     def expects(self, counter: int) -> bool:
-        """Whether a frame with ``counter`` answers the sample awaited (one answer per sample)."""
-        return self._waiting_since is not None and (self._counter is None or counter == self._counter)
+        """Whether a frame with ``counter`` answers the sample awaited (one answer per sample; a
+        second answer to the sample answered last, to a retransmission, is a duplicate)."""
+        if self._waiting_since is not None and (self._counter is None or counter == self._counter):
+            return True
+        if counter == self._answered:
+            self.duplicates += 1
+        return False
+
+    def resend_due(self, wall_ns: int) -> bool:
+        """Whether the awaited sample has gone unanswered for ``resend_ns`` since it was last sent
+        (the caller sends it again now)."""
+        if self._waiting_since is None or self._last_try is None or wall_ns - self._last_try < self.resend_ns:
+            return False
+        self._last_try = wall_ns
+        self.resends += 1
+        return True
 
     def __call__(self, t_next: int, wall_ns: int) -> bool:
         since = self._waiting_since
@@ -203,7 +231,8 @@ class AnswerGate(_Gate):
         return False
 
     def status(self) -> dict:
-        return {**super().status(), f"{self.name}_ran_without": self.ran_without}
+        return {**super().status(), f"{self.name}_ran_without": self.ran_without,
+                f"{self.name}_resends": self.resends, f"{self.name}_duplicate_answers": self.duplicates}
 
 
 class CoverageGate(_Gate):
@@ -251,6 +280,10 @@ class RunGate(_Gate):
 
     def __call__(self, t_next: int, wall_ns: int) -> bool:
         return self.started.is_set() and (self.end_ns is None or t_next <= self.end_ns)
+
+
+# A wake-up this late is counted as a stall of the process (the host was descheduled, stopped).
+STALL_NS = 100_000_000
 
 
 class BenchClock:
@@ -316,6 +349,9 @@ class BenchClock:
         else:
             dt = wall_ns - self._last_wall
             nxt = self._t + (self.step_ns if self.step_ns is not None else dt)
+            if self.max_gap_ns is None and dt > STALL_NS:
+                self.stalls += 1      # exact lockstep: a stall moves no time; counted for the record
+                self.stall_ns += dt
             if self.max_gap_ns is not None and dt > self.max_gap_ns:
                 self.stalls += 1
                 self.stall_ns += dt
@@ -350,9 +386,10 @@ class BenchClock:
         return self._history.to_wall(t_ns)
 
     def status(self) -> dict:
-        out = {"clock": "bench (master)", "paused_ms": self.paused_ns / 1e6, "stalls": self.stalls,
-               "stall_ms": self.stall_ns / 1e6}
-        if self.step_ns is not None:
+        out = {"clock": "bench (master)", "stalls": self.stalls, "stall_ms": self.stall_ns / 1e6}
+        if self.step_ns is None:        # (stepped, time starts at 0: wall - t is no pause)
+            out["paused_ms"] = self.paused_ns / 1e6
+        else:
             out["step_us"] = self.step_ns / 1e3
             out["behind_ms"] = self.behind_ns / 1e6
         for gate in self.gates:
@@ -495,7 +532,7 @@ class FollowedClock:
             return self._history.to_wall(t_ns)
 
     def status(self) -> dict:
-        return {"clock": "bench", "clock_ticks": self.ticks, "paused_ms": self.paused_ns / 1e6,
+        return {"clock": "bench", "clock_ticks": self.ticks,
                 "clock_ticks_rejected": self.rejected, "clock_restarts": self.restarts}
 
     # -- as a follower host's Timebase -------------------------------------------------------
