@@ -19,6 +19,12 @@ def outs_of(outs, topic):
     return [o.msg for o in outs if o.topic == topic]
 
 
+def bare(**kw) -> ServoConfig:
+    """A servo config for tests that feed made-up gyro samples without a plant: the rate observer
+    (which would rightly find them implausible) is off."""
+    return ServoConfig(rate_residual_limit=0.0, **kw)
+
+
 def test_controller_rejects_nan_and_lost_target_and_counts_them():
     c = Controller(ControllerConfig(kind="dccc"), BenchConfig(), LogConfig())
     outs = c.step(0, {BORESIGHT.name: [boresight(1, math.nan, 0.0)]})
@@ -45,13 +51,13 @@ def run_servo(servo, t_end_ns, cmd_until_ns, vx):
         if t < cmd_until_ns and t % 1_000_000 == 0:
             inbox[VELOCITY_CMD.name].append(m.VelocityCommand(header=m.header(t, t, "ctl"), vx=vx, vy=0.0))
         outs = servo.step(t, inbox)
-        drives.append((t, outs_of(outs, LINK_DRIVE.name)[0], servo.vcmd[0] * servo.ramp))
+        drives.append((t, outs_of(outs, LINK_DRIVE.name)[-1], servo.vcmd[0] * servo.ramp))
         t += period
     return drives
 
 
 def test_servo_ramps_to_zero_when_commands_stop_within_the_timeout():
-    cfg = ServoConfig()
+    cfg = bare()
     servo = Servo(cfg, 50.0, LogConfig())
     drives = run_servo(servo, 400_000_000, 100_000_000, 0.01)
     timeout_ns = cfg.cmd_timeout_frames / 50.0 * 1e9
@@ -66,27 +72,27 @@ def test_servo_never_passes_a_nan_command_to_the_motor():
     servo = Servo(ServoConfig(), 50.0, LogConfig())
     bad = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=math.nan, vy=math.inf)
     outs = servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [bad]})
-    drive = outs_of(outs, LINK_DRIVE.name)[0]
+    drive = outs_of(outs, LINK_DRIVE.name)[-1]
     assert all(math.isfinite(d) for d in drive) and drive == (0.0, 0.0)
     assert servo.faults.counts["velocity_cmd_not_finite"] == 1
 
 
 def test_servo_clamps_the_drive_to_its_limit():
-    servo = Servo(ServoConfig(drive_limit=0.5), 50.0, LogConfig())
+    servo = Servo(bare(drive_limit=0.5), 50.0, LogConfig())
     drives = run_servo(servo, 20_000_000, 20_000_000, 0.5)
     assert max(abs(d[1][0]) for d in drives) <= 0.5
     assert servo.faults.counts["drive_limited"] >= 1
 
 
 def test_estop_latches_the_drive_at_zero_until_reset():
-    servo = Servo(ServoConfig(), 50.0, LogConfig())
+    servo = Servo(bare(), 50.0, LogConfig())
     cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
     stop = m.TrialEvent(header=m.header(0, 0, "operator"), text="stop")
     reset = m.TrialEvent(header=m.header(0, 0, "operator"), text="reset")
 
     def step(t, cmds=(), estop=()):
         outs = servo.step(t, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: list(cmds), "servo/estop": list(estop)})
-        return outs_of(outs, LINK_DRIVE.name)[0]
+        return outs_of(outs, LINK_DRIVE.name)[-1]
 
     assert step(0, [cmd]) != (0.0, 0.0)
     assert step(200_000, [cmd], [stop]) == (0.0, 0.0)
@@ -96,32 +102,15 @@ def test_estop_latches_the_drive_at_zero_until_reset():
     assert servo.faults.counts["estop"] == 1
 
 
-def test_controller_returns_home_when_frames_stop_instead_of_integrating_a_stale_error():
-    c = Controller(ControllerConfig(kind="dccc"), BenchConfig(), LogConfig())
-    period = c.period_ns
-    t = 0
-    for k in range(10):                       # frames every 20 ms with a steady 100 urad error
-        for j in range(20):
-            inbox = {BORESIGHT.name: [boresight(k, 1e-4, 0.0)] if j == 0 else []}
-            c.step(t, inbox)
-            t += period
-    outs = []
-    ym_before = c.ym[0]
-    for _ in range(3000):                     # 3 s with no frame at all
-        outs += c.step(t, {BORESIGHT.name: []})
-        t += period
-    cmds = outs_of(outs, VELOCITY_CMD.name)
-    assert abs(ym_before) > 1e-5
-    assert abs(c.ym[0]) < 0.03 * abs(ym_before)   # back home, no run-away on the stale error
-    assert abs(cmds[-1].vx) < 0.1 * abs(cmds[0].vx)
-    assert c.faults.counts["frames_stale"] == 1
+# What the controller does when frames stop (the command to zero within three frames, LOST, and
+# a fresh start at the next frame): tests/test_safety_chain.py.
 
 
 def test_servo_limits_rate_and_stops_at_the_angle_limit():
     from rig.core.topics import MOTOR
     from rig.signals.metrics import concat_blocks
 
-    servo = Servo(ServoConfig(rate_limit=0.1, angle_limit=0.001), 50.0, LogConfig())
+    servo = Servo(bare(rate_limit=0.1, angle_limit=0.001), 50.0, LogConfig())
     outs, t = [], 0
     for k in range(400):                       # 80 ms at 5 kHz, the mirror turning at 0.05 rad/s
         cmd = [m.VelocityCommand(header=m.header(t, k, "ctl"), vx=1.0, vy=-0.05)]
@@ -135,13 +124,13 @@ def test_servo_limits_rate_and_stops_at_the_angle_limit():
 
 
 def test_servo_holds_through_a_short_gyro_gap_and_drops_the_drive_when_the_gyro_is_lost():
-    servo = Servo(ServoConfig(rate_hz=1000.0), 50.0, LogConfig())
+    servo = Servo(bare(rate_hz=1000.0), 50.0, LogConfig())
     cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
-    drive = outs_of(servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [cmd]}), LINK_DRIVE.name)[0]
+    drive = outs_of(servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [cmd]}), LINK_DRIVE.name)[-1]
     assert drive != (0.0, 0.0)
-    short = servo.step(20_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})   # 20 ms without gyro
-    assert outs_of(short, LINK_DRIVE.name)[0] != (0.0, 0.0) and "gyro_timeout" not in servo.faults.counts
-    lost = servo.step(60_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})    # 60 ms without gyro
+    short = servo.step(8_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})    # 8 ms without gyro
+    assert outs_of(short, LINK_DRIVE.name)[-1] != (0.0, 0.0) and "gyro_timeout" not in servo.faults.counts
+    lost = servo.step(30_000_000, {LINK_GYRO.name: [], VELOCITY_CMD.name: [cmd]})    # 30 ms without gyro
     assert outs_of(lost, LINK_DRIVE.name) == [(0.0, 0.0)] and servo.faults.counts["gyro_timeout"] == 1
 
 
@@ -149,7 +138,7 @@ def test_servo_samples_a_faster_gyro_at_its_own_rate_and_replays_a_burst_one_cyc
     """In-process, a 1 kHz servo gets the five 5 kHz physics samples of each tick: it closes C_v
     once, on the newest. Across processes, after a stall the bus delivers the samples of several
     missed periods at once: one C_v cycle each, at their own times."""
-    servo = Servo(ServoConfig(rate_hz=1000.0), 50.0, LogConfig(block_s=0.001))
+    servo = Servo(bare(rate_hz=1000.0), 50.0, LogConfig(block_s=0.001))
     cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
     motor = []
     for k in range(3):

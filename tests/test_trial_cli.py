@@ -71,6 +71,21 @@ def test_trial_prints_rms_peak_and_etf_per_axis(tmp_path, capsys):
     (["--waveform", "square"], "waveform"),
     (["--amplitude", "lots"], "amplitude"),
     (["--set", "bench.no_such_key=1"], "unknown key"),
+    # beyond the bench's physical range (issue 10)
+    (["--amplitude", "5rad"], "beyond the bench's tracking range"),
+    (["--amplitude", "1e9mrad"], "beyond the bench's tracking range"),
+    (["--set", "servo.drive_limit=1e9"], "exceeds the motor driver's limit"),
+    (["--set", "bench.drive_limit=1e9"], "bench.drive_limit must be <= 10"),
+    (["--set", "servo.angle_limit=0.045"], "inside the bench's limit switch"),
+    (["--amplitude", "20mrad", "--freq", "10"], "faster than the servo's rate limit"),
+    (["--fault", "bogus@1"], "unknown fault kind 'bogus'"),
+    (["--fault", "frame_drop"], "KIND@T"),
+    (["--fault", "frame_drop@5"], "not before the trial ends"),
+    (["--fault", "frame_drop@0.5:-1"], "duration must be > 0"),
+    (["--fault", "frame_drop@0.5,q=1"], "unknown parameter 'q'"),
+    (["--fault", "frame_drop@0.5,p=2"], "probability"),
+    (["--fault", "stall@0.5"], "missing parameter node"),
+    (["--fault", "stall@0.5,node=camera", "--camera", "ideal"], "no camera node"),
 ])
 def test_bad_config_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, needle):
     out = tmp_path / "t.mcap"

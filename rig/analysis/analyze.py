@@ -19,7 +19,9 @@ Per trial (:func:`analyze_log` -> :class:`TrialAnalysis`):
   interval jitter, controller tick period and jitter (velocity-command stamps), and the latency
   from a frame's arrival to the first command that used it;
 * **integrity**: header sequence gaps per topic and source (dropped messages), fault counts
-  (final count per source and code from ``rig/faults``), undecodable payloads, TRIAL_STOP.
+  (final count per source and code from ``rig/faults``), undecodable payloads, TRIAL_STOP;
+* **verdict**: completed or aborted and why (the TRIAL_STOP event's JSON), and the effect of each
+  injected fault (its FAULT_START / FAULT_END events: rig.analysis.effects), measured from the log.
 
 A damaged log is analysed as far as it goes: :func:`read_messages` keeps every complete chunk,
 and the warning here says how much of the trial is missing. If the metadata did not survive,
@@ -46,7 +48,8 @@ import numpy as np
 
 from rig.core import messages as m
 from rig.core.config import loop_part
-from rig.core.topics import BORESIGHT, EVENTS, FAULTS, TELEMETRY, TRUTH, VELOCITY_CMD
+from rig.analysis.effects import FaultEffect, fault_effects, verdict_of_event
+from rig.core.topics import BORESIGHT, EVENTS, FAULTS, MOTOR, TELEMETRY, TRUTH, VELOCITY_CMD
 from rig.logs.mcap import LogContents, read_messages
 from rig.signals.metrics import (
     Signals,
@@ -202,6 +205,22 @@ class TrialAnalysis:
     warnings: list[str] = field(default_factory=list)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     traces: Traces | None = None
+    mirror_peak: float | None = None         # rad, the largest |mirror angle| of the trial (stops: 50 mrad)
+    verdict: str = "incomplete"              # completed | aborted | incomplete (no TRIAL_STOP)
+    reason: str = ""
+    fault_effects: list[FaultEffect] = field(default_factory=list)
+
+    @property
+    def aborted(self) -> bool:
+        return self.verdict == "aborted"
+
+    @property
+    def worst_recovery_s(self) -> float | None:
+        """The longest recovery of the faults that ended (inf: one never recovered; None: no fault)."""
+        ended = [e for e in self.fault_effects if e.end_s is not None]
+        if not ended:
+            return None
+        return max(math.inf if e.recovery_s is None else e.recovery_s for e in ended)
 
     @property
     def ok(self) -> bool:
@@ -241,6 +260,12 @@ class TrialAnalysis:
         out["command_latency_ms"] = tm.command_latency.mean if tm.command_latency else None
         out["dropped"] = self.dropped_total
         out["faults"] = self.faults_total
+        out["verdict"] = self.verdict
+        out["aborted"] = float(self.aborted)
+        out["recovery_s"] = self.worst_recovery_s
+        peaks = [e.peak_urad for e in self.fault_effects if e.peak_urad is not None]
+        out["fault_peak_urad"] = max(peaks) if peaks else None
+        out["mirror_peak_mrad"] = None if self.mirror_peak is None else self.mirror_peak * 1e3
         return out
 
     def to_dict(self) -> dict:
@@ -251,7 +276,10 @@ class TrialAnalysis:
                 "dropped": self.dropped, "reordered": self.reordered, "faults": self.faults,
                 "undecodable": self.undecodable, "counts": self.counts, "complete": self.complete,
                 "truncated": self.truncated, "covered_s": self.covered_s, "warnings": self.warnings,
-                "provenance": self.metadata.get("provenance", {}), "design": self.metadata.get("design", {})}
+                "provenance": self.metadata.get("provenance", {}), "design": self.metadata.get("design", {}),
+                "verdict": self.verdict, "reason": self.reason,
+                "mirror_peak_mrad": None if self.mirror_peak is None else self.mirror_peak * 1e3,
+                "fault_effects": [e.to_dict() for e in self.fault_effects]}
 
 
 def _u(x: float | None) -> float | None:
@@ -302,7 +330,12 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
     if settle_s is None:
         settle_s = min(2.0, (duration or covered) / 4.0)   # the config's auto rule
 
-    complete = any(e.kind == m.EventKind.TRIAL_STOP for e in events)
+    stops = [e for e in events if e.kind == m.EventKind.TRIAL_STOP]
+    complete = bool(stops)
+    # A TRIAL_STOP from before verdicts existed meant the trial ran to its end.
+    stated = verdict_of_event(stops[-1]) if stops else {}
+    verdict = stated.get("verdict", "completed") if stops else "incomplete"
+    reason = stated.get("reason", "") if stops else "the log holds no TRIAL_STOP event"
     if log.truncated or not complete:
         warnings.append(_loss_note(log, covered, duration, complete))
     if not trial_md:
@@ -328,7 +361,14 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
         stimulus_hz=[float(f) for f in stimulus], duration_s=_float(duration), settle_s=float(settle_s), axes=axes,
         curves=curves, timing=_timing(log), dropped=dropped, reordered=reordered, faults=fault_counts(log),
         undecodable=log.undecodable, counts={k: len(v) for k, v in log.messages.items()}, complete=complete,
-        truncated=log.truncated, covered_s=covered, warnings=warnings, metadata=meta)
+        truncated=log.truncated, covered_s=covered, warnings=warnings, metadata=meta, verdict=str(verdict),
+        mirror_peak=(float(max(np.abs(truth["mirror_x"]).max(), np.abs(truth["mirror_y"]).max()))
+                     if truth.t.size else None),
+        reason=str(reason),
+        fault_effects=fault_effects(truth, _trial_span(concat_blocks(log.messages.get(MOTOR.name, [])), origin_s,
+                                                       duration),
+                                    events, log.messages.get(FAULTS.name, []), float(settle_s),
+                                    stops[-1].header.stamp_ns * 1e-9 - origin_s if stops else None, origin_s))
     if log.undecodable:
         warnings.append(f"{log.undecodable} undecodable payload(s)")
     if traces and truth.t.size and tel.t.size:
@@ -802,6 +842,13 @@ def format_trial(a: TrialAnalysis) -> str:
                                                    if a.dropped else "")
                  + f", faults {a.faults_total}" + (f" ({', '.join(f'{k}={v}' for k, v in sorted(a.faults.items()))})"
                                                    if a.faults else ""))
+    for e in a.fault_effects:
+        rec = ("to the end" if e.end_s is None else "not recovered" if e.recovery_s is None
+               else f"recovered in {e.recovery_s:.3f} s")
+        lines.append(f"  fault {e.label}: peak {_c(e.peak_urad, '.1f').strip()} urad, {rec}"
+                     + (f", drive 0 after {e.drive_zero_ms:.1f} ms" if e.drive_zero_ms is not None else "")
+                     + (f"; {', '.join(e.actions)}" if e.actions else ""))
+    lines.append(f"  verdict: {a.verdict}" + (f": {a.reason}" if a.aborted else ""))
     return "\n".join(lines)
 
 

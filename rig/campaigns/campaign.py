@@ -28,6 +28,12 @@ A campaign file (see ``rig/campaigns/example.toml`` for every key, ``paper.toml`
     min = -76.7
     max = -73.7
 
+    [[faults]]                          # fault scenarios: every group runs once per scenario
+    label = "frame-burst"               # (a group's faults = ["frame-burst", ...] picks some, [] none)
+    kind = "frame_drop"                 # rig.core.faultplan: kind, at, duration and the kind's parameters
+    at = 2.0
+    duration = 0.3
+
 or, instead of the ``[[criteria]]`` list, the shorthand table
 ``[criteria] etf_db_max = {dccc = {"0.5" = -35}}`` (metric_max / metric_min -> controller -> freq -> bound).
 
@@ -38,7 +44,11 @@ may carry ``label``, ``controllers`` (restricting the group's list for this vari
 and the campaign checks that it does. The environment (``RIG_*``) is deliberately ignored: a
 campaign is its file.
 
-Trial ids are built from the parameters (``<group>-<controller>-<waveform>[-<variant>]-s<seed>``),
+A ``[[faults]]`` entry without ``kind`` (a ``label`` only) is the fault-free scenario. Criteria may
+filter on ``fault`` (a scenario's label) and check ``aborted`` (1 if the trial was aborted),
+``recovery_s`` (the slowest recovery from its faults) and ``fault_peak_urad``.
+
+Trial ids are built from the parameters (``<group>-<controller>-<waveform>[-<variant>][-<fault>]-s<seed>``),
 so file names are stable; a campaign that changes a trial's config changes its stored
 ``config_json`` and the trial is redone. A trial is complete when its MCAP reads without warning,
 holds the TRIAL_STOP event and stores exactly the trial's config; anything else is redone.
@@ -91,10 +101,11 @@ TRIAL_KEYS = tuple(f.name for f in dataclasses.fields(TrialConfig))  # every Tri
 WAVEFORM_RESERVED = ("name", "label", "duration_s", "settle_s")
 VARIANT_RESERVED = ("label", "controllers", "expect")
 GROUP_KEYS = ("name", "controllers", "controller", "waveforms", "waveform", "variants", "vary", "seeds", "config",
-              "expect", "montecarlo")
+              "expect", "montecarlo", "faults")
 AXIS_METRICS = ("rms_urad", "peak_urad", "pred_rms_urad")
 POINT_METRICS = ("etf_db", "etf_phase_deg", "pred_gain_db", "pred_phase_deg", "past_phase_deg")
-TRIAL_METRICS = ("dropped", "faults", "frame_latency_ms", "command_latency_ms", "tick_jitter_ms")
+TRIAL_METRICS = ("dropped", "faults", "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "aborted", "recovery_s",
+                 "fault_peak_urad", "mirror_peak_mrad")
 METRICS = POINT_METRICS + AXIS_METRICS + TRIAL_METRICS
 
 
@@ -110,6 +121,7 @@ class TrialSpec:
     waveform_label: str
     fragment: dict                      # the full config layer (over the defaults) of this trial
     expect: str = "ok"                  # "ok" | "refused"
+    fault: str = ""                     # the fault scenario's label ("": none)
     cfg: TrialConfig | None = None
     config_json: str = ""
     axis_freqs: dict[str, list[float]] = field(default_factory=dict)
@@ -147,9 +159,10 @@ class Criterion:
     freq: float | None = None
     axis: str | None = None
     where: dict[str, Any] = field(default_factory=dict)
+    fault: str | None = None
 
     def describe(self) -> str:
-        sel = [f"{k}={getattr(self, k)}" for k in ("controller", "group", "variant", "seed", "axis")
+        sel = [f"{k}={getattr(self, k)}" for k in ("controller", "group", "variant", "fault", "seed", "axis")
                if getattr(self, k) is not None]
         sel += [f"{k}={v}" for k, v in self.where.items()]
         at = f" at {self.freq:g} Hz" if self.freq is not None else ""
@@ -160,7 +173,7 @@ class Criterion:
     def matches(self, spec: TrialSpec) -> bool:
         if spec.expect != "ok":
             return False
-        for key in ("controller", "group", "variant", "seed"):
+        for key in ("controller", "group", "variant", "seed", "fault"):
             want = getattr(self, key)
             if want is not None and getattr(spec, key) != want:
                 return False
@@ -224,6 +237,19 @@ def _trial_metric(res: dict, metric: str) -> float | None:
         return float(sum(res.get("dropped", {}).values()))
     if metric == "faults":
         return float(sum(res.get("faults", {}).values()))
+    if metric == "aborted":
+        return float(res.get("verdict") == "aborted")
+    if metric == "mirror_peak_mrad":
+        return res.get("mirror_peak_mrad")
+    if metric in ("recovery_s", "fault_peak_urad"):
+        effects = res.get("fault_effects", [])
+        if metric == "fault_peak_urad":
+            peaks = [e["peak_urad"] for e in effects if e.get("peak_urad") is not None]
+            return max(peaks) if peaks else None
+        if not effects:
+            return 0.0          # nothing to recover from
+        ended = [e for e in effects if e.get("end_s") is not None]
+        return max((math.inf if e.get("recovery_s") is None else e["recovery_s"]) for e in ended) if ended else None
     key = {"frame_latency_ms": ("frame_latency", "mean_ms"), "command_latency_ms": ("command_latency", "mean_ms"),
            "tick_jitter_ms": ("tick_interval", "std_ms")}[metric]
     st = tm.get(key[0])
@@ -316,7 +342,7 @@ def _fragment(x: Any, where: str, top: bool = True) -> dict:
 
 
 def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distributed: bool = False) -> Campaign:
-    _unknown("campaign file", data, ("campaign", "base", "group", "criteria"))
+    _unknown("campaign file", data, ("campaign", "base", "group", "criteria", "faults"))
     head = _table(data.get("campaign", {}), "[campaign]")
     _unknown("[campaign]", head, ("name", "description"))
     name = str(head.get("name") or Path(source).stem)
@@ -328,11 +354,12 @@ def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distr
         raise ConfigError("campaign has no [[group]] of trials")
     if not isinstance(groups, list):
         raise ConfigError("group must be an array of tables ([[group]])")
+    scenarios = _fault_scenarios(data.get("faults"))
     trials: list[TrialSpec] = []
     seen_groups: set[str] = set()
     montecarlo: dict[str, MonteCarlo] = {}
     for gi, g in enumerate(groups):
-        trials += _expand_group(_table(g, f"group[{gi}]"), gi, base, seen_groups, montecarlo)
+        trials += _expand_group(_table(g, f"group[{gi}]"), gi, base, seen_groups, montecarlo, scenarios)
     _assign_ids(trials)
     _validate_trials(trials, distributed)
     criteria = _parse_criteria(data.get("criteria"))
@@ -342,7 +369,36 @@ def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distr
     return Campaign(name, source, text, str(head.get("description", "")), base, trials, criteria, montecarlo)
 
 
-def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict[str, MonteCarlo]) -> list[TrialSpec]:
+def _fault_scenarios(raw: Any) -> dict[str, list[dict]]:
+    """``[[faults]]``: label -> the faults of that scenario (as config tables), in file order."""
+    from rig.core.faultplan import FaultPlanError, fault_from_table
+
+    out: dict[str, list[dict]] = {}
+    for i, entry in enumerate(_list(raw, "faults")):
+        entry = dict(_table(entry, f"faults[{i}]"))
+        label = entry.pop("label", None)
+        if "kind" not in entry:
+            if label is None or entry:
+                raise ConfigError(f"faults[{i}]: give kind and at (and the kind's parameters), or only a label for "
+                                  "the fault-free scenario")
+            faults = []
+        else:
+            try:
+                spec = fault_from_table(entry)
+            except FaultPlanError as exc:
+                raise ConfigError(f"faults[{i}]: {exc}") from None
+            label = str(label) if label is not None else spec.kind
+            faults = [entry]
+        if not re.fullmatch(r"[A-Za-z0-9._+-]+", str(label)):
+            raise ConfigError(f"faults[{i}]: label {label!r}: use letters, digits, '.', '_', '+' or '-'")
+        if label in out:
+            raise ConfigError(f"faults[{i}]: duplicate scenario label {label!r}")
+        out[str(label)] = faults
+    return out
+
+
+def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict[str, MonteCarlo],
+                  scenarios: dict[str, list[dict]] | None = None) -> list[TrialSpec]:
     where = f"group[{gi}]"
     _unknown(where, g, GROUP_KEYS)
     gname = g.get("name")
@@ -375,6 +431,17 @@ def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict
         montecarlo[gname] = mc
     variants = [_table(v, f"{where}.variants") for v in _list(g.get("variants"), where)] or [{}]
     vary = _table(g.get("vary", {}), f"{where}.vary")
+    scenarios = scenarios or {}
+    if "faults" in g:
+        picked = [str(x) for x in _list(g["faults"], f"{where}.faults")]
+        unknown = [x for x in picked if x not in scenarios]
+        if unknown:
+            raise ConfigError(f"{where}.faults: no [[faults]] scenario labelled {unknown[0]!r} "
+                              f"(scenarios: {', '.join(scenarios) or 'none'})")
+        chosen = {x: scenarios[x] for x in picked}
+    else:
+        chosen = dict(scenarios)
+    fault_axis = list(chosen.items()) or [("", None)]
     vary_axes = []
     for key, values in vary.items():
         values = _list(values, f"{where}.vary.{key}")
@@ -405,14 +472,19 @@ def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict
                 for kind in v_ctrl:
                     if kind not in CONTROLLERS:
                         raise ConfigError(f"{where}: unknown controller {kind!r} (valid: {', '.join(CONTROLLERS)})")
-                    cell = merge(merge(merge(merge(base, group_cfg), v_frag), c_frag), w_frag)
-                    cell = merge(cell, {"controller": {"kind": kind}})
-                    if mc is not None:
-                        out += _draws(mc, cell, where, TrialSpec("", gname, kind, 0, label, w_label, cell))
-                        continue
-                    for seed in seeds:
-                        frag = merge(cell, {"seed": seed})
-                        out.append(TrialSpec("", gname, kind, seed, label, w_label, frag, v_expect))
+                    plain = merge(merge(merge(merge(base, group_cfg), v_frag), c_frag), w_frag)
+                    plain = merge(plain, {"controller": {"kind": kind}})
+                    for flabel, faults in fault_axis:
+                        cell = dict(plain)
+                        if faults is not None:   # a scenario's faults join those of the fragments
+                            cell["faults"] = _list(plain.get("faults"), "faults") + faults
+                        if mc is not None:
+                            out += _draws(mc, cell, where, TrialSpec("", gname, kind, 0, label, w_label, cell,
+                                                                     fault=flabel))
+                            continue
+                        for seed in seeds:
+                            frag = merge(cell, {"seed": seed})
+                            out.append(TrialSpec("", gname, kind, seed, label, w_label, frag, v_expect, flabel))
     return out
 
 
@@ -468,7 +540,8 @@ def _safe(s: str) -> str:
 def _assign_ids(trials: list[TrialSpec]) -> None:
     for t in trials:
         tail = f"s{t.seed}" if t.draw is None else f"mc{t.draw:03d}"
-        parts = [t.group, t.controller, t.waveform_label] + ([t.variant] if t.variant else []) + [tail]
+        parts = ([t.group, t.controller, t.waveform_label] + ([t.variant] if t.variant else [])
+                 + ([t.fault] if t.fault else []) + [tail])
         t.id = "-".join(_safe(p) for p in parts)
     counts: dict[str, int] = {}
     for t in trials:
@@ -500,6 +573,9 @@ def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None
             raise ConfigError(f"trial {t.id}: {exc}") from None
         except WaveformError as exc:
             raise ConfigError(f"trial {t.id}: waveform: {exc}") from None
+        if distributed and cfg.faults:
+            raise ConfigError(f"trial {t.id}: faults are injected in-process only: the services do not apply a "
+                              "fault schedule yet (run it without --distributed)")
         t.cfg = cfg
         t.config_json = config_json(cfg)
         t.axis_freqs = {"x": list(wf.x.frequencies()), "y": list(wf.y.frequencies())}
@@ -549,7 +625,8 @@ def _parse_criteria(raw: Any) -> list[Criterion]:
 
 def _criterion(i: int, c: dict) -> Criterion:
     where = f"criteria[{i}]"
-    _unknown(where, c, ("metric", "min", "max", "controller", "group", "variant", "seed", "freq", "axis", "where"))
+    _unknown(where, c, ("metric", "min", "max", "controller", "group", "variant", "seed", "freq", "axis", "where",
+                        "fault"))
     metric = c.get("metric")
     if metric not in METRICS:
         raise ConfigError(f"{where}: metric must be one of {', '.join(METRICS)}, got {metric!r}")
@@ -572,7 +649,8 @@ def _criterion(i: int, c: dict) -> Criterion:
     if ctrl is not None and ctrl not in CONTROLLERS:
         raise ConfigError(f"{where}: unknown controller {ctrl!r} (valid: {', '.join(CONTROLLERS)})")
     return Criterion(i, metric, nums["min"], nums["max"], ctrl, c.get("group"), c.get("variant"), c.get("seed"),
-                     nums["freq"], axis, _flatten(_table(c.get("where", {}), f"{where}.where")))
+                     nums["freq"], axis, _flatten(_table(c.get("where", {}), f"{where}.where")),
+                     None if c.get("fault") is None else str(c["fault"]))
 
 
 # ----------------------------------------------------------------------------- running
@@ -746,10 +824,12 @@ def evaluate(campaign: Campaign, outcomes: list[TrialOutcome]) -> None:
 
 # ----------------------------------------------------------------------------- index
 
-INDEX_COLUMNS = ("id", "group", "controller", "variant", "waveform", "seed", "duration_s", "status", "pass",
+INDEX_COLUMNS = ("id", "group", "controller", "variant", "fault", "waveform", "seed", "duration_s", "status", "verdict",
+                 "pass",
                  "freq_hz_x", "etf_db_x", "etf_phase_deg_x", "rms_urad_x", "peak_urad_x", "pred_rms_urad_x",
                  "freq_hz_y", "etf_db_y", "etf_phase_deg_y", "rms_urad_y", "peak_urad_y", "pred_rms_urad_y",
-                 "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "dropped", "faults", "file", "reason")
+                 "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "dropped", "faults", "recovery_s",
+                 "fault_peak_urad", "mirror_peak_mrad", "file", "reason", "verdict_reason")
 
 
 def _row(o: TrialOutcome) -> dict:
@@ -757,11 +837,14 @@ def _row(o: TrialOutcome) -> dict:
     results: dict = {}
     if o.analysis is not None:
         results = _results_from(o.analysis)
-    row = {"id": t.id, "group": t.group, "controller": t.controller, "variant": t.variant,
+    a = o.analysis or {}
+    row = {"id": t.id, "group": t.group, "controller": t.controller, "variant": t.variant, "fault": t.fault,
            "waveform": t.waveform_label, "seed": t.seed, "duration_s": t.cfg.duration_s if t.cfg else None,
-           "status": o.status, "pass": o.passed, "reason": o.reason, "file": t.file if o.analysis else None,
+           "status": o.status, "verdict": a.get("verdict"), "verdict_reason": a.get("reason"),
+           "fault_effects": a.get("fault_effects", []),
+           "pass": o.passed, "reason": o.reason, "file": t.file if o.analysis else None,
            "wall_s": o.wall_s, "params": t.params(), "results": results, "checks": o.checks,
-           "warnings": (o.analysis or {}).get("warnings", [])}
+           "warnings": a.get("warnings", [])}
     if t.draw is not None:   # only Monte-Carlo rows carry it (the other rows are as they always were)
         row["montecarlo"] = {"draw": t.draw, "values": t.dispersed}
     return row
@@ -779,7 +862,8 @@ def _results_from(a: dict) -> dict:
         for k in AXIS_METRICS:
             out[f"{k}_{ax}"] = r.get(k)
     for k in TRIAL_METRICS:
-        out[k] = _trial_metric(a, k)
+        v = _trial_metric(a, k)
+        out[k] = None if isinstance(v, float) and math.isinf(v) else v   # never recovered: no number
     return out
 
 
@@ -812,7 +896,35 @@ def write_index(result: CampaignResult) -> tuple[Path, Path]:
         flat = {**r, **r["results"]}
         w.writerow([_cell(flat.get(k)) for k in INDEX_COLUMNS] + [_cell(r["params"].get(k)) for k in param_keys])
     cpath.write_text(buf.getvalue())
+    table = fault_table(result)
+    if table:
+        (result.out_dir / "faults.md").write_text("\n".join(table) + "\n")
     return jpath, cpath
+
+
+def _ms(v: Any) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
+def fault_table(result: CampaignResult) -> list[str]:
+    """A Markdown table of the injected faults of a campaign: fault, what the rig did, peak error,
+    recovery, verdict (empty when no trial injected any)."""
+    rows = []
+    for o in result.outcomes:
+        a = o.analysis or {}
+        for e in a.get("fault_effects", []):
+            rec = ("to the end" if e.get("end_s") is None else "not recovered" if e.get("recovery_s") is None
+                   else f"{e['recovery_s']:.2f} s")
+            verdict = a.get("verdict", "-")
+            if verdict == "aborted":
+                verdict += f": {a.get('reason', '')}"
+            peak = "-" if e.get("peak_urad") is None else f"{e['peak_urad']:.0f}"
+            rows.append(f"| {o.spec.id} | `{e.get('label')}` | {', '.join(e.get('actions', [])) or '-'} | {peak} | "
+                        f"{_ms(e.get('drive_zero_ms'))} | {_ms(e.get('vcmd_zero_ms'))} | {rec} | {verdict} |")
+    if not rows:
+        return []
+    return ["| trial | fault | what the rig did | peak error [urad] | drive 0 after [ms] | v_cmd 0 after [ms] | "
+            "recovery | verdict |", "|---|---|---|---|---|---|---|---|"] + rows
 
 
 def _json_default(x: Any) -> Any:
@@ -867,5 +979,13 @@ def print_summary(result: CampaignResult, stream: TextIO | None = None) -> None:
                  f"{result.count('error')} errors) in {result.wall_s:.1f} s on {result.workers} worker(s){rate}\n")
     stream.write(f"  criteria: {n_checks - n_bad} of {n_checks} checks passed; index: "
                  f"{result.out_dir / 'index.csv'}, {result.out_dir / 'index.json'}\n")
+    aborted = [o.spec.id for o in result.outcomes if (o.analysis or {}).get("verdict") == "aborted"]
+    if aborted:
+        stream.write(f"  aborted: {len(aborted)} trial(s): {', '.join(aborted)}\n")
+    table = fault_table(result)
+    if table:
+        stream.write(f"  injected faults ({result.out_dir / 'faults.md'}):\n")
+        for line in table:
+            stream.write("  " + line + "\n")
     for line in format_failures(result):
         stream.write("  " + line + "\n")

@@ -4,7 +4,8 @@
     rig design  print the resolved gains, the velocity-loop margins and the analytic ETF
 
 A user mistake (bad option, bad config, unstable gains) prints one line ``rig: error: ...``
-and exits with status 2, before any file is written.
+and exits with status 2, before any file is written. A trial ends with its verdict as the last
+line; a trial aborted by a fault exits with status 3 (rig.runners.verdict).
 """
 
 from __future__ import annotations
@@ -56,7 +57,10 @@ def _trial_overrides(args: argparse.Namespace) -> dict:
     put("log.frame_decimation", getattr(args, "frame_decimation", None))
     put("log.frame_crop", getattr(args, "frame_crop", None))
     put("rig_id", getattr(args, "rig", None))
-    return merge(cli, parse_set(args.set or []))
+    out = merge(cli, parse_set(args.set or []))
+    if getattr(args, "fault", None):
+        out["faults"] = list(args.fault)    # replaces the config file's faults
+    return out
 
 
 def _waveform_params(args: argparse.Namespace, base: TrialConfig | None) -> dict | None:
@@ -107,6 +111,9 @@ def cmd_trial(args: argparse.Namespace) -> int:
     if args.distributed:
         from rig.hosts.distributed import distributed_defaults
 
+        if cfg.faults:
+            raise ConfigError("--fault / faults are injected in-process only: the services do not apply a fault "
+                              "schedule yet (drop --distributed)")
         cfg = distributed_defaults(cfg)
     prep = prepare(cfg)
     for w in prep.warnings:
@@ -124,6 +131,8 @@ def cmd_trial(args: argparse.Namespace) -> int:
         finally:
             if bar is not None:
                 bar.close()
+    from rig.runners.verdict import EXIT_ABORTED
+
     try:
         res = run_trial(prep, out, show, live=live)
     finally:
@@ -137,7 +146,19 @@ def cmd_trial(args: argparse.Namespace) -> int:
     _print_metrics(res.metrics, cfg.settle_s)
     if res.faults:
         print("  faults: " + ", ".join(f"{k}={v}" for k, v in sorted(res.faults.items())))
-    return 0
+    _print_effects(res.verdict.effects)
+    print(res.verdict.line())
+    return EXIT_ABORTED if res.verdict.aborted else 0
+
+
+def _print_effects(effects) -> None:
+    if not effects:
+        return
+    print("  injected fault                       peak [urad]  recovered after [s]  drive 0 after [ms]  what the rig did")
+    for e in effects:
+        rec = "to the end" if e.end_s is None else ("never" if e.recovery_s is None else f"{e.recovery_s:.3f}")
+        dz = "-" if e.drive_zero_ms is None else f"{e.drive_zero_ms:.1f}"
+        print(f"  {e.label:36} {_fmt(e.peak_urad)}  {rec:>19}  {dz:>18}  {', '.join(e.actions) or '-'}")
 
 
 def _live_view(args: argparse.Namespace, cfg: TrialConfig):
@@ -248,6 +269,10 @@ def _add_trial_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", choices=("synthetic", "ideal"), help="virtual camera backend (default synthetic)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any config key, dotted (e.g. bench.frame_jitter_s=0.001); repeatable")
+    p.add_argument("--fault", action="append", metavar="KIND@T[:DUR][,K=V]",
+                   help="inject a fault on the simulated clock at T s for DUR s (none: to the end), e.g. "
+                        "frame_drop@3:0.5,p=0.3 or can_busoff@2:100ms,node=servo; repeatable, replaces the config "
+                        "file's faults; the kinds are listed below")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -257,10 +282,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     from rig.cli.common import add_live_options
+    from rig.core.faultplan import kinds_help
+    from rig.runners.verdict import CUT_ABORT_S, EXIT_ABORTED
 
     p = sub.add_parser("trial", help="run one virtual trial (in-process, simulated time) and log it to MCAP",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
                        description="Run the whole loop (target -> bench -> camera -> centroid -> controller -> "
-                                   "velocity loop -> bench) on a simulated clock and log every message to MCAP.")
+                                   "velocity loop -> bench) on a simulated clock and log every message to MCAP.",
+                       epilog="fault kinds (--fault KIND@T[:DURATION][,KEY=VALUE...], times in s, ms or us):\n  "
+                              + kinds_help().replace("\n", "\n  ")
+                              + "\n\nverdict: the last line of the output. A trial is aborted when a node reports a "
+                                "FATAL fault\n(the bench's limit switch: the mirror reached bench.safe_angle; an e-stop), "
+                                f"when the drive at\nthe motor has been cut for {CUT_ABORT_S:g} s without a break, or when a "
+                                "node raises.\n\nexit status: 0 completed (faults ridden through are listed with their "
+                                f"effect), 2 a user\nmistake (nothing run), {EXIT_ABORTED} aborted (the last line names "
+                                "what, where, when and the\nactive faults).")
     _add_trial_options(p)
     p.add_argument("--out", default="trial.mcap", metavar="FILE", help="MCAP output (default trial.mcap)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")

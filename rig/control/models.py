@@ -15,7 +15,8 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -118,3 +119,55 @@ def _closed_loop_stable(ctrl: DiscreteSS, plant: DiscreteSS) -> bool:
     lam = np.linalg.eigvals(M)
     rest = np.delete(lam, np.argmin(np.abs(lam - 1.0)))
     return bool(np.max(np.abs(rest)) < 1.0 - 1e-9)
+
+
+@dataclass(frozen=True)
+class RateObserver:
+    """A state observer of the tracking mirror (26) at a servo's rate: the gyro rate the drive
+    should produce, corrected by the measurement (current-estimator form). Its innovation (measured
+    minus predicted rate) is near zero while the gyro and the motor behave like the model, and
+    grows when either does not (a stuck or biased gyro, a drive that does not reach the coils, a
+    mirror at its stop). Gains place the estimator's poles at ``bandwidth_hz``, so it forgets a
+    wrong initial state within a few 1/bandwidth.
+
+    ``step(x, u, y)`` advances the estimate ``x`` (a 3-list, in place) over one period of drive
+    ``u``, corrects it with the measured rate ``y`` and returns the innovation; it is generated
+    with the coefficients unrolled (rig.control.lti), as it runs every servo cycle on both axes."""
+
+    A: tuple
+    B: tuple
+    C: tuple
+    L: tuple
+    step: Callable[[list, float, float], float] = field(repr=False, compare=False)
+
+    @staticmethod
+    @functools.lru_cache(maxsize=16)
+    def design(dt: float, bandwidth_hz: float = 20.0) -> "RateObserver":
+        from scipy.signal import place_poles
+
+        A, B, _, C_rate = tracking_mirror_ss()
+        d = DiscreteSS.from_continuous_ss(A, B, C_rate, np.zeros((1, 1)), dt, "zoh")
+        w = 2 * np.pi * bandwidth_hz
+        poles = np.exp(-dt * w * np.array([1.0, 1.1, 1.2]))
+        # Current estimator: e+ = (A - L C A) e, placed as the dual of (A^T, (C A)^T).
+        L = place_poles(d.A.T, (d.C @ d.A).T, poles).gain_matrix.T
+        Ad = tuple(tuple(float(v) for v in row) for row in d.A)
+        Bd = tuple(float(v) for v in d.B[:, 0])
+        Cd = tuple(float(v) for v in d.C[0])
+        Ld = tuple(float(v) for v in L[:, 0])
+        return RateObserver(Ad, Bd, Cd, Ld, _compile_observer(Ad, Bd, Cd, Ld))
+
+
+def _compile_observer(A: tuple, B: tuple, C: tuple, L: tuple) -> Callable[[list, float, float], float]:
+    n = len(A)
+    lines = ["def step(x, u, y):"]
+    for i in range(n):
+        terms = [f"{A[i][j]!r}*x[{j}]" for j in range(n) if A[i][j] != 0.0] + ([f"{B[i]!r}*u"] if B[i] else [])
+        lines.append(f"    p{i} = {' + '.join(terms) or '0.0'}")
+    lines.append(f"    innov = y - ({' + '.join(f'{C[i]!r}*p{i}' for i in range(n) if C[i] != 0.0) or '0.0'})")
+    for i in range(n):
+        lines.append(f"    x[{i}] = p{i} + {L[i]!r}*innov")
+    lines.append("    return innov")
+    ns: dict = {}
+    exec(compile("\n".join(lines) + "\n", "<RateObserver>", "exec"), ns)  # noqa: S102 - float literals only
+    return ns["step"]

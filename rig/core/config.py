@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from rig.core.faultplan import FaultPlanError, FaultSpec, parse_faults
+
 CONTROLLERS = ("dual", "sp", "sp_tp", "sp_vff", "dccc")
 CONTROLLER_ALIASES = {"dual-loop": "dual", "dual_loop": "dual", "sp+tp": "sp_tp", "sp-tp": "sp_tp",
                       "sp+vff": "sp_vff", "sp-vff": "sp_vff"}
@@ -26,6 +28,12 @@ CONTROLLER_ALIASES = {"dual-loop": "dual", "dual_loop": "dual", "sp+tp": "sp_tp"
 
 class ConfigError(ValueError):
     """A user mistake in the configuration (one line, names the key)."""
+
+
+# The virtual bench's physical range, its datasheet: no setting, sender or waveform goes beyond it.
+MIRROR_STOP_RAD = 0.05       # the tracking mirror's mechanical stops (+-): it cannot move further
+AMPLIFIER_MAX_DRIVE = 10.0   # the motor amplifier's output limit (the DBC's nominal +-10)
+GYRO_RANGE = 8.0             # rad/s: the gyro's measuring range (the GyroRate frame carries +-8.3)
 
 
 @dataclass(frozen=True)
@@ -62,12 +70,19 @@ class ControllerConfig:
     cp: float | None = None              # C_p (= k), 1/s
     ff_T_s: float | None = None          # T of F = 1/(1 + T s), s
     velocity_limit: float = 0.5          # rad/s, clamp on the velocity command
-    frame_timeout_frames: float = 10.0   # no usable frame for this long: stop correcting (e = 0, no prediction)
+    # No usable frame for this long (in frame periods): the target is lost, the command ramps to zero
+    # over lost_ramp_s and the next usable frame re-acquires (predictor and model history reset).
+    # None: 1.75 frames (one missing frame is coasted through), longer with bench.frame_jitter_s.
+    frame_timeout_frames: float | None = None
+    lost_ramp_s: float = 0.01
+    # A frame older than this (now - its exposure stamp) is rejected, not acted on. None: the
+    # expected delay (bench.frame_delay_s + exposure/2 + 4 jitter std) plus one frame period.
+    max_frame_age_s: float | None = None
+    max_frame_lead_s: float = 0.002      # a frame stamped further ahead of now is rejected (a bad clock)
     # Where the frame delay comes from: "model" = tau_m (the paper's Smith predictor, and what its
     # mismatch study varies), "stamp" = measured per frame from the frame's exposure stamp (needs
     # the camera's clock: same host, or PTP/NTP), robust to delivery jitter across processes.
     delay_source: str = "model"
-    home_gain: float = 2.0               # 1/s: return to home (0) while the target is lost
     max_delay_s: float = 0.5             # stamp mode: longest delay the model history covers
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
 
@@ -117,6 +132,13 @@ class BenchConfig:
     gyro_bias: float = 0.0               # rad/s
     gyro_lsb: float = 0.0                # rad/s quantisation step (0: none)
     target_bandwidth_hz: float = 250.0
+    # The motor driver (its own safety, whatever the servo sends): a command watchdog (no valid
+    # MotorCommand frame for drive_timeout_s: coils off until re-armed by a zero-drive frame), a drive
+    # limit, and a limit switch at safe_angle (coils off, latched: the trial aborts); the mirror's
+    # mechanical stops are at +-MIRROR_STOP_RAD.
+    drive_limit: float = AMPLIFIER_MAX_DRIVE
+    drive_timeout_s: float = 0.01
+    safe_angle: float = 0.04
     camera: CameraConfig = field(default_factory=CameraConfig)
 
 
@@ -129,8 +151,17 @@ class ServoConfig:
     drive_limit: float = 10.0            # drive units (clamp; the current limit of the motor driver)
     rate_limit: float = 0.5              # rad/s: velocity commands are clamped to this
     angle_limit: float = 0.03            # rad: no command further out once the mirror is past this
-    cmd_timeout_frames: float = 3.0      # a command older than this ramps the motor to zero
-    ramp_s: float = 0.05                 # time to ramp the velocity command to zero
+    cmd_timeout_frames: float = 2.0      # a command older than this ramps the velocity command to zero
+    ramp_s: float = 0.015                # time to ramp the velocity command to zero
+    # After the ramp (or once the controller reports the target lost) the velocity loop holds the
+    # mirror still for hold_s, then cuts the drive (the flexure returns the mirror to rest) and
+    # resets C_v; a fresh tracking command re-arms it.
+    hold_s: float = 0.5
+    gyro_timeout_s: float = 0.01         # no gyro sample for this long: drive cut, C_v reset
+    # rad/s: the gyro disagrees with the rate the drive should produce (a model observer's low-passed
+    # innovation: a stuck or biased gyro, a drive that does not reach the coils) by more than this:
+    # drive cut until they agree again. 0: no check.
+    rate_residual_limit: float = 0.07
 
 
 @dataclass(frozen=True)
@@ -211,6 +242,9 @@ class TrialConfig:
     waveform: WaveformConfig = field(default_factory=WaveformConfig)
     log: LogConfig = field(default_factory=LogConfig)
     services: ServicesConfig = field(default_factory=ServicesConfig)
+    # Faults injected on purpose (rig.core.faultplan): tables {kind, at, duration, params} or
+    # "KIND@T[:DURATION][,KEY=VALUE]" strings; none in a normal trial.
+    faults: tuple[FaultSpec, ...] = ()
 
 
 # ----------------------------------------------------------------------------- loading
@@ -337,7 +371,24 @@ def _normalised(obj: Any) -> Any:
     return obj
 
 
+def frame_bounds(c: ControllerConfig, b: BenchConfig) -> tuple[float, float]:
+    """(frame timeout in frame periods, the oldest frame acted on in s) of a controller on a bench:
+    the configured values, or the automatic ones (left None in the config, so that a config whose
+    bench changes, e.g. in a re-simulation, gets bounds that follow it)."""
+    frame_s = 1.0 / b.frame_rate_hz
+    # Coast through one missing frame; a late frame (jitter) is not a lost one.
+    timeout = c.frame_timeout_frames if c.frame_timeout_frames is not None else 1.75 + 4 * b.frame_jitter_s / frame_s
+    expected_delay = b.frame_delay_s + b.exposure_s / 2 + 4 * b.frame_jitter_s
+    max_age = c.max_frame_age_s if c.max_frame_age_s is not None else expected_delay + frame_s
+    return timeout, max_age
+
+
 def _coerce(hint: Any, value: Any, key: str) -> Any:
+    if hint == tuple[FaultSpec, ...]:
+        try:
+            return parse_faults(value)
+        except FaultPlanError as exc:
+            raise ConfigError(f"{key}: {exc}") from None
     if dataclasses.is_dataclass(hint):
         return build(hint, value, key + ".")
     args = typing.get_args(hint)
@@ -385,13 +436,14 @@ def _validate(obj: Any, where: str) -> None:
     if isinstance(obj, ControllerConfig):
         if obj.kind not in CONTROLLERS:
             raise ConfigError(f"unknown controller {obj.kind!r} (valid: {', '.join(CONTROLLERS)})")
-        _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit", "frame_timeout_frames")
-        _at_most(obj, where, tau_m_s=1.0, max_delay_s=2.0)
-        if obj.frame_timeout_frames <= 1.0:
+        _positive(obj, where, "rate_hz", "tau_m_s", "cp", "ff_T_s", "velocity_limit", "frame_timeout_frames",
+                  "lost_ramp_s", "max_frame_age_s", "max_frame_lead_s")
+        _at_most(obj, where, tau_m_s=1.0, max_delay_s=2.0, velocity_limit=GYRO_RANGE, max_frame_age_s=2.0,
+                 lost_ramp_s=1.0)
+        if obj.frame_timeout_frames is not None and obj.frame_timeout_frames <= 1.0:
             raise ConfigError(f"{where}frame_timeout_frames must be > 1 (a frame is expected every frame), "
                               f"got {obj.frame_timeout_frames:g}")
         _positive(obj, where, "delay_uncertainty", "max_delay_s")
-        _positive(obj, where, "home_gain", allow_zero=True)
         if obj.delay_source not in ("model", "stamp"):
             raise ConfigError(f"{where}delay_source must be 'model' or 'stamp', got {obj.delay_source!r}")
     elif isinstance(obj, KalmanConfig):
@@ -410,9 +462,16 @@ def _validate(obj: Any, where: str) -> None:
         _at_most(obj, where, frame_delay_s=1.0, frame_jitter_s=0.1)
         if obj.exposure_s >= 1.0 / obj.frame_rate_hz:
             raise ConfigError(f"{where}exposure_s ({obj.exposure_s:g}) must be shorter than a frame")
+        _positive(obj, where, "drive_limit", "drive_timeout_s", "safe_angle")
+        _at_most(obj, where, drive_limit=AMPLIFIER_MAX_DRIVE, drive_timeout_s=1.0)
+        if obj.safe_angle >= MIRROR_STOP_RAD:
+            raise ConfigError(f"{where}safe_angle ({obj.safe_angle:g} rad) must be inside the mirror's mechanical "
+                              f"stops (+-{MIRROR_STOP_RAD:g} rad)")
     elif isinstance(obj, ServoConfig):
         _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s",
-                  "rate_limit", "angle_limit")
+                  "rate_limit", "angle_limit", "gyro_timeout_s")
+        _positive(obj, where, "hold_s", "rate_residual_limit", allow_zero=True)
+        _at_most(obj, where, rate_limit=GYRO_RANGE, gyro_timeout_s=1.0, hold_s=60.0)
     elif isinstance(obj, ServicesConfig):
         if obj.clock not in ("bench", "wall"):
             raise ConfigError(f"unknown services.clock {obj.clock!r} (valid: bench = the virtual bench's time, "
@@ -443,6 +502,8 @@ def _validate(obj: Any, where: str) -> None:
         if obj.settle_s >= obj.duration_s:
             raise ConfigError(f"settle_s ({obj.settle_s:g}) must be shorter than duration_s ({obj.duration_s:g})")
         _check_rates(obj)
+        _check_range(obj)
+        _check_faults(obj)
 
 
 def _ratio(a: float, b: float, what: str) -> int:
@@ -460,6 +521,26 @@ def _at_most(obj: Any, where: str, **bounds: float) -> None:
             raise ConfigError(f"{where}{name} must be <= {hi:g}, got {v:g}")
 
 
+def _check_range(cfg: TrialConfig) -> None:
+    """Limits that hand the bench more than it has are refused (the waveform: rig.nodes.design)."""
+    b, s = cfg.bench, cfg.servo
+    if s.drive_limit > b.drive_limit:
+        raise ConfigError(f"servo.drive_limit ({s.drive_limit:g}) exceeds the motor driver's limit bench.drive_limit "
+                          f"({b.drive_limit:g}; the amplifier's is {AMPLIFIER_MAX_DRIVE:g})")
+    if s.angle_limit >= b.safe_angle:
+        raise ConfigError(f"servo.angle_limit ({s.angle_limit:g} rad) must be inside the bench's limit switch "
+                          f"bench.safe_angle ({b.safe_angle:g} rad)")
+
+
+def _check_faults(cfg: TrialConfig) -> None:
+    for i, f in enumerate(cfg.faults):
+        where = f"faults[{i}] ({f.label})"
+        if f.at >= cfg.duration_s:
+            raise ConfigError(f"{where} starts at {f.at:g} s, not before the trial ends ({cfg.duration_s:g} s)")
+        if f.kind == "stall" and f["node"] == "camera" and cfg.bench.camera.backend != "synthetic":
+            raise ConfigError(f"{where}: the ideal camera has no camera node to stall (use frame_drop)")
+
+
 def _check_rates(cfg: TrialConfig) -> None:
     b, c, s = cfg.bench, cfg.controller, cfg.servo
     if c.delay_source == "stamp" and b.frame_delay_s + b.exposure_s / 2 + 4 * b.frame_jitter_s > c.max_delay_s:
@@ -468,6 +549,9 @@ def _check_rates(cfg: TrialConfig) -> None:
     if s.cmd_timeout_frames / b.frame_rate_hz <= 2.0 / c.rate_hz:
         raise ConfigError(f"servo.cmd_timeout_frames ({s.cmd_timeout_frames:g} frames) must be longer than two "
                           f"controller periods")
+    for what, timeout in (("bench.drive_timeout_s", b.drive_timeout_s), ("servo.gyro_timeout_s", s.gyro_timeout_s)):
+        if timeout <= 2.0 / s.rate_hz:
+            raise ConfigError(f"{what} ({timeout:g} s) must be longer than two servo periods")
     _ratio(b.physics_rate_hz, s.rate_hz, "bench.physics_rate_hz / servo.rate_hz")
     _ratio(s.rate_hz, b.frame_rate_hz, "servo.rate_hz / bench.frame_rate_hz")
     _ratio(b.physics_rate_hz, c.rate_hz, "bench.physics_rate_hz / controller.rate_hz")
@@ -482,7 +566,7 @@ def as_dict(cfg: Any) -> dict:
 
 # Top-level keys that do not change the closed loop (its ETF): the stimulus, how long, which noise
 # draw, what is logged, which rig. Trials that differ only in these share one loop.
-NOT_THE_LOOP = ("waveform", "duration_s", "settle_s", "seed", "log", "rig_id")
+NOT_THE_LOOP = ("waveform", "duration_s", "settle_s", "seed", "log", "rig_id", "faults")
 
 
 def loop_part(config: Mapping | None) -> dict:
@@ -506,15 +590,22 @@ def to_toml(cfg: Any) -> str:
             return "[" + ", ".join(scalar(x) for x in v) + "]"
         raise ConfigError(f"cannot write {v!r} to TOML")
 
-    def table(prefix: str, d: Mapping) -> None:
-        plain = {k: v for k, v in d.items() if not isinstance(v, Mapping) and v is not None}
+    def tables(v: Any) -> bool:
+        return isinstance(v, (list, tuple)) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+    def table(prefix: str, d: Mapping, array: bool = False) -> None:
+        plain = {k: v for k, v in d.items() if not isinstance(v, Mapping) and not tables(v) and v is not None}
         nested = {k: v for k, v in d.items() if isinstance(v, Mapping)}
         if prefix:
-            lines.append(f"[{prefix}]")
+            lines.append(f"[[{prefix}]]" if array else f"[{prefix}]")
         for k, v in plain.items():
             lines.append(f"{k} = {scalar(v)}")
         for k, v in nested.items():
             table(f"{prefix}.{k}" if prefix else k, v)
+        for k, v in d.items():
+            if tables(v):   # an array of tables ([[faults]])
+                for item in v:
+                    table(f"{prefix}.{k}" if prefix else k, item, array=True)
 
     table("", data)
     return "\n".join(lines) + "\n"

@@ -41,7 +41,15 @@ class FaultCounter:
             outs.append(f)
 
     def summary(self, t_ns: int) -> list[Out]:
-        return [self._msg(t_ns, code, f"{n} in total", m.Severity.INFO) for code, n in sorted(self.counts.items())]
+        return [self._msg(t_ns, code, f"{n}{_SUMMARY}", m.Severity.INFO) for code, n in sorted(self.counts.items())]
+
+
+_SUMMARY = " in total"
+
+
+def is_summary(fault) -> bool:
+    """A node's final count of a code (:meth:`FaultCounter.summary`), not the code firing."""
+    return fault.severity == m.Severity.INFO and fault.text.endswith(_SUMMARY)
 
 
 def _is_power_of_ten(n: int) -> bool:

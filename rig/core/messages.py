@@ -57,9 +57,26 @@ class SpotStatus(enum.IntEnum):
 
 class EventKind(enum.IntEnum):
     TRIAL_START = 0
-    TRIAL_STOP = 1
+    TRIAL_STOP = 1      # json: the trial's verdict (rig.runners.verdict)
     INFO = 2
     WARNING = 3
+    FAULT_START = 4     # an injected fault begins (json: the fault, rig.core.faultplan)
+    FAULT_END = 5       # ... and ends
+
+
+class CommandState(enum.IntEnum):
+    """What a velocity command is worth (the controller's state when it computed it)."""
+
+    TRACKING = 0        # from fresh frames (or coasting through one missing frame)
+    LOST = 1            # no usable frame within the timeout: ramped to zero, the servo holds, then cuts
+
+
+class DriveState(enum.IntEnum):
+    """The servo's drive: driving, or cut (zero drive, C_v at rest) for a reason."""
+
+    DRIVING = 0
+    CUT = 1         # the servo cannot drive (gyro, motor driver, e-stop, a gap): the loop is open
+    STANDBY = 2     # no tracking command for the hold time: the next tracking command re-arms it
 
 
 class Severity(enum.IntEnum):
@@ -85,6 +102,10 @@ GYRO_SIGNALS = ("rate_x", "rate_y")
 MOTOR_SIGNALS = ("drive_x", "drive_y", "vcmd_x", "vcmd_y")
 TARGET_SIGNALS = ("x", "y")
 TRUTH_SIGNALS = ("target_x", "target_y", "mirror_x", "mirror_y")
+# The drive the motor driver applied to the coils over the tick that ends at the sample (after its
+# command watchdog, its drive limit and the limit switch): what the motor did, whoever commanded it.
+# Optional signals: logs written before they existed lack them (their arrays are empty).
+TRUTH_OPTIONAL = ("drive_x", "drive_y")
 TELEMETRY_SIGNALS = (
     "u_x", "u_y",            # velocity command sent (rad/s)
     "ym_x", "ym_y",          # Smith-predictor model output y_m = (1/s) u (rad)
@@ -119,12 +140,13 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         ("vy", 3, _DOUBLE, _ONE, None),
         ("frame_seq", 4, _UINT64, _ONE, None),    # the latest frame this command used
         ("frame_available_ns", 5, _INT64, _ONE, None),  # when that frame reached the camera node
+        ("state", 6, _ENUM, _ONE, ".rig.CommandState"),   # unset (TRACKING) in a healthy loop
     ],
     "GyroRateBlock": _block(*GYRO_SIGNALS),
     "MotorCommandBlock": _block(*MOTOR_SIGNALS),
     "TargetSetpointBlock": _block(*TARGET_SIGNALS),
     "ControllerTelemetryBlock": _block(*TELEMETRY_SIGNALS),
-    "BenchTruthBlock": _block(*TRUTH_SIGNALS),
+    "BenchTruthBlock": _block(*TRUTH_SIGNALS, *TRUTH_OPTIONAL),
     "TrialEvent": [
         _hdr(),
         ("kind", 2, _ENUM, _ONE, ".rig.EventKind"),
@@ -169,6 +191,11 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         ("x", 2, _DOUBLE, _ONE, None),
         ("y", 3, _DOUBLE, _ONE, None),
     ],
+    "ServoState": [                               # on change only: a healthy loop sends none
+        _hdr(),
+        ("state", 2, _ENUM, _ONE, ".rig.DriveState"),
+        ("reason", 3, _STRING, _ONE, None),       # why the drive is cut
+    ],
     "Fault": [
         _hdr(),
         ("code", 2, _STRING, _ONE, None),         # machine-readable, e.g. "velocity_cmd_nan"
@@ -198,7 +225,8 @@ _RAW_IMAGE: list[tuple] = [
     ("available_ns", 106, _INT64, _ONE, None),
 ]
 
-_ENUMS = {"SpotStatus": SpotStatus, "EventKind": EventKind, "Severity": Severity}
+_ENUMS = {"SpotStatus": SpotStatus, "EventKind": EventKind, "Severity": Severity, "CommandState": CommandState,
+          "DriveState": DriveState}
 
 
 def _message_proto(name: str, fields: Iterable[tuple]) -> descriptor_pb2.DescriptorProto:
@@ -248,6 +276,7 @@ ControllerTelemetryBlock = _cls("rig.ControllerTelemetryBlock")
 BenchTruthBlock = _cls("rig.BenchTruthBlock")
 TrialEvent = _cls("rig.TrialEvent")
 Fault = _cls("rig.Fault")
+ServoState = _cls("rig.ServoState")
 ServiceStatus = _cls("rig.ServiceStatus")
 BenchClock = _cls("rig.BenchClock")
 PlotSample = _cls("rig.PlotSample")
@@ -256,6 +285,7 @@ CameraFrame = _cls("foxglove.RawImage")
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     BoresightError, VelocityCommand, GyroRateBlock, MotorCommandBlock, TargetSetpointBlock,
     ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus, BenchClock, PlotSample,
+    ServoState,
 )
 _BY_NAME = {cls.DESCRIPTOR.full_name: cls for cls in MESSAGE_TYPES}
 
@@ -266,6 +296,8 @@ BLOCK_SIGNALS: dict[str, tuple[str, ...]] = {
     "rig.ControllerTelemetryBlock": TELEMETRY_SIGNALS,
     "rig.BenchTruthBlock": TRUTH_SIGNALS,
 }
+# Signals a block may lack (empty arrays: a log from before they existed); when present, as long as the rest.
+BLOCK_OPTIONAL: dict[str, tuple[str, ...]] = {"rig.BenchTruthBlock": TRUTH_OPTIONAL}
 
 
 class DecodeError(ValueError):
@@ -325,9 +357,14 @@ def decode(cls_or_name: type[Message] | str, data: bytes | bytearray | memoryvie
 
 
 def _check_block(msg: Message) -> None:
-    lengths = {len(getattr(msg, s)) for s in BLOCK_SIGNALS[schema_name(msg)]}
+    name = schema_name(msg)
+    lengths = {len(getattr(msg, s)) for s in BLOCK_SIGNALS[name]}
     if len(lengths) != 1:
-        raise DecodeError(f"malformed {schema_name(msg)}: signal arrays of unequal length {sorted(lengths)}")
+        raise DecodeError(f"malformed {name}: signal arrays of unequal length {sorted(lengths)}")
+    n = next(iter(lengths))
+    for s in BLOCK_OPTIONAL.get(name, ()):
+        if len(getattr(msg, s)) not in (0, n):
+            raise DecodeError(f"malformed {name}: optional signal {s} has {len(getattr(msg, s))} samples, not {n}")
     if msg.dt_ns <= 0:
         raise DecodeError(f"malformed {schema_name(msg)}: dt_ns={msg.dt_ns}")
 
@@ -347,7 +384,8 @@ class BlockBuilder:
     seq: int = 0
 
     def __post_init__(self) -> None:
-        self.signals = BLOCK_SIGNALS[schema_name(self.cls)]
+        name = schema_name(self.cls)
+        self.signals = BLOCK_SIGNALS[name] + BLOCK_OPTIONAL.get(name, ())   # a producer fills them all
         self._rows: list[tuple[float, ...]] = []   # one tuple per sample: one append per add()
         self._t0 = 0
 

@@ -36,6 +36,7 @@ VELOCITY_CMD = Topic("controller/velocity_cmd", m.VelocityCommand, "velocity com
 TELEMETRY = Topic("controller/telemetry", m.ControllerTelemetryBlock, "controller internals, blocks")
 GYRO = Topic("servo/gyro", m.GyroRateBlock, "gyro rate the velocity loop used, blocks")
 MOTOR = Topic("servo/motor", m.MotorCommandBlock, "motor drive and velocity command, blocks")
+SERVO_STATE = Topic("servo/state", m.ServoState, "the servo's drive on change: cut (and why) or driving again")
 TARGET = Topic("target/setpoint", m.TargetSetpointBlock, "commanded target trajectory, blocks")
 TRUTH = Topic("bench/truth", m.BenchTruthBlock, "true target and mirror angles (virtual bench only)")
 EVENTS = Topic("trial/events", m.TrialEvent, "trial start/stop and notes")
@@ -50,6 +51,8 @@ LINK_GYRO = Topic("link/gyro", None, "bench -> servo: (rate_x, rate_y) measured 
 LINK_DRIVE = Topic("link/drive", None, "servo -> bench: (drive_x, drive_y)")
 LINK_TARGET = Topic("link/target", None, "target -> bench: a TargetSetpointBlock for the target-mirror driver")
 LINK_FRAME = Topic("link/frame", None, "camera driver -> camera node: a RawFrame (image and timing)")
+LINK_MOTOR = Topic("link/motor_status", None, "motor driver -> servo: its state on change (Status_MotorDriver "
+                   "0x702): 0 following, else a MotorState code (rig.nodes.motor)")
 
 # Per-sample scalar channels derived from the blocks where messages are logged (rig/logs/plot.py):
 # in the MCAP and the live view only, never on the wire (the blocks are the data).
@@ -60,7 +63,7 @@ PLOT_PREDICTION = Topic("plot/prediction", m.PlotSample, "Kalman prediction rhat
 PLOT_DRIVE = Topic("plot/drive", m.PlotSample, "motor drive per axis (drive units)")
 PLOT = (PLOT_ERROR, PLOT_TARGET, PLOT_MIRROR, PLOT_PREDICTION, PLOT_DRIVE)
 
-ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS)
+ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS, SERVO_STATE)
 BY_NAME = {t.name: t for t in ALL}
 # Topics that exist on the wire of a distributed rig only (the in-process trial has no services).
 WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP, CLOCK)

@@ -9,16 +9,25 @@ stamped at mid-exposure and delivered ``frame_delay_s`` (+ optional Gaussian jit
 either as a rendered 640x480 mono8 image (``camera.backend = "synthetic"``, for the camera
 node's centroiding) or as the exact boresight error (``"ideal"``, no pixels and no noise:
 what the ETF checks use so that they see the loop and not the sensor).
+
+The drive reaches the mirror through the motor driver (:mod:`rig.nodes.motor`: command watchdog,
+drive limit, limit switch), and the mirror cannot pass its mechanical stops (+-MIRROR_STOP_RAD:
+an inelastic stop, the angle held and the rate outwards zeroed). ``occluded`` blocks the spot
+(frames of background only: spot-loss faults, rig.nodes.inject). The truth channel records the
+drive the motor applied, so a log alone shows what the motor did.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from rig.control.lti import DiscreteSS, FloatStepper, _compile_output
 from rig.control.models import discretize_plant, target_mirror_ss
 from rig.core import messages as m
-from rig.core.config import BenchConfig, LogConfig
+from rig.core.config import MIRROR_STOP_RAD, BenchConfig, LogConfig
+from rig.core.faults import FaultCounter
 from rig.core.frames import RawFrame
 from rig.core.node import Out
 from rig.core.topics import (
@@ -29,6 +38,7 @@ from rig.core.topics import (
     LINK_TARGET,
     TRUTH,
 )
+from rig.nodes.motor import MotorDriver
 from rig.vision.optics import Optics
 from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
@@ -65,7 +75,12 @@ class Bench:
                 width=cam.width, height=cam.height, spot_sigma_px=cam.spot_sigma_px, spot_peak=cam.spot_peak,
                 background=cam.background, read_noise_sigma=cam.read_noise_sigma, shot_noise=cam.shot_noise),
                 rng)
-        self.drive = (0.0, 0.0)
+        self.faults = FaultCounter(source)
+        self.motor = MotorDriver(cfg, self.faults)
+        self.drive = (0.0, 0.0)           # applied by the motor driver over the last tick
+        self.occluded = False             # the spot is blocked (frames show no spot)
+        self._at_stop = False
+        self._setpoints_stale = False
         self.target_cmd = (0.0, 0.0)
         self._setpoints = None            # the target-mirror driver's sample buffer (last block)
         self._noisy_gyro = bool(cfg.gyro_noise or cfg.gyro_bias or cfg.gyro_lsb)
@@ -78,10 +93,30 @@ class Bench:
         self.truth = m.BlockBuilder(m.BenchTruthBlock, source, self.period_ns, block)
 
     # -- physics ------------------------------------------------------------------------
-    def _advance(self) -> None:
+    def _advance(self, t_ns: int, outs: list[Out]) -> None:
         for a in range(2):
             self.plant[a].advance(self.drive[a])
             self.target[a].advance(self.target_cmd[a])
+        self._stops(t_ns, outs)
+
+    def _stops(self, t_ns: int, outs: list[Out]) -> None:
+        """The mechanical stops: the mirror's angle (state 1 of eq. 26's [lag, angle, rate]) goes no
+        further; its rate outwards is lost in the stop (inelastic)."""
+        px, py = self.plant
+        stop = MIRROR_STOP_RAD
+        if -stop <= px.x[1] <= stop and -stop <= py.x[1] <= stop and not self._at_stop:
+            return                                    # the usual case: nowhere near
+        hit = False
+        for plant in (px, py):
+            x = plant.x
+            if x[1] > stop or x[1] < -stop:
+                side = stop if x[1] > 0 else -stop
+                plant.x = [x[0], side, 0.0 if x[2] * side > 0 else x[2]]
+                hit = True
+        if hit and not self._at_stop:
+            self.faults.report(outs, t_ns, "mechanical_stop", f"mirror at its mechanical stop "
+                               f"(+-{MIRROR_STOP_RAD * 1e3:g} mrad)", m.Severity.ERROR)
+        self._at_stop = hit
 
     def _angles(self) -> tuple[float, float, float, float, float, float]:
         """(target_x, target_y, mirror_x, mirror_y, rate_x, rate_y) now."""
@@ -102,11 +137,10 @@ class Bench:
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         # The drive the servo computed at t - dt acts over [t - dt, t] (ZOH, no extra delay); the
         # target setpoint of t - dt is held over the same tick, and the new one read afterwards.
-        drive = inbox[_DRIVE]
-        if drive:
-            self.drive = drive[-1]
+        outs: list[Out] = []
+        self.drive = self.motor.applied(t_ns, inbox[_DRIVE], outs)
         if self._started:
-            self._advance()
+            self._advance(t_ns, outs)
         self._started = True
         for sp in inbox[_TARGET]:
             if isinstance(sp, tuple):      # a single setpoint (a CAN frame): held until the next one
@@ -119,12 +153,23 @@ class Bench:
             i = (t_ns - t0) // dts
             if 0 <= i < len(xs):           # past the end of the buffer: hold the last setpoint
                 self.target_cmd = (xs[i], ys[i])
+                if self._setpoints_stale:
+                    self._setpoints_stale = False
+                    self.faults.report(outs, t_ns, "target_setpoints_resumed", "target setpoints again",
+                                       m.Severity.INFO)
+            elif i >= len(xs) and not self._setpoints_stale:
+                self._setpoints_stale = True
+                self.faults.report(outs, t_ns, "target_setpoints_stale", "target-mirror buffer ran dry: "
+                                   "holding the last setpoint")
         tx, ty, yx, yy, wx, wy = self._angles()
+        self.motor.check_angle(t_ns, yx, yy, outs)
         if self._noisy_gyro:
-            outs = [Out(_GYRO, (self._gyro(wx), self._gyro(wy)))]
+            outs.append(Out(_GYRO, (self._gyro(wx), self._gyro(wy))))
         else:
-            outs = [Out(_GYRO, (wx, wy))]
-        block = self.truth.add(t_ns, tx, ty, yx, yy)
+            outs.append(Out(_GYRO, (wx, wy)))
+        # Recorded with the angles it produced: the drive applied over the tick that ends now.
+        dx, dy = self.drive
+        block = self.truth.add(t_ns, tx, ty, yx, yy, dx, dy)
         if block is not None:
             outs.append(Out(TRUTH.name, block))
         self._expose(t_ns, tx - yx, ty - yy, outs)
@@ -153,13 +198,21 @@ class Bench:
         available = -(-deliver // self.period_ns) * self.period_ns
         self.last_frame = (seq, available)
         if self.camera is None:
-            cx, cy = self.optics.to_px(ex, ey)
-            msg = m.BoresightError(header=m.header(stamp, seq, self.source + ".ideal_camera"), ex=ex, ey=ey,
-                                   cx=cx, cy=cy, status=int(m.SpotStatus.OK), frame_seq=seq, available_ns=deliver)
+            if self.occluded:
+                msg = m.BoresightError(header=m.header(stamp, seq, self.source + ".ideal_camera"), ex=math.nan,
+                                       ey=math.nan, cx=math.nan, cy=math.nan, status=int(m.SpotStatus.NO_SPOT),
+                                       frame_seq=seq, available_ns=deliver)
+            else:
+                cx, cy = self.optics.to_px(ex, ey)
+                msg = m.BoresightError(header=m.header(stamp, seq, self.source + ".ideal_camera"), ex=ex, ey=ey,
+                                       cx=cx, cy=cy, status=int(m.SpotStatus.OK), frame_seq=seq, available_ns=deliver)
             outs.append(Out(BORESIGHT.name, msg, deliver))
         else:
-            cx, cy = self.optics.to_px(ex, ey)
-            image = self.camera.render(cx, cy)
+            if self.occluded:
+                image = self.camera.render_blank()
+            else:
+                cx, cy = self.optics.to_px(ex, ey)
+                image = self.camera.render(cx, cy)
             outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, image, available), deliver))
 
     def delivery_horizon(self, t_ns: int) -> int:
@@ -175,4 +228,4 @@ class Bench:
 
     def finish(self, t_ns: int) -> list[Out]:
         block = self.truth.flush()
-        return [Out(TRUTH.name, block)] if block is not None else []
+        return ([Out(TRUTH.name, block)] if block is not None else []) + self.faults.summary(t_ns)

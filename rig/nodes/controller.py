@@ -20,6 +20,17 @@ Per control tick (rate independent of the camera's; the CCD error is held betwee
   dccc      Q r (predicted)  Kalman velocity predicted to now
   ========  ===============  ================================
 
+Safety: a frame older than ``max_frame_age_s`` (now - its exposure stamp) or stamped more than
+``max_frame_lead_s`` ahead of now is rejected (counted), never acted on. With no usable frame for
+``frame_timeout_frames`` frame periods the target is lost: the command ramps to zero over
+``lost_ramp_s`` and is marked LOST (the servo holds the mirror, then cuts the drive); the next
+usable frame re-acquires: the Kalman predictor, the feedforward filter and the Smith predictor's
+model history start afresh from it, instead of adding model motion from before the loss.
+When the servo announces its drive CUT (``servo/state``: the loop is open, the mirror does not
+follow the model), the controller drops its state the same way, commands zero and ignores frames
+until the servo drives again; then the next usable frame re-acquires. Without this, a controller
+that kept integrating an open loop would hand the servo a wound-up command when it resumed.
+
 This is the structure whose ETF is eq. (4) (with Q = 1 it reduces to SP, eq. 2), derived in the
 README. Derivation note: (4) follows from u = (C_p + F s) Q r - C_p y_m; the "F s Q r" term is
 the velocity of the predicted trajectory, which the filter supplies directly as its state.
@@ -34,10 +45,10 @@ from rig.control.gains import Gains, gains_of
 from rig.control.kalman import TrajectoryPredictor
 from rig.control.lti import FloatStepper
 from rig.core import messages as m
-from rig.core.config import BenchConfig, ControllerConfig, LogConfig
+from rig.core.config import BenchConfig, ControllerConfig, LogConfig, frame_bounds
 from rig.core.faults import FaultCounter
 from rig.core.node import Out
-from rig.core.topics import BORESIGHT, TELEMETRY, VELOCITY_CMD
+from rig.core.topics import BORESIGHT, SERVO_STATE, TELEMETRY, VELOCITY_CMD
 
 AXES = 2
 
@@ -46,7 +57,7 @@ class Controller:
     """The controller node (both axes). Inputs: boresight errors. Outputs: velocity commands."""
 
     name = "controller"
-    subscriptions = (BORESIGHT.name,)
+    subscriptions = (BORESIGHT.name, SERVO_STATE.name)
 
     def __init__(self, cfg: ControllerConfig, bench: BenchConfig, log: LogConfig, gains: Gains | None = None,
                  source: str = "controller") -> None:
@@ -78,8 +89,16 @@ class Controller:
         self.have_frame = False
         self.last_frame_ns = 0
         self.last_stamp_ns = -1
-        self.stale = False
-        self.stale_ns = round(cfg.frame_timeout_frames / bench.frame_rate_hz * 1e9)
+        self.stale = False                     # the target is lost (no usable frame within the timeout)
+        timeout_frames, max_age = frame_bounds(cfg, bench)
+        self.stale_ns = round(timeout_frames / bench.frame_rate_hz * 1e9)
+        self.max_age_ns = round(max_age * 1e9)
+        self.max_lead_ns = round(cfg.max_frame_lead_s * 1e9)
+        self.lost_ramp_ns = max(1, round(cfg.lost_ramp_s * 1e9))
+        self.lost_ns = 0                       # when the target was lost
+        self.u_at_loss = [0.0] * AXES          # the command then, ramped to zero from there
+        self.u_last = [0.0] * AXES
+        self.servo_cut = False                 # the servo announced its drive cut: the loop is open
         self.seq = 0
         self.faults = FaultCounter(source)
         self.saturated = False
@@ -91,6 +110,17 @@ class Controller:
         return tp.w0 * h[tp.q] + (tp.w1 * h[tp.q + 1] if tp.w1 else 0.0)
 
     def _accept(self, t_ns: int, msg, outs: list[Out]) -> None:
+        if self.servo_cut:
+            return      # the loop is open: a frame says nothing about what the command did
+        age = t_ns - msg.header.stamp_ns
+        if age > self.max_age_ns:
+            self.faults.report(outs, t_ns, "frame_too_old", f"frame {msg.frame_seq} is {age / 1e6:.1f} ms old "
+                               f"(bound {self.max_age_ns / 1e6:g} ms): rejected")
+            return
+        if -age > self.max_lead_ns:
+            self.faults.report(outs, t_ns, "frame_from_future", f"frame {msg.frame_seq} is stamped {-age / 1e6:.1f} ms "
+                               "ahead of now: rejected", m.Severity.ERROR)
+            return
         if self.have_frame and msg.header.stamp_ns <= self.last_stamp_ns:
             self.faults.report(outs, t_ns, "frame_out_of_order", f"frame {msg.frame_seq} is not newer than the last one")
             return
@@ -116,9 +146,8 @@ class Controller:
             self.delay_ns = d
             self.taps = DelayTaps.of_ns(d, self.period_ns)
         t_meas = t_ns - self.delay_ns
-        if self.stale:  # re-acquired after a loss: the filter starts afresh from this frame
-            for kf in self.kalman:
-                kf.initialised = False
+        if self.stale:
+            self._reacquire()
         for a, e in enumerate((msg.ex, msg.ey)):
             self.e_held[a] = e
             if self.cfg.uses_prediction or self.cfg.uses_feedforward:
@@ -132,21 +161,51 @@ class Controller:
             self.stale = False
             self.faults.report(outs, t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)
 
+    def _servo_state(self, t_ns: int, st, outs: list[Out]) -> None:
+        if st.state == m.DriveState.CUT:
+            if not self.servo_cut:
+                self.faults.report(outs, t_ns, "servo_cut", f"the servo cut its drive ({st.reason}): command zero, "
+                                   "re-acquiring once it drives again", m.Severity.WARNING)
+            self.servo_cut = True
+            if self.have_frame or self.stale:
+                self.stale = True
+                self.lost_ns = t_ns - self.lost_ramp_ns    # zero at once: the servo does not follow anyway
+                self.e_held = [0.0] * AXES
+        else:
+            # Driving again, or on standby waiting for a tracking command (which only a re-acquired
+            # controller sends): stale until the next usable frame, which re-acquires.
+            self.servo_cut = False
+
+    def _reacquire(self) -> None:
+        """After a loss, the next frame starts everything afresh: the predictor, the feedforward
+        and the model history (flat at the model's present value, so r = e + y_m adds no model
+        motion from before the loss)."""
+        for kf in self.kalman:
+            kf.initialised = False
+        if self.ff is not None:
+            for st in self.ff:
+                st.reset()
+        for a in range(AXES):
+            h = self.hist[a]
+            self.hist[a] = deque([self.ym[a]] * h.maxlen, maxlen=h.maxlen)
+
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
+        for st in inbox.get(SERVO_STATE.name, ()):
+            self._servo_state(t_ns, st, outs)
         for msg in inbox[BORESIGHT.name]:
             self._accept(t_ns, msg, outs)
         if self.have_frame and not self.stale and t_ns - self.last_frame_ns > self.stale_ns:
             # Target lost (or the camera stopped): a held error would be integrated without end.
-            # Stop correcting: e = 0, no prediction, no feedforward, until a frame comes back.
+            # Stop correcting: e = 0, no prediction, no feedforward; the command ramps to zero.
             self.stale = True
+            self.lost_ns = t_ns
+            self.u_at_loss = list(self.u_last)
             self.e_held = [0.0] * AXES
-            if self.ff is not None:
-                for st in self.ff:
-                    st.reset()
             self.faults.report(outs, t_ns, "frames_stale", f"no usable frame for {self.stale_ns / 1e6:.0f} ms: "
-                                   "holding the mirror", m.Severity.ERROR)
+                               f"target lost, command to zero in {self.lost_ramp_ns / 1e6:g} ms", m.Severity.ERROR)
         stale = self.stale
+        lost_scale = max(0.0, 1.0 - (t_ns - self.lost_ns) / self.lost_ramp_ns) if stale else 0.0
         cp = self.gains.cp
         limit = self.cfg.velocity_limit
         kind = self.kind
@@ -161,21 +220,18 @@ class Controller:
             kf = self.kalman[a]
             rhat = r
             vhat = ff = 0.0
-            if kind == "dual":
+            if stale:
+                # Target lost: ramp the last command to zero (the servo holds the mirror, then cuts).
+                u = self.u_at_loss[a] * lost_scale
+            elif kind == "dual":
                 u = cp * e
             else:
                 t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
-                if kind in ("sp_tp", "dccc") and kf.initialised and not stale:
+                if kind in ("sp_tp", "dccc") and kf.initialised:
                     rhat = kf.position_at(t_pred)
-                if stale:
-                    # Target lost: bring the mirror slowly back to its home (boresight 0), where the
-                    # spot is expected to reappear, instead of holding it wherever the loss left it.
-                    rhat = 0.0
-                    u = self.cfg.home_gain * (0.0 - ym)
-                else:
-                    u = cp * (rhat - ym)
+                u = cp * (rhat - ym)
                 if self.ff is not None:
-                    if kf.initialised and not stale:
+                    if kf.initialised:
                         vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
                     ff = self.ff[a].step(vhat)
                     u += ff
@@ -183,6 +239,7 @@ class Controller:
                 u = limit if u > 0 else -limit
                 clipped = True
             u_out[a] = u
+            self.u_last[a] = u
             # Model 1/s with the held command: exact integration over the tick.
             self.ym[a] = ym + u * self.dt
             self.hist[a].appendleft(self.ym[a])
@@ -193,6 +250,8 @@ class Controller:
         cmd = m.VelocityCommand(header=m.Header(stamp_ns=t_ns, seq=self.seq, source=self.source),
                                 vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq,
                                 frame_available_ns=self.frame_available_ns)
+        if stale:
+            cmd.state = m.CommandState.LOST
         self.seq += 1
         outs.append(Out(VELOCITY_CMD.name, cmd))
         # Telemetry signals are interleaved per axis in TELEMETRY_SIGNALS order (x, y pairs).

@@ -31,6 +31,7 @@ from rig.core.topics import (
     LINK_TARGET,
     MOTOR,
     RAW_FRAMES,
+    SERVO_STATE,
     TARGET,
     TELEMETRY,
     TRUTH,
@@ -76,7 +77,10 @@ def _bench(d: RigDesign, as_service: bool) -> Node:
 def _servo(d: RigDesign, as_service: bool) -> Node:
     from rig.nodes.servo import Servo
 
-    return Servo(d.cfg.servo, d.cfg.bench.frame_rate_hz, d.cfg.log, d.velocity_loop)
+    # In-process the servo hears the motor driver's state (link/motor_status); a service host has
+    # no driver link for it yet (the Status_MotorDriver frame), and the servo re-arms a tripped
+    # driver on its own after a restart, a freeze or a gyro loss (rig.nodes.servo).
+    return Servo(d.cfg.servo, d.cfg.bench.frame_rate_hz, d.cfg.log, d.velocity_loop, motor_status=not as_service)
 
 
 def _target(d: RigDesign, as_service: bool) -> Node:
@@ -117,7 +121,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
                 (TRUTH, CLOCK, RAW_FRAMES, BORESIGHT), (LINK_DRIVE, LINK_TARGET, LINK_GYRO, LINK_FRAME), can_bus=True,
                 uses=("bench", "servo.rate_hz", "log.block_s", "seed", "services")),
     ServiceSpec("servo", "gyro and motor drivers over CAN, velocity loop C_v, safety (timeout ramp, limits, e-stop)",
-                _servo, (GYRO, MOTOR), (LINK_GYRO, LINK_DRIVE), can_bus=True,
+                _servo, (GYRO, MOTOR, SERVO_STATE), (LINK_GYRO, LINK_DRIVE), can_bus=True,
                 uses=("servo", "bench.frame_rate_hz", "log.block_s", "controller.rate_hz")),
     ServiceSpec("target", "waveform generation -> target mirror over CAN, the commanded trajectory", _target,
                 (TARGET,), (LINK_TARGET,), can_bus=True,
@@ -126,7 +130,8 @@ SERVICES: tuple[ServiceSpec, ...] = (
                 (LINK_FRAME,), present=_synthetic_camera, uses=("bench.camera", "log.frames", "log.frame_decimation",
                                                                 "log.frame_crop")),
     ServiceSpec("controller", "the DCCC family at its configured rate", _controller, (VELOCITY_CMD, TELEMETRY),
-                uses=("controller", "bench.frame_rate_hz", "bench.frame_delay_s", "log.block_s"),
+                uses=("controller", "bench.frame_rate_hz", "bench.frame_delay_s", "bench.frame_jitter_s", "bench.exposure_s",
+                      "log.block_s"),
                 adjustable=("controller",)),
     ServiceSpec("recorder", "every message of the rig -> one MCAP per trial", None, (),
                 uses=("log.compression",), adjustable=("log.compression",)),

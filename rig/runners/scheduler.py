@@ -19,6 +19,14 @@ from rig.core.node import Node, Out
 Tap = Callable[[int, str, Any], None]
 
 
+class NodeError(RuntimeError):
+    """A node's step raised: which node, when, and the exception (as ``__cause__``)."""
+
+    def __init__(self, node: str, t_ns: int, exc: BaseException) -> None:
+        super().__init__(f"{node} raised at {t_ns / 1e9:.6f} s: {type(exc).__name__}: {exc}")
+        self.node, self.t_ns, self.exc = node, t_ns, exc
+
+
 @dataclass
 class _Slot:
     node: Node
@@ -92,12 +100,15 @@ class Scheduler:
                 every = slot.every
                 if (every and tick % every == 0) or (not every and any(slot.inbox.values())):
                     inbox = slot.inbox
-                    if self.step_seconds is None:
-                        outs = slot.node.step(t, inbox)
-                    else:
-                        t0 = time.perf_counter()
-                        outs = slot.node.step(t, inbox)
-                        self.step_seconds[slot.node.name] += time.perf_counter() - t0
+                    try:
+                        if self.step_seconds is None:
+                            outs = slot.node.step(t, inbox)
+                        else:
+                            t0 = time.perf_counter()
+                            outs = slot.node.step(t, inbox)
+                            self.step_seconds[slot.node.name] += time.perf_counter() - t0
+                    except Exception as exc:
+                        raise NodeError(slot.node.name, t, exc) from exc
                     for lst in inbox.values():
                         lst.clear()
                     if outs:

@@ -6,7 +6,9 @@ the CAN-level stand-ins, are logged through the blocks their consumers publish),
 trial's config, seed, package version and git revision as MCAP metadata.
 
 :func:`prepare` validates everything (config, waveform, gains, loop stability) before any file
-is written; :func:`run_trial` runs a prepared trial.
+is written; :func:`run_trial` runs a prepared trial, with the config's faults injected
+(rig.nodes.inject), and ends it with a verdict (rig.runners.verdict): it stops early when the
+judge aborts it, or when a node raises, and the TRIAL_STOP event says why.
 """
 
 from __future__ import annotations
@@ -20,17 +22,23 @@ from typing import Callable
 
 import numpy as np
 
+from rig.analysis.effects import fault_effects
 from rig.control.sampled import lifted_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict
+from rig.core.faultplan import FaultSchedule
 from rig.core.provenance import git_revision, package_version
-from rig.core.topics import ALL, BY_NAME, EVENTS, PLOT, TRUTH
+from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
 from rig.logs.mcap import McapRecorder
 from rig.logs.plot import PlotDeriver
 from rig.nodes.design import RigDesign, design
 from rig.nodes.graph import in_process_nodes
-from rig.runners.scheduler import Scheduler
+from rig.nodes.inject import FaultAnnouncer, inject
+from rig.runners.scheduler import NodeError, Scheduler
+from rig.runners.verdict import TrialJudge, Verdict
 from rig.signals.metrics import Signals, TrialMetrics, concat_blocks, trial_metrics
+
+SLICE_S = 0.02           # the judge is asked whether to go on this often (simulated time)
 
 
 @dataclass(frozen=True)
@@ -65,6 +73,7 @@ class TrialResult:
     truth: Signals | None = None
     payloads: list[tuple[str, int, bytes]] | None = None
     timing: dict[str, float] = field(default_factory=dict)
+    verdict: Verdict | None = None
 
     @property
     def realtime_factor(self) -> float:
@@ -129,14 +138,21 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
     """
     cfg = prep.cfg
-    nodes = in_process_nodes(prep.design)
-    sched = Scheduler(round(1e9 / cfg.bench.physics_rate_hz))
+    schedule = FaultSchedule(cfg.faults, cfg.seed)
+    nodes = inject(in_process_nodes(prep.design), schedule)
+    base_ns = round(1e9 / cfg.bench.physics_rate_hz)
+    sched = Scheduler(base_ns)
+    if schedule:
+        sched.add(FaultAnnouncer(schedule, base_ns))   # first: a fault's event precedes its effects
     for node in nodes:
         sched.add(node)
     if profile:
         sched.profile()
     encode_s = 0.0
     truth_blocks: list = []
+    motor_blocks: list = []
+    fault_msgs: list = []
+    judge = TrialJudge()
     payloads: list[tuple[str, int, bytes]] | None = [] if keep_payloads else None
     start_ns = time.time_ns()
     recorder = McapRecorder(out, cfg.log.compression, time_offset_ns=start_ns) if out is not None else None
@@ -149,8 +165,13 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     def tap(t_ns: int, topic: str, msg) -> None:
         nonlocal count, encode_s
         count += 1
+        judge.see(t_ns, topic, msg)
         if topic == TRUTH.name:
             truth_blocks.append(msg)
+        elif topic == MOTOR.name:
+            motor_blocks.append(msg)
+        elif topic == FAULTS.name:
+            fault_msgs.append(msg)
         if recorder is not None or payloads is not None or live is not None:
             if profile:
                 t0 = time.perf_counter()
@@ -187,9 +208,22 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         if live is not None:
             every = max(1, every // 100)       # every 10 ms simulated: the live view paces the run
             tick = _paced(live, tick, every * sched.base_period_ns)
-        sched.run_until(end_ns, tick, every)
-        sched.finish()
-        _event(sched, tap, sched.t_ns, m.EventKind.TRIAL_STOP, "trial stop", prep)
+        slice_ns = max(1, round(SLICE_S * 1e9 / base_ns)) * base_ns
+        try:
+            while sched.t_ns < end_ns and judge.abort is None:
+                sched.run_until(min(end_ns, sched.t_ns + slice_ns), tick, every)
+        except NodeError as exc:
+            judge.node_failed(exc.t_ns, exc.node, exc.exc)
+        try:
+            sched.finish()          # also after an abort: blocks flushed, motors commanded safe
+        except NodeError as exc:
+            judge.node_failed(exc.t_ns, exc.node, exc.exc)
+        truth = concat_blocks(truth_blocks)
+        effects = fault_effects(truth, concat_blocks(motor_blocks), judge.events, fault_msgs, cfg.settle_s,
+                                sched.t_ns * 1e-9)
+        verdict = judge.verdict(effects)
+        _event(sched, tap, sched.t_ns, m.EventKind.TRIAL_STOP, "trial stop" if not verdict.aborted else
+               "trial aborted", prep, verdict.to_dict())
     finally:
         t_close = time.perf_counter()
         if live is not None:
@@ -205,7 +239,6 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         timing["log_wait_at_close"] = close_s
         if recorder is not None:
             timing["log_writer_thread"] = recorder.busy_s
-    truth = concat_blocks(truth_blocks)
     freqs = prep.waveform.frequencies()
     metrics = trial_metrics(truth, freqs[0] if len(freqs) == 1 else None, cfg.settle_s)
     faults: dict[str, int] = {}
@@ -215,7 +248,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
             for code, n in fc.counts.items():
                 faults[f"{node.name}.{code}"] = n
     return TrialResult(cfg, metrics, Path(out) if out else None, count, wall, prep.warnings, faults, truth, payloads,
-                       timing)
+                       timing, verdict)
 
 
 def _paced(live, progress: Callable[[int], None] | None, every_ns: int) -> Callable[[int], None]:
@@ -227,11 +260,9 @@ def _paced(live, progress: Callable[[int], None] | None, every_ns: int) -> Calla
     return tick
 
 
-_event_seq = {"n": 0}
-
-
-def _event(sched: Scheduler, tap, t_ns: int, kind: m.EventKind, text: str, prep: PreparedTrial) -> None:
+def _event(sched: Scheduler, tap, t_ns: int, kind: m.EventKind, text: str, prep: PreparedTrial,
+           extra: dict | None = None) -> None:
     msg = m.TrialEvent(header=m.header(t_ns, 0 if kind == m.EventKind.TRIAL_START else 1, "trial"),
                        kind=int(kind), text=text,
-                       json=json.dumps({"controller": prep.cfg.controller.kind, "seed": prep.cfg.seed}))
+                       json=json.dumps({"controller": prep.cfg.controller.kind, "seed": prep.cfg.seed, **(extra or {})}))
     tap(t_ns, EVENTS.name, msg)

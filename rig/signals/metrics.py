@@ -31,7 +31,10 @@ def concat_blocks(blocks: list) -> Signals:
     if not blocks:
         return Signals(np.zeros(0), {})
     blocks = sorted(blocks, key=lambda b: b.t0_ns)
-    names = m.BLOCK_SIGNALS[m.schema_name(blocks[0])]
+    schema = m.schema_name(blocks[0])
+    names = m.BLOCK_SIGNALS[schema]
+    # Optional signals (added to the schema later) only when every block carries them.
+    names += tuple(s for s in m.BLOCK_OPTIONAL.get(schema, ()) if all(len(getattr(b, s)) for b in blocks))
     ts = []
     vals: dict[str, list] = {n: [] for n in names}
     for b in blocks:
