@@ -21,7 +21,8 @@ def outs_of(outs, topic):
 
 def bare(**kw) -> ServoConfig:
     """A servo config for tests that feed made-up gyro samples without a plant: the rate observer
-    (which would rightly find them implausible) is off."""
+    (which would rightly find them implausible) is off. (The servos here hear the motor driver,
+    as in-process: no zero-drive cycle at their start.)"""
     return ServoConfig(rate_residual_limit=0.0, **kw)
 
 
@@ -58,7 +59,7 @@ def run_servo(servo, t_end_ns, cmd_until_ns, vx):
 
 def test_servo_ramps_to_zero_when_commands_stop_within_the_timeout():
     cfg = bare()
-    servo = Servo(cfg, 50.0, LogConfig())
+    servo = Servo(cfg, 50.0, LogConfig(), motor_status=True)
     drives = run_servo(servo, 400_000_000, 100_000_000, 0.01)
     timeout_ns = cfg.cmd_timeout_frames / 50.0 * 1e9
     ramp_ns = cfg.ramp_s * 1e9
@@ -69,7 +70,7 @@ def test_servo_ramps_to_zero_when_commands_stop_within_the_timeout():
 
 
 def test_servo_never_passes_a_nan_command_to_the_motor():
-    servo = Servo(ServoConfig(), 50.0, LogConfig())
+    servo = Servo(ServoConfig(), 50.0, LogConfig(), motor_status=True)
     bad = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=math.nan, vy=math.inf)
     outs = servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [bad]})
     drive = outs_of(outs, LINK_DRIVE.name)[-1]
@@ -78,14 +79,14 @@ def test_servo_never_passes_a_nan_command_to_the_motor():
 
 
 def test_servo_clamps_the_drive_to_its_limit():
-    servo = Servo(bare(drive_limit=0.5), 50.0, LogConfig())
+    servo = Servo(bare(drive_limit=0.5), 50.0, LogConfig(), motor_status=True)
     drives = run_servo(servo, 20_000_000, 20_000_000, 0.5)
     assert max(abs(d[1][0]) for d in drives) <= 0.5
     assert servo.faults.counts["drive_limited"] >= 1
 
 
 def test_estop_latches_the_drive_at_zero_until_reset():
-    servo = Servo(bare(), 50.0, LogConfig())
+    servo = Servo(bare(), 50.0, LogConfig(), motor_status=True)
     cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
     stop = m.TrialEvent(header=m.header(0, 0, "operator"), text="stop")
     reset = m.TrialEvent(header=m.header(0, 0, "operator"), text="reset")
@@ -110,7 +111,7 @@ def test_servo_limits_rate_and_stops_at_the_angle_limit():
     from rig.core.topics import MOTOR
     from rig.signals.metrics import concat_blocks
 
-    servo = Servo(bare(rate_limit=0.1, angle_limit=0.001), 50.0, LogConfig())
+    servo = Servo(bare(rate_limit=0.1, angle_limit=0.001), 50.0, LogConfig(), motor_status=True)
     outs, t = [], 0
     for k in range(400):                       # 80 ms at 5 kHz, the mirror turning at 0.05 rad/s
         cmd = [m.VelocityCommand(header=m.header(t, k, "ctl"), vx=1.0, vy=-0.05)]
@@ -124,7 +125,7 @@ def test_servo_limits_rate_and_stops_at_the_angle_limit():
 
 
 def test_servo_holds_through_a_short_gyro_gap_and_drops_the_drive_when_the_gyro_is_lost():
-    servo = Servo(bare(rate_hz=1000.0), 50.0, LogConfig())
+    servo = Servo(bare(rate_hz=1000.0), 50.0, LogConfig(), motor_status=True)
     cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
     drive = outs_of(servo.step(0, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [cmd]}), LINK_DRIVE.name)[-1]
     assert drive != (0.0, 0.0)
@@ -138,7 +139,7 @@ def test_servo_samples_a_faster_gyro_at_its_own_rate_and_replays_a_burst_one_cyc
     """In-process, a 1 kHz servo gets the five 5 kHz physics samples of each tick: it closes C_v
     once, on the newest. Across processes, after a stall the bus delivers the samples of several
     missed periods at once: one C_v cycle each, at their own times."""
-    servo = Servo(bare(rate_hz=1000.0), 50.0, LogConfig(block_s=0.001))
+    servo = Servo(bare(rate_hz=1000.0), 50.0, LogConfig(block_s=0.001), motor_status=True)
     cmd = m.VelocityCommand(header=m.header(0, 0, "ctl"), vx=0.01, vy=0.0)
     motor = []
     for k in range(3):

@@ -212,13 +212,27 @@ def test_when_commands_stop_the_velocity_command_is_zero_within_three_frames_the
     assert [s.state for s in states] == [m.DriveState.STANDBY]
 
 
-def test_a_fresh_tracking_command_rearms_the_servo_from_rest_with_a_zero_frame_first():
+def test_a_fresh_tracking_command_rearms_the_servo_on_standby():
     servo, tap = servo_loop(lambda t: tracking(t) if t < 300 * MS or t >= 1000 * MS else None, 1100 * MS)
     drives = [(t, d) for t, d in tap.by_topic[LINK_DRIVE.name] if t >= 1000 * MS]
-    assert drives[0] == (1000 * MS, (0.0, 0.0))                             # the fault reset frame
-    assert drives[1][0] == 1000 * MS                                        # then the drive, C_v from rest
+    assert drives[0][0] == 1000 * MS and drives[0][1] != (0.0, 0.0)        # at once: its zero frames re-armed
     assert [s.state for s in tap.msgs(SERVO_STATE.name)] == [m.DriveState.STANDBY, m.DriveState.DRIVING]
-    assert servo.cut is None
+    assert servo.cut is None and "drive_watchdog" not in [f.code for f in tap.msgs(FAULTS.name)]
+
+
+def test_a_servo_that_cannot_hear_the_motor_driver_starts_and_resumes_with_a_zero_frame_cycle():
+    """As a service (no motor status) it may be a restart after the driver tripped: its first cycle,
+    and the first after a gap in its own cycles, send only the zero frame that re-arms the driver."""
+    servo = Servo(ServoConfig(rate_residual_limit=0.0), 50.0, LogConfig())
+    cmd = m.VelocityCommand(header=m.header(0, 1, "ctl"), vx=0.01, vy=0.0)
+
+    def drive(t):
+        return msgs(servo.step(t, {LINK_GYRO.name: [(0.0, 0.0)], VELOCITY_CMD.name: [cmd]}), LINK_DRIVE.name)
+
+    assert drive(0) == [(0.0, 0.0)]
+    assert drive(200_000)[-1] != (0.0, 0.0)
+    assert drive(50 * MS) == [(0.0, 0.0)] and servo.faults.counts["servo_resumed"] == 1   # after a 50 ms gap
+    assert drive(50 * MS + 200_000)[-1] != (0.0, 0.0)
 
 
 def test_lost_commands_are_held_then_cut():
@@ -247,7 +261,7 @@ def test_a_silent_gyro_cuts_the_drive_and_the_servo_restarts_from_rest_when_it_r
     assert zero - 0.2 <= 0.020
     assert servo.faults.counts["gyro_timeout"] == 1 and servo.faults.counts["servo_resumed"] == 1
     back = [d for t, d in tap.by_topic[LINK_DRIVE.name] if t >= 300 * MS]
-    assert back[0] == (0.0, 0.0) and back[1] != (0.0, 0.0)                  # re-arm frame, then driving
+    assert back[0] == (0.0, 0.0) and back[1] != (0.0, 0.0)                  # a zero-frame cycle, then driving
     reasons = [s.reason for s in tap.msgs(SERVO_STATE.name)]
     assert reasons[0] == "gyro lost" and tap.msgs(SERVO_STATE.name)[-1].state == m.DriveState.DRIVING
 

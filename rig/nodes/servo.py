@@ -17,9 +17,11 @@ The drive itself is cut (zero frames, C_v reset) when
 * the motor driver reports a trip (``link/motor_status``, in-process): re-armed when it follows again;
 * the e-stop is latched.
 
-The servo resets C_v before it drives again, and precedes its first drive frame after a start, a
-cut or a gap in its own cycles (a frozen process) with a zero-drive frame, which re-arms a motor
-driver that tripped its watchdog meanwhile (rig.nodes.motor). It announces each change of its
+The servo resets C_v before it drives again. During a cut it sends zero-drive frames, which re-arm a
+motor driver that tripped its watchdog (rig.nodes.motor); after a gap in its own cycles (a frozen
+process), and on its start when it cannot hear the motor driver's state (a service: it may be a
+restart after the driver tripped), its first cycle sends only a zero-drive frame for the same
+reason, and it drives from the next. It announces each change of its
 drive on ``servo/state`` (none in a healthy loop): the controller treats a CUT as an open loop and
 re-acquires once the servo drives again (rig.nodes.controller).
 """
@@ -81,7 +83,10 @@ class Servo:
         self.command_cut = False                 # held for hold_s: cut until a fresh tracking command
         self.motor_state = 0                     # the motor driver's last reported state (0: following)
         self.cut: str | None = None              # why the drive is cut now, or None
-        self.arm_pending = True                  # send a zero-drive frame before the next drive
+        # The next cycle sends a zero-drive frame only (re-arms a tripped motor driver): on a start
+        # that cannot hear the driver, and after a gap in the servo's own cycles.
+        self.hears_motor = motor_status
+        self.arm_pending = not motor_status
         dt = self.period_ns * 1e-9
         self.residual_limit = cfg.rate_residual_limit
         self.observer = RateObserver.design(dt) if self.residual_limit else None
@@ -138,9 +143,8 @@ class Servo:
             return
         if reason is not None and self.cut is None and reason != "estop":
             self.faults.report(outs, t_ns, "drive_cut", f"drive cut ({reason}): C_v reset", m.Severity.WARNING)
-        elif reason is None:
+        elif reason is None:   # (the zero frames of the cut re-armed a driver that had tripped)
             self.faults.report(outs, t_ns, "drive_resumed", f"driving again after a cut ({self.cut})", m.Severity.INFO)
-            self.arm_pending = True
         for cv in self.cv:
             cv.reset()
         self.cut = reason
@@ -260,8 +264,10 @@ class Servo:
                                f"angle {cfg.angle_limit:g} rad; angle now {self.angle[0]:.4f}, {self.angle[1]:.4f})")
         self.limited = limited
         cvx, cvy = self.cv
-        if self.cut is not None:    # no drive at all; C_v rests (reset) until the cut ends
+        if self.cut is not None or self.arm_pending:   # no drive; C_v rests (reset) until the cut ends
             dx = dy = vx = vy = 0.0
+            if self.cut is None:
+                self.arm_pending = False                # the fault reset went out: drive from the next cycle
         else:
             dx = cvx.step(vx - rx)
             dy = cvy.step(vy - ry)
@@ -275,9 +281,6 @@ class Servo:
         if clamped and not self.clamped:
             self.faults.report(outs, t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
         self.clamped = clamped
-        if self.arm_pending and self.cut is None:
-            outs.append(Out(_DRIVE, (0.0, 0.0)))     # the fault reset: re-arms a tripped motor driver
-            self.arm_pending = False
         outs.append(Out(_DRIVE, (dx, dy)))
         self.last_drive = (dx, dy)
         g = self.gyro_block.add(t_ns, rx, ry)
