@@ -91,7 +91,7 @@ def test_replay_with_a_speed_that_is_no_number_is_one_line_and_exit_2(chirp_log)
 
 def test_replay_of_a_missing_file_is_one_line_and_exit_2(tmp_path):
     r = rig("replay", str(tmp_path / "nope.mcap"))
-    assert r.returncode == 2 and "no such file" in one_error_line(r.stderr)
+    assert r.returncode == 2 and "no such file" in one_error_line(r.stderr).lower()
 
 
 def test_analyze_json_into_a_pipe_closed_early_stops_quietly(chirp_log, tmp_path):
@@ -189,7 +189,7 @@ def test_info_of_a_file_that_is_no_mcap_exits_1_in_one_line(tmp_path):
 
 def test_info_of_a_missing_file_is_exit_2(tmp_path):
     r = rig("info", str(tmp_path / "nope.mcap"))
-    assert r.returncode == 2 and "no such file" in one_error_line(r.stderr)
+    assert r.returncode == 2 and "no such file" in one_error_line(r.stderr).lower()
 
 
 # ----------------------------------------------------------------------------- rig schema
