@@ -38,7 +38,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print(f"{len(campaign.trials)} trials, {sum(t.cfg.duration_s for t in campaign.trials):g} s simulated, "
               f"{len(campaign.criteria)} criteria")
         return 0
-    out = writable_dir(Path(args.out or f"campaign-{campaign.name}"))
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
     if args.scheduler and args.workers is not None:
@@ -57,6 +56,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     junit = Path(args.junit) if args.junit else None
     if junit is not None and junit.is_dir():
         raise ConfigError(f"--junit {junit}: a directory (give a file name, e.g. {junit / 'junit.xml'})")
+    out = writable_dir(Path(args.out or f"campaign-{campaign.name}"))     # the last check: it makes the folder
 
     def bar(total_cost: float, n: int):
         return _TrialsBar(total_cost, n)

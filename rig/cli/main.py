@@ -373,23 +373,17 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"rig: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:   # a file-system problem (unwritable, missing, full, /proc): one line
-        print(f"rig: error: {os_error(exc)}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("rig: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:     # (an OSError: before the next clause)
         # The reader of our output went away (`rig analyze --json ... | head`): stop quietly, as
         # a shell tool does; point stdout at /dev/null so that the exit flush cannot fail again.
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 141
-    except OSError as exc:
-        if exc.filename is None:
-            raise
-        # A file-system problem (permissions, a full disk, a directory where a file was meant).
-        print(f"rig: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+    except OSError as exc:   # a file-system problem (unwritable, missing, full, /proc): one line
+        print(f"rig: error: {os_error(exc)}", file=sys.stderr)
         return 2
 
 
