@@ -54,6 +54,11 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if Path(str(item.fspath)).name in ZENOH_FILES:
             item.add_marker(pytest.mark.zenoh)
+        if item.get_closest_marker("zenoh") is not None:
+            # With pytest-xdist (./scripts/test runs two workers), the multi-process tests run one
+            # after the other on one worker, the single-process ones on the other: no two rigs
+            # race for the same free ports.
+            item.add_marker(pytest.mark.xdist_group("zenoh"))
 
 
 def _children() -> set[int]:

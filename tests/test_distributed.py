@@ -176,7 +176,7 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(exact_ru
 
 def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command_to_zero(tmp_path):
     base = free_base_port()
-    cfg = rig_cfg(base, duration_s=8.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
+    cfg = rig_cfg(base, duration_s=4.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
                   waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
     killed = {}
 
@@ -458,7 +458,7 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
     up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", *rig, "--set", "bench.camera.backend=ideal",
                            "--set", "controller.kind=sp", "--out-dir", str(tmp_path / "rec"), "--log-dir",
                            str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    trial = ["--duration", "6", "--freq", "0.5", "--controller", "dccc", "--camera", "ideal", "--frames", "none",
+    trial = ["--duration", "4", "--freq", "0.5", "--controller", "dccc", "--camera", "ideal", "--frames", "none",
              "--quiet"]
     try:
         session = open_session(client_config(None, base))
