@@ -12,7 +12,6 @@ import argparse
 import json
 import logging
 import sys
-import os
 import time
 from pathlib import Path
 
@@ -46,8 +45,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
                         format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     cfg = _rig_cfg(args, quiet=True)
     rig_id = args.rig or cfg.rig_id
-    if os.environ.get("RIG_SWITCH_US"):
-        sys.setswitchinterval(int(os.environ["RIG_SWITCH_US"]) * 1e-6)
     session = open_session(service_config(args.name, args.zenoh_config, cfg.services.base_port))
     try:
         ctx = ServiceContext(args.name, cfg, rig_id, session, args.zenoh_config, Notifier(),
