@@ -137,10 +137,14 @@ def test_analyze_survives_every_damaged_log(damaged, capsys):
 
 
 def test_resim_survives_every_damaged_log(damaged, capsys, tmp_path):
-    for p, what in damaged:
+    """Every damaged log open loop; every fourth also closed loop (a short trial run each time:
+    what is under test is reading the damaged original, which both do alike)."""
+    for i, (p, what) in enumerate(damaged):
         code, text = run(capsys, ["resim", str(p), "--open-loop"])
         assert "Traceback" not in text and code in (0, 1, 2), f"{p.name} ({what}): open loop exit {code}: {text[-500:]}"
         check_names_the_loss(text, p, what)
+        if i % 4:
+            continue
         # The re-run itself is kept short: what is under test is reading the damaged original.
         code, text = run(capsys, ["resim", str(p), "--controller", "sp", "-o", str(tmp_path / "r.mcap"), "--force",
                                   "--set", "duration_s=0.2", "--set", "log.frames=none"])
@@ -152,10 +156,27 @@ def test_resim_survives_every_damaged_log(damaged, capsys, tmp_path):
 
 @pytest.mark.zenoh
 def test_replay_survives_every_damaged_log(damaged, capsys):
+    """Every damaged log through the replay (one Zenoh session for all: what is under test is the
+    reading), and every tenth through `rig replay` itself (a session each, as a user runs it)."""
+    from rig.core.config import ConfigError
+    from rig.hosts.replay import replay
+    from rig.hosts.session import client_config, open_session
     from tests.test_distributed import free_base_port
 
     base = free_base_port()
-    for p, what in damaged:
+    session = open_session(client_config(None, base))
+    try:
+        for p, what in damaged:
+            try:
+                res = replay(p, session, f"fuzz{base}", speed=None)
+            except ConfigError as exc:          # refused in one line (the CLI's exit 2)
+                text = f"rig: error: {exc}"
+            else:
+                text = f"rig: warning: {res.warning}" if res.warning else ""
+            check_names_the_loss(text, p, what)
+    finally:
+        session.close()
+    for p, what in damaged[::10]:
         code, text = run(capsys, ["replay", str(p), "--speed", "max", "--quiet", "--rig", f"fuzz{base}",
                                   "--set", f"services.base_port={base}"])
         assert "Traceback" not in text and code in (0, 2), f"{p.name} ({what}): exit {code}: {text[-500:]}"

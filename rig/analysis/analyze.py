@@ -537,6 +537,8 @@ def _window(t: np.ndarray, settle_s: float, freqs: list[float], f: float) -> tup
     for g in ((base, f) if base and base != f else (f,)):
         try:
             sel = whole_period_window(t, settle_s, g)
+            if np.count_nonzero(sel) < 2:       # (a damaged log: nothing left after settling)
+                continue
             return sel, int(round((t[sel][-1] - t[sel][0] + (t[1] - t[0])) * f))
         except ValueError:
             continue

@@ -101,7 +101,8 @@ class TrialWatch:
 
     def failed(self, services: list[str], t_ns: int | None) -> None:
         if services:
-            self._fault(f"service(s) failed and were not restarted: {', '.join(services)}", t_ns,
+            # The same words as a lost token (whichever the runner sees first): the service is lost.
+            self._fault(f"{', '.join(services)} lost (its process exited and was not restarted)", t_ns,
                         immediately="bench" in services)
 
     def state(self, t_ns: int | None) -> str:

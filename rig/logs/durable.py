@@ -101,19 +101,28 @@ def end_records(note: dict[str, str] | None) -> bytes:
     return rb.end() + MAGIC
 
 
-def seal(path: Path, safe_bytes: int, note: dict[str, str] | None, fd: int | None = None) -> bool:
+def seal(path: Path, safe_bytes: int, note: dict[str, str] | None, fd: int | None = None,
+         bare: bool = True) -> bool:
     """Cut ``path`` back to ``safe_bytes`` and end it properly; False if even that could not be
-    written (the file then ends at its last complete record, which readers still read)."""
+    written (the file then ends at its last complete record, which readers still read). With
+    ``bare``, an end without the note is tried when the note does not fit."""
     own = fd is None
     try:
         if own:
             fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
         os.ftruncate(fd, safe_bytes)
-        tail = end_records(note)
-        written = 0
-        while written < len(tail):
-            written += os.pwrite(fd, tail[written:], safe_bytes + written)
-        return True
+        # The note, then without it if that does not fit (a size limit, a full disk: the room is
+        # what the failed chunk had taken): a valid MCAP end matters more than the words.
+        tails = [end_records(note)] + ([end_records(None)] if note is not None and bare else [])
+        for tail in tails:
+            try:
+                written = 0
+                while written < len(tail):
+                    written += os.pwrite(fd, tail[written:], safe_bytes + written)
+                return True
+            except OSError:
+                os.ftruncate(fd, safe_bytes)
+        return False
     except OSError:
         try:
             os.ftruncate(fd, safe_bytes)   # a torn tail is worse than none

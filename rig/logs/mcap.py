@@ -58,6 +58,7 @@ class McapRecorder:
         self.path = Path(path)
         self.time_offset_ns = time_offset_ns
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._safe_points: list[tuple[int, int, int | None]] = []    # (bytes, messages, newest) at chunk ends
         self._file = DurableFile(self.path, on_chunk=self._safe)
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
         self._writer = Writer(self._file, compression=comp, chunk_size=1024 * 1024, enable_data_crcs=True)
@@ -175,13 +176,27 @@ class McapRecorder:
         """A chunk is wholly in the file: every message handed to the writer so far is in it."""
         self.safe_messages = self.count
         self.safe_until_ns = self._newest_ns
+        self._safe_points = (self._safe_points + [(self._file.safe_bytes, self.count, self._newest_ns)])[-3:]
 
     def _fail(self, exc: BaseException) -> None:
         cause = exc if isinstance(exc, OSError) else OSError(0, f"{type(exc).__name__}: {exc}")
-        self.lost += self.count - self.safe_messages
-        err = RecordingError(self.path, cause, self._file.safe_bytes, self.safe_messages, self.safe_until_ns,
-                             self.lost)
-        seal(self.path, self._file.safe_bytes, err.note(), fd=self._file.fd)
+        lost_before = self.lost
+        # The seal, with its note, at the last complete chunk; if the note does not fit there (a
+        # size limit or a full disk leaves only what the failed write had taken), a chunk earlier
+        # (its messages counted as lost); failing that, a bare end at the last one.
+        points = self._safe_points or [(self._file.safe_bytes, self.safe_messages, self.safe_until_ns)]
+        err = None
+        for safe_bytes, safe_messages, until in reversed(points):
+            self.lost = lost_before + self.count - safe_messages
+            err = RecordingError(self.path, cause, safe_bytes, safe_messages, until, self.lost)
+            if seal(self.path, safe_bytes, err.note(), fd=self._file.fd, bare=False):
+                break
+        else:
+            safe_bytes, safe_messages, until = points[-1]
+            self.lost = lost_before + self.count - safe_messages
+            err = RecordingError(self.path, cause, safe_bytes, safe_messages, until, self.lost)
+            seal(self.path, safe_bytes, None, fd=self._file.fd)
+        self.safe_messages, self.safe_until_ns = err.safe_messages, err.safe_until_ns
         self._error = err      # the caller reports it (the next put raises it)
 
     def _reject(self, topic: str, why: str) -> None:
