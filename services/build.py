@@ -239,10 +239,10 @@ def _camera(ctx: ServiceContext) -> ServiceHost:
 
 
 def _controller(ctx: ServiceContext) -> ServiceHost:
-    from rig.nodes.controller import Controller
+    from rig.nodes.controllers import make_controller
 
     cfg = ctx.cfg
-    node = Controller(cfg.controller, cfg.bench, cfg.log)
+    node = make_controller(cfg)
     clock = follower_clock(cfg)
     # Lockstep "loop": no step past a frame's delivery before the frame's measurement is in.
     barrier = FrameBarrier(clock) if clock.kind == "bench" and cfg.services.lockstep == "loop" else None

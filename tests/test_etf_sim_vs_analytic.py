@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 
 from rig.control.sampled import lifted_loop
-from rig.core.config import CONTROLLERS
+from rig.core.config import PAPER_CONTROLLERS
 from rig.runners.trial import prepare, run_trial
 from rig.signals.metrics import db, etf
 from tests.conftest import trial_cfg
@@ -49,7 +49,7 @@ def simulated(kind: str, fx: float, fy: float, duration: float) -> tuple[float, 
     return _cache[key]
 
 
-@pytest.mark.parametrize("kind", CONTROLLERS)
+@pytest.mark.parametrize("kind", PAPER_CONTROLLERS)   # the blend: tests/test_beyond_etf.py
 @pytest.mark.parametrize("fx,fy,duration", PAIRS)
 def test_simulated_etf_matches_analytic_within_half_db(kind, fx, fy, duration):
     sim = simulated(kind, fx, fy, duration)

@@ -12,6 +12,8 @@ its steady-state gain from the first frame and the loop is the LTI system the an
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.linalg import solve_discrete_are
@@ -34,13 +36,20 @@ H = np.array([[1.0, 0.0, 0.0]])
 
 def steady_state(cfg: KalmanConfig, T: float) -> tuple[np.ndarray, np.ndarray]:
     """Steady-state prior covariance P (eq. 9 fixed point) and gain K (eq. 10)."""
+    P, K = _steady_state(cfg.ratio, cfg.meas_std, T)
+    return P.copy(), K.copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _steady_state(ratio: float, meas_std: float, T: float) -> tuple[np.ndarray, np.ndarray]:
+    # (cached: the sampled-data analysis solves the same DARE for every loop it builds)
     A = transition(T)
     G = noise_input(T)
     # Solve in units of J (only I/J matters for the gain), then scale back: keeps the DARE well conditioned.
-    Q = G @ G.T * cfg.ratio
+    Q = G @ G.T * ratio
     P = solve_discrete_are(A.T, H.T, Q, np.array([[1.0]]))
     K = P @ H.T / (H @ P @ H.T + 1.0)[0, 0]
-    return P * cfg.meas_std ** 2, K
+    return P * meas_std ** 2, K
 
 
 class TrajectoryPredictor:

@@ -19,9 +19,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-CONTROLLERS = ("dual", "sp", "sp_tp", "sp_vff", "dccc")
+PAPER_CONTROLLERS = ("dual", "sp", "sp_tp", "sp_vff", "dccc")
+# Beyond the paper (docs/beyond.md): "blend" feeds DCCC's prediction into SP with weights fitted
+# online to where they help.
+CONTROLLERS = PAPER_CONTROLLERS + ("blend",)
 CONTROLLER_ALIASES = {"dual-loop": "dual", "dual_loop": "dual", "sp+tp": "sp_tp", "sp-tp": "sp_tp",
                       "sp+vff": "sp_vff", "sp-vff": "sp_vff"}
+DELAY_ID_SOURCES = ("off", "stamp")
 
 
 class ConfigError(ValueError):
@@ -52,6 +56,45 @@ class KalmanConfig:
 
 
 @dataclass(frozen=True)
+class BlendConfig:
+    """The ``blend`` kind (rig/control/blend.py, docs/beyond.md). None: auto-tuned from dtau."""
+
+    cp: float | None = None              # core SP gain, 1/s (auto: 0.7/dtau)
+    corner_hz: float | None = None       # corner of the complementary low-pass W (auto: 0.283/dtau rad/s)
+    poles: int = 3                       # order of W (1: no filter)
+    w1: tuple[float, float] = (-0.5, 1.0)    # allowed range of the position-correction weight
+    w2: tuple[float, float] = (-0.75, 1.1)   # allowed range of the velocity-feedforward weight
+    weights: tuple[float, float] = (1.0, 1.0)  # initial (and prior) weights; the fixed ones if adapt = false
+    adapt: bool = True                   # fit the weights online
+    adapt_s: float = 1.0                 # memory of the fit (forgetting time constant), s
+    smooth_s: float = 0.1                # the weights in use follow the fit with this time constant, s
+    ridge: float = 1e-3                  # pull towards the prior where the data do not decide (relative)
+
+
+@dataclass(frozen=True)
+class DelayIdConfig:
+    """Online delay identification for the ``blend`` kind (rig/control/delay_id.py).
+
+    ``source = "stamp"``: the delay of each frame from its exposure stamp (the camera's clock is
+    shared); the estimate is the median of the last ``frames``; the model delay follows it at no
+    more than ``max_rate`` (s per s) and the gains come from a schedule of gain sets, each the
+    auto-tune rule for ``uncertainty_s`` re-run at the cell's model delay and checked stable
+    (sampled loop, every weighting, true delay within +-uncertainty_s) before first use, on a
+    grid of ``step_s`` over ``range_s`` (default: tau_m (1 +- delay_uncertainty)).
+    """
+
+    source: str = "off"
+    frames: int = 5
+    max_rate: float = 0.005
+    retune: bool = True
+    # The delay uncertainty the identified loop must still tolerate (a step before the estimate
+    # follows it), s; the re-tune applies the auto-tune rule to it. None: the configured dtau.
+    uncertainty_s: float | None = None
+    step_s: float = 0.002
+    range_s: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """The DCCC family. Gains left at None are auto-tuned by the Section V design rule."""
 
@@ -70,6 +113,8 @@ class ControllerConfig:
     home_gain: float = 2.0               # 1/s: return to home (0) while the target is lost
     max_delay_s: float = 0.5             # stamp mode: longest delay the model history covers
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    blend: BlendConfig = field(default_factory=BlendConfig)
+    delay_id: DelayIdConfig = field(default_factory=DelayIdConfig)
 
     @property
     def dtau(self) -> float:
@@ -77,7 +122,7 @@ class ControllerConfig:
 
     @property
     def uses_prediction(self) -> bool:
-        return self.kind in ("sp_tp", "dccc")
+        return self.kind in ("sp_tp", "dccc", "blend")
 
     @property
     def uses_feedforward(self) -> bool:
@@ -117,6 +162,9 @@ class BenchConfig:
     gyro_bias: float = 0.0               # rad/s
     gyro_lsb: float = 0.0                # rad/s quantisation step (0: none)
     target_bandwidth_hz: float = 250.0
+    # [[t_s, delay_s], ...]: from simulated time t_s on, frames exposed then are delivered delay_s
+    # after exposure (a step in the loop delay mid-trial; frame_delay_s before the first step).
+    frame_delay_steps: tuple[tuple[float, float], ...] = ()
     camera: CameraConfig = field(default_factory=CameraConfig)
 
 
@@ -342,6 +390,15 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{key} must be a string, got {value!r}")
         return value
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], x, f"{key}[{i}]") for i, x in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key} must be a list of {len(args)} values, got {value!r}")
+        return tuple(_coerce(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, value)))
     if typing.get_origin(hint) in (Mapping, dict) or hint is Mapping:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key} must be a table, got {value!r}")
@@ -373,6 +430,29 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "home_gain", allow_zero=True)
         if obj.delay_source not in ("model", "stamp"):
             raise ConfigError(f"{where}delay_source must be 'model' or 'stamp', got {obj.delay_source!r}")
+        if obj.delay_id.source != "off" and obj.kind != "blend":
+            raise ConfigError(f"{where}delay_id.source = {obj.delay_id.source!r} needs kind = 'blend' (the paper's "
+                              "controllers keep their fixed model delay)")
+        if obj.delay_id.source != "off" and obj.delay_source == "stamp":
+            raise ConfigError(f"{where}delay_id and delay_source = 'stamp' both set the model delay: use one")
+    elif isinstance(obj, BlendConfig):
+        _positive(obj, where, "cp", "corner_hz", "adapt_s", "smooth_s")
+        _positive(obj, where, "ridge", allow_zero=True)
+        if not 1 <= obj.poles <= 6:
+            raise ConfigError(f"{where}poles must be 1..6, got {obj.poles}")
+        for name in ("w1", "w2"):
+            lo, hi = getattr(obj, name)
+            if lo > hi:
+                raise ConfigError(f"{where}{name} must be [low, high], got [{lo:g}, {hi:g}]")
+        for name, (lo, hi), w in (("w1", obj.w1, obj.weights[0]), ("w2", obj.w2, obj.weights[1])):
+            if not lo <= w <= hi:
+                raise ConfigError(f"{where}weights: {name} = {w:g} is outside its range [{lo:g}, {hi:g}]")
+    elif isinstance(obj, DelayIdConfig):
+        if obj.source not in DELAY_ID_SOURCES:
+            raise ConfigError(f"{where}source must be one of {', '.join(DELAY_ID_SOURCES)}, got {obj.source!r}")
+        _positive(obj, where, "frames", "max_rate", "step_s", "uncertainty_s")
+        if obj.range_s is not None and not 0 < obj.range_s[0] < obj.range_s[1] <= 1.0:
+            raise ConfigError(f"{where}range_s must be [low, high] with 0 < low < high <= 1 s, got {list(obj.range_s)}")
     elif isinstance(obj, KalmanConfig):
         _positive(obj, where, "meas_std", "jerk_std")
         if obj.propagate not in ("tick", "frame"):
@@ -389,6 +469,13 @@ def _validate(obj: Any, where: str) -> None:
         _at_most(obj, where, frame_delay_s=1.0, frame_jitter_s=0.1)
         if obj.exposure_s >= 1.0 / obj.frame_rate_hz:
             raise ConfigError(f"{where}exposure_s ({obj.exposure_s:g}) must be shorter than a frame")
+        last = -math.inf
+        for i, (t, d) in enumerate(obj.frame_delay_steps):
+            if t < 0 or t <= last:
+                raise ConfigError(f"{where}frame_delay_steps[{i}]: times must be >= 0 and increasing, got {t:g} s")
+            if not 0 <= d <= 1.0:
+                raise ConfigError(f"{where}frame_delay_steps[{i}]: delay must be 0..1 s, got {d:g} s")
+            last = t
     elif isinstance(obj, ServoConfig):
         _positive(obj, where, "rate_hz", "crossover_hz", "drive_limit", "cmd_timeout_frames", "ramp_s",
                   "rate_limit", "angle_limit")
@@ -464,6 +551,9 @@ def as_dict(cfg: Any) -> dict:
 
 # ----------------------------------------------------------------------------- derived design
 
+BLEND_CORE_GAIN = 0.7   # blend: core C_p = BLEND_CORE_GAIN / dtau (docs/beyond.md)
+
+
 @dataclass(frozen=True)
 class Gains:
     """Resolved controller gains and the Section V check."""
@@ -486,6 +576,12 @@ def resolve_gains(c: ControllerConfig, bench: BenchConfig) -> Gains:
     if c.kind == "dual":
         cp = c.cp if c.cp is not None else 0.5 / (c.tau_m_s + 0.5 / bench.frame_rate_hz)
         return Gains(cp, None, auto, ())
+    if c.kind == "blend":
+        # The core SP loop 30 % inside Section V's bound 1/dtau: SP's sampled loop at 1/dtau is
+        # unstable with tau_m = tau - dtau, and the blend must stay stable at every weighting.
+        given = c.blend.cp if c.blend.cp is not None else c.cp
+        cp = given if given is not None else BLEND_CORE_GAIN / dtau
+        return Gains(cp, None, given is None, ())
     if c.uses_feedforward:
         cp = c.cp if c.cp is not None else 1.0 / (2.0 * dtau)
         T = c.ff_T_s if c.ff_T_s is not None else 2.0 * dtau

@@ -95,6 +95,14 @@ TELEMETRY_SIGNALS = (
     "vhat_x", "vhat_y",      # velocity fed forward before F (rad/s)
     "ff_x", "ff_y",          # velocity feedforward after F (rad/s)
 )
+# The blend controller's adaptation, one sample per frame (docs/beyond.md).
+ADAPTATION_SIGNALS = (
+    "w1_x", "w1_y",          # weight of the prediction's position correction
+    "w2_x", "w2_y",          # weight of the predicted velocity fed forward
+    "tau_hat",               # delay estimate (s; the model delay when not identified)
+    "tau_m",                 # model delay in use (s): follows tau_hat at a bounded rate
+    "cp",                    # core gain in use (1/s): re-tuned with the model delay
+)
 
 _RIG_MESSAGES: dict[str, list[tuple]] = {
     "Header": [
@@ -125,6 +133,7 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
     "TargetSetpointBlock": _block(*TARGET_SIGNALS),
     "ControllerTelemetryBlock": _block(*TELEMETRY_SIGNALS),
     "BenchTruthBlock": _block(*TRUTH_SIGNALS),
+    "AdaptationBlock": _block(*ADAPTATION_SIGNALS),
     "TrialEvent": [
         _hdr(),
         ("kind", 2, _ENUM, _ONE, ".rig.EventKind"),
@@ -231,6 +240,7 @@ MotorCommandBlock = _cls("rig.MotorCommandBlock")
 TargetSetpointBlock = _cls("rig.TargetSetpointBlock")
 ControllerTelemetryBlock = _cls("rig.ControllerTelemetryBlock")
 BenchTruthBlock = _cls("rig.BenchTruthBlock")
+AdaptationBlock = _cls("rig.AdaptationBlock")
 TrialEvent = _cls("rig.TrialEvent")
 Fault = _cls("rig.Fault")
 ServiceStatus = _cls("rig.ServiceStatus")
@@ -240,6 +250,7 @@ CameraFrame = _cls("foxglove.RawImage")
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     BoresightError, VelocityCommand, GyroRateBlock, MotorCommandBlock, TargetSetpointBlock,
     ControllerTelemetryBlock, BenchTruthBlock, TrialEvent, Fault, CameraFrame, ServiceStatus, BenchClock,
+    AdaptationBlock,
 )
 _BY_NAME = {cls.DESCRIPTOR.full_name: cls for cls in MESSAGE_TYPES}
 
@@ -249,6 +260,7 @@ BLOCK_SIGNALS: dict[str, tuple[str, ...]] = {
     "rig.TargetSetpointBlock": TARGET_SIGNALS,
     "rig.ControllerTelemetryBlock": TELEMETRY_SIGNALS,
     "rig.BenchTruthBlock": TRUTH_SIGNALS,
+    "rig.AdaptationBlock": ADAPTATION_SIGNALS,
 }
 
 

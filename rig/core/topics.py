@@ -40,6 +40,7 @@ GYRO = Topic("servo/gyro", m.GyroRateBlock, "gyro rate the velocity loop used, b
 MOTOR = Topic("servo/motor", m.MotorCommandBlock, "motor drive and velocity command, blocks")
 TARGET = Topic("target/setpoint", m.TargetSetpointBlock, "commanded target trajectory, blocks")
 TRUTH = Topic("bench/truth", m.BenchTruthBlock, "true target and mirror angles (virtual bench only)")
+ADAPTATION = Topic("controller/adaptation", m.AdaptationBlock, "blend controller: weights, delay estimate, gains")
 EVENTS = Topic("trial/events", m.TrialEvent, "trial start/stop and notes")
 FAULTS = Topic("rig/faults", m.Fault, "faults and counted rejections of every service")
 STATUS = Topic("rig/status", m.ServiceStatus, "per-service heartbeat: rate, jitter, latency, counters (1 Hz)")
@@ -53,7 +54,7 @@ LINK_DRIVE = Topic("link/drive", None, "servo -> bench: (drive_x, drive_y)")
 LINK_TARGET = Topic("link/target", None, "target -> bench: a TargetSetpointBlock for the target-mirror driver")
 LINK_FRAME = Topic("link/frame", None, "camera driver -> camera node: a RawFrame (image and timing)")
 
-ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS)
+ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS, ADAPTATION)
 BY_NAME = {t.name: t for t in ALL}
 # Topics that exist on the wire of a distributed rig only (the in-process trial has no services).
 WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP, CLOCK)

@@ -5,7 +5,8 @@ held drive), a gyro on its rate (noise, bias, quantisation), a target mirror wit
 dynamics, and optics that map the line-of-sight error (target - mirror, rad) to pixels.
 
 The CCD: a frame is exposed every 1/frame_rate (snapshot or averaged over ``exposure_s``),
-stamped at mid-exposure and delivered ``frame_delay_s`` (+ optional Gaussian jitter) later,
+stamped at mid-exposure and delivered ``frame_delay_s`` (+ optional Gaussian jitter) later
+(``frame_delay_steps`` changes that delay at given simulated times, for a step mid-trial),
 either as a rendered 640x480 mono8 image (``camera.backend = "synthetic"``, for the camera
 node's centroiding) or as the exact boresight error (``"ideal"``, no pixels and no noise:
 what the ETF checks use so that they see the loop and not the sensor).
@@ -53,6 +54,8 @@ class Bench:
         self.target = [FloatStepper(tm) for _ in range(2)]
         self.frame_ns = round(1e9 / cfg.frame_rate_hz)
         self.delay_ns = round(cfg.frame_delay_s * 1e9)
+        # bench.frame_delay_steps: (exposure time from which it applies, delay), both ns
+        self.delay_steps = [(round(t * 1e9), round(d * 1e9)) for t, d in cfg.frame_delay_steps]
         self.jitter_ns = cfg.frame_jitter_s * 1e9
         self.exposure_ns = round(cfg.exposure_s * 1e9)
         self.exposure_ticks = max(1, round(self.exposure_ns / self.period_ns)) if self.exposure_ns else 1
@@ -144,6 +147,10 @@ class Bench:
         self._acc = [0.0, 0.0]
         self._acc_n = 0
         delay = self.delay_ns
+        for t_step, d in self.delay_steps:
+            if stamp < t_step:
+                break
+            delay = d
         if self.jitter_ns:
             delay += round(self.jitter_ns * float(self.rng.standard_normal()))
         deliver = max(t_ns, stamp + delay)

@@ -135,6 +135,31 @@ class Controller:
             self.stale = False
             self.faults.report(outs, t_ns, "frames_resumed", f"frame {msg.frame_seq}: tracking again", m.Severity.INFO)
 
+    def _law(self, a: int, t_ns: int, e: float, r: float, ym: float, stale: bool) -> tuple[float, float, float, float]:
+        """One axis' command for this tick: (u, rhat, vhat, ff) before the velocity clamp."""
+        kind = self.kind
+        kf = self.kalman[a]
+        rhat = r
+        vhat = ff = 0.0
+        if kind == "dual":
+            return self.gains.cp * e, rhat, vhat, ff
+        t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
+        if kind in ("sp_tp", "dccc") and kf.initialised and not stale:
+            rhat = kf.position_at(t_pred)
+        if stale:
+            # Target lost: bring the mirror slowly back to its home (boresight 0), where the
+            # spot is expected to reappear, instead of holding it wherever the loss left it.
+            rhat = 0.0
+            u = self.cfg.home_gain * (0.0 - ym)
+        else:
+            u = self.gains.cp * (rhat - ym)
+        if self.ff is not None:
+            if kf.initialised and not stale:
+                vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
+            ff = self.ff[a].step(vhat)
+            u += ff
+        return u, rhat, vhat, ff
+
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
         for msg in inbox[BORESIGHT.name]:
@@ -150,9 +175,8 @@ class Controller:
             self.faults.report(outs, t_ns, "frames_stale", f"no usable frame for {self.stale_ns / 1e6:.0f} ms: "
                                    "holding the mirror", m.Severity.ERROR)
         stale = self.stale
-        cp = self.gains.cp
         limit = self.cfg.velocity_limit
-        kind = self.kind
+        law = self._law
         sample: list[float] = []
         u_out = [0.0] * AXES
         clipped = False
@@ -161,27 +185,7 @@ class Controller:
             ymd = self._delayed(a)
             r = e + ymd
             ym = self.ym[a]
-            kf = self.kalman[a]
-            rhat = r
-            vhat = ff = 0.0
-            if kind == "dual":
-                u = cp * e
-            else:
-                t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
-                if kind in ("sp_tp", "dccc") and kf.initialised and not stale:
-                    rhat = kf.position_at(t_pred)
-                if stale:
-                    # Target lost: bring the mirror slowly back to its home (boresight 0), where the
-                    # spot is expected to reappear, instead of holding it wherever the loss left it.
-                    rhat = 0.0
-                    u = self.cfg.home_gain * (0.0 - ym)
-                else:
-                    u = cp * (rhat - ym)
-                if self.ff is not None:
-                    if kf.initialised and not stale:
-                        vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
-                    ff = self.ff[a].step(vhat)
-                    u += ff
+            u, rhat, vhat, ff = law(a, t_ns, e, r, ym, stale)
             if u > limit or u < -limit:
                 u = limit if u > 0 else -limit
                 clipped = True

@@ -23,14 +23,14 @@ from typing import Callable
 import numpy as np
 
 from rig.control.models import design_velocity_loop
-from rig.control.sampled import lifted_loop
+from rig.control.sampled import analytic_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict, resolve_gains
 from rig.core.topics import ALL, BY_NAME, EVENTS, TRUTH
 from rig.logs.mcap import McapRecorder
 from rig.nodes.bench import Bench
 from rig.nodes.camera import Camera
-from rig.nodes.controller import Controller
+from rig.nodes.controllers import make_controller
 from rig.nodes.servo import Servo
 from rig.nodes.target import Target
 from rig.runners.scheduler import Scheduler
@@ -94,7 +94,7 @@ def prepare(cfg: TrialConfig) -> PreparedTrial:
     vl = design_velocity_loop(cfg.servo.rate_hz, cfg.servo.crossover_hz)
     if not vl.stable:
         raise ConfigError(f"velocity loop unstable at {cfg.servo.rate_hz:g} Hz: {vl.summary()}")
-    loop = lifted_loop(cfg)
+    loop = analytic_loop(cfg)   # the blend: every weighting it may settle at
     if not loop.stable:
         raise ConfigError(f"unstable gains: {cfg.controller.kind} with C_p={gains.cp:g}"
                           + (f", T={gains.ff_T_s:g} s" if gains.ff_T_s else "")
@@ -111,7 +111,7 @@ def build_nodes(cfg: TrialConfig, waveform) -> list:
     nodes = [Target(waveform, cfg.bench.physics_rate_hz, cfg.log.block_s), bench]
     if cfg.bench.camera.backend == "synthetic":
         nodes.append(Camera(cfg.bench.camera, cfg.log, period_ns=0))
-    nodes.append(Controller(cfg.controller, cfg.bench, cfg.log))
+    nodes.append(make_controller(cfg))
     nodes.append(Servo(cfg.servo, cfg.bench.frame_rate_hz, cfg.log))
     return nodes
 
