@@ -18,6 +18,10 @@ Per trial (:func:`analyze_log` -> :class:`TrialAnalysis`):
 * **timing** from the headers: frame latency (boresight ``available_ns - stamp_ns``), frame
   interval jitter, controller tick period and jitter (velocity-command stamps), and the latency
   from a frame's arrival to the first command that used it;
+* **adaptation** (the blend controller): the weights it settled at per axis, and the delay
+  estimate and model delay against the true delay of each frame (``available_ns - stamp_ns``):
+  after each change of the true delay, how long until the estimate (and the model delay) stay
+  within 1 ms of it;
 * **integrity**: header sequence gaps per topic and source (dropped messages), fault counts
   (final count per source and code from ``rig/faults``), undecodable payloads, TRIAL_STOP.
 
@@ -45,7 +49,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from rig.core import messages as m
-from rig.core.topics import BORESIGHT, EVENTS, FAULTS, TELEMETRY, TRUTH, VELOCITY_CMD
+from rig.core.topics import ADAPTATION, BORESIGHT, EVENTS, FAULTS, TELEMETRY, TRUTH, VELOCITY_CMD
 from rig.logs.mcap import LogContents, read_messages
 from rig.signals.metrics import Signals, concat_blocks, db, dft_bin, whole_period_window
 
@@ -171,6 +175,57 @@ class Traces:
         return self.values[key]
 
 
+DELAY_TOLERANCE_S = 0.001   # "within 1 ms of the truth"
+
+
+@dataclass
+class DelayStep:
+    """A change of the true frame delay and how the controller's delay estimate followed it."""
+
+    t_s: float
+    from_s: float
+    to_s: float
+    estimate_settle_s: float | None      # after the change, until the estimate stays within tolerance
+    model_settle_s: float | None         # the same for the model delay in use
+
+    def to_dict(self) -> dict:
+        return {"t_s": self.t_s, "from_ms": self.from_s * 1e3, "to_ms": self.to_s * 1e3,
+                "estimate_settle_s": self.estimate_settle_s, "model_settle_s": self.model_settle_s}
+
+
+@dataclass
+class Adaptation:
+    """The blend controller's adaptation stream (``controller/adaptation``)."""
+
+    t: np.ndarray
+    weights: dict[str, tuple[float, float]]      # axis -> the final (w1, w2)
+    tau_hat: np.ndarray                          # s
+    tau_m: np.ndarray                            # s
+    cp: np.ndarray
+    steps: list[DelayStep] = field(default_factory=list)
+    delay_error: float | None = None             # |estimate - truth| at the end, s
+
+    @property
+    def delay_settle_s(self) -> float | None:
+        """The longest time any delay step took to be estimated within tolerance (inf: never)."""
+        vals = [s.estimate_settle_s for s in self.steps]
+        return None if not vals else max(math.inf if v is None else v for v in vals)
+
+    @property
+    def model_delay_settle_s(self) -> float | None:
+        vals = [s.model_settle_s for s in self.steps]
+        return None if not vals else max(math.inf if v is None else v for v in vals)
+
+    def to_dict(self) -> dict:
+        return {"weights": {ax: list(w) for ax, w in self.weights.items()},
+                "tau_hat_ms_final": float(self.tau_hat[-1] * 1e3) if self.tau_hat.size else None,
+                "tau_m_ms_final": float(self.tau_m[-1] * 1e3) if self.tau_m.size else None,
+                "cp_final": float(self.cp[-1]) if self.cp.size else None,
+                "delay_steps": [s.to_dict() for s in self.steps],
+                "delay_settle_s": self.delay_settle_s, "model_delay_settle_s": self.model_delay_settle_s,
+                "delay_error_ms": None if self.delay_error is None else self.delay_error * 1e3}
+
+
 @dataclass
 class TrialAnalysis:
     path: str
@@ -195,6 +250,7 @@ class TrialAnalysis:
     warnings: list[str] = field(default_factory=list)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     traces: Traces | None = None
+    adaptation: Adaptation | None = None
 
     @property
     def ok(self) -> bool:
@@ -244,7 +300,8 @@ class TrialAnalysis:
                 "dropped": self.dropped, "reordered": self.reordered, "faults": self.faults,
                 "undecodable": self.undecodable, "counts": self.counts, "complete": self.complete,
                 "truncated": self.truncated, "covered_s": self.covered_s, "warnings": self.warnings,
-                "provenance": self.metadata.get("provenance", {}), "design": self.metadata.get("design", {})}
+                "provenance": self.metadata.get("provenance", {}), "design": self.metadata.get("design", {}),
+                "adaptation": self.adaptation.to_dict() if self.adaptation is not None else None}
 
 
 def _u(x: float | None) -> float | None:
@@ -320,7 +377,50 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
         warnings.append(f"{log.undecodable} undecodable payload(s)")
     if traces and truth.t.size and tel.t.size:
         res.traces = _traces(truth, tel)
+    res.adaptation = _adaptation(log)
     return res
+
+
+def _adaptation(log: LogContents) -> Adaptation | None:
+    blocks = log.messages.get(ADAPTATION.name, [])
+    if not blocks:
+        return None
+    ad = concat_blocks(blocks)
+    if not ad.t.size:
+        return None
+    weights = {ax: (float(ad[f"w1_{ax}"][-1]), float(ad[f"w2_{ax}"][-1])) for ax in AXES}
+    out = Adaptation(ad.t, weights, ad["tau_hat"], ad["tau_m"], ad["cp"])
+    frames = sorted((b.available_ns, b.available_ns - b.header.stamp_ns)
+                    for b in log.messages.get(BORESIGHT.name, []) if b.available_ns)
+    if not frames:
+        return out
+    ft = np.array([f[0] for f in frames], np.int64) * 1e-9
+    fd = np.array([f[1] for f in frames], np.int64) * 1e-9
+    # The true delay at each adaptation sample: that of the last frame delivered by then.
+    idx = np.searchsorted(ft, ad.t, side="right") - 1
+    ok = idx >= 0
+    truth = np.where(ok, fd[np.maximum(idx, 0)], np.nan)
+    out.delay_error = float(abs(ad["tau_hat"][-1] - truth[-1])) if ok[-1] else None
+    changes = np.nonzero(np.abs(np.diff(fd)) > 0.5 * DELAY_TOLERANCE_S)[0]
+    for k in changes:
+        t0, before, after = float(ft[k + 1]), float(fd[k]), float(fd[k + 1])
+        nxt = float(ft[changes[changes > k][0] + 1]) if np.any(changes > k) else math.inf
+        win = (ad.t >= t0) & (ad.t < nxt)
+        out.steps.append(DelayStep(t0, before, after, _settle(ad.t[win], ad["tau_hat"][win], truth[win], t0),
+                                   _settle(ad.t[win], ad["tau_m"][win], truth[win], t0)))
+    return out
+
+
+def _settle(t: np.ndarray, est: np.ndarray, truth: np.ndarray, t0: float) -> float | None:
+    """Time from t0 after which ``est`` stays within DELAY_TOLERANCE_S of ``truth`` (None: never)."""
+    if not t.size:
+        return None
+    bad = np.nonzero(~(np.abs(est - truth) <= DELAY_TOLERANCE_S))[0]
+    if not bad.size:
+        return max(0.0, float(t[0] - t0))
+    if bad[-1] == t.size - 1:
+        return None
+    return float(t[bad[-1] + 1] - t0)
 
 
 def _json(text: str | None) -> Any:
@@ -662,12 +762,12 @@ class SweepCurve:
         return loop_config(self.config)
 
     def analytic(self, freqs) -> np.ndarray:
-        """The exact ETF of this sampled-data loop (rig.sampled.lifted_loop) at ``freqs``."""
+        """The exact ETF of this sampled-data loop (rig.control.sampled.analytic_loop) at ``freqs``."""
         if self._lifted is None:
-            from rig.control.sampled import lifted_loop
+            from rig.control.sampled import analytic_loop
             from rig.core.config import load_config
 
-            self._lifted = lifted_loop(load_config(cli=self.config, environ={}))
+            self._lifted = analytic_loop(load_config(cli=self.config, environ={}))
         return self._lifted.etf(freqs)
 
     def to_dict(self) -> dict:
@@ -740,7 +840,7 @@ def sweep(analyses: Iterable[TrialAnalysis]) -> list[SweepCurve]:
             c.curves.append((a.trial_id, cv))
     for c in curves.values():
         c.points.sort(key=lambda p: p.freq_hz)
-    order = {k: i for i, k in enumerate(("dual", "sp", "sp_tp", "sp_vff", "dccc"))}
+    order = {k: i for i, k in enumerate(("dual", "sp", "sp_tp", "sp_vff", "dccc", "blend"))}
     return sorted(curves.values(), key=lambda c: (c.label != c.controller, order.get(c.controller, 9), c.label))
 
 
@@ -776,6 +876,16 @@ def format_trial(a: TrialAnalysis) -> str:
         parts.append(f"tick {tm.tick_interval.mean:.3f} ms (jitter {tm.tick_interval.std:.4f})")
     if parts:
         lines.append("  timing: " + ", ".join(parts))
+    ad = a.adaptation
+    if ad is not None:
+        ws = ", ".join(f"{ax} ({w[0]:+.3f}, {w[1]:+.3f})" for ax, w in ad.weights.items())
+        lines.append(f"  blend: settled weights (w1, w2) {ws}; core C_p {ad.cp[-1]:.4g}; delay estimate "
+                     f"{ad.tau_hat[-1] * 1e3:.2f} ms, model delay {ad.tau_m[-1] * 1e3:.2f} ms")
+        for s in ad.steps:
+            est = "never" if s.estimate_settle_s is None else f"{s.estimate_settle_s:.2f} s"
+            mod = "never" if s.model_settle_s is None else f"{s.model_settle_s:.2f} s"
+            lines.append(f"  delay step at {s.t_s:.2f} s: {s.from_s * 1e3:.1f} -> {s.to_s * 1e3:.1f} ms; estimate within "
+                         f"1 ms after {est}, model delay after {mod}")
     lines.append(f"  dropped {a.dropped_total}" + (f" ({', '.join(f'{k}={v}' for k, v in a.dropped.items())})"
                                                    if a.dropped else "")
                  + f", faults {a.faults_total}" + (f" ({', '.join(f'{k}={v}' for k, v in sorted(a.faults.items()))})"

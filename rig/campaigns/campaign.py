@@ -83,6 +83,10 @@ GROUP_KEYS = ("name", "controllers", "controller", "waveforms", "waveform", "var
 AXIS_METRICS = ("rms_urad", "peak_urad", "pred_rms_urad")
 POINT_METRICS = ("etf_db", "etf_phase_deg", "pred_gain_db", "pred_phase_deg", "past_phase_deg")
 TRIAL_METRICS = ("dropped", "faults", "frame_latency_ms", "command_latency_ms", "tick_jitter_ms")
+# The blend's delay identification (rig.analysis.analyze.Adaptation): seconds until the estimate /
+# the model delay stayed within 1 ms of the true delay after its last change, and the final error.
+ADAPTATION_METRICS = ("delay_settle_s", "model_delay_settle_s", "delay_error_ms")
+TRIAL_METRICS = TRIAL_METRICS + ADAPTATION_METRICS
 METRICS = POINT_METRICS + AXIS_METRICS + TRIAL_METRICS
 
 
@@ -204,6 +208,9 @@ class Campaign:
 
 
 def _trial_metric(res: dict, metric: str) -> float | None:
+    if metric in ADAPTATION_METRICS:
+        v = (res.get("adaptation") or {}).get(metric)
+        return None if v is None else float(v)
     tm = res.get("timing", {})
     if metric == "dropped":
         return float(sum(res.get("dropped", {}).values()))
@@ -755,7 +762,8 @@ def evaluate(campaign: Campaign, outcomes: list[TrialOutcome]) -> None:
 INDEX_COLUMNS = ("id", "group", "controller", "variant", "waveform", "seed", "duration_s", "status", "pass",
                  "freq_hz_x", "etf_db_x", "etf_phase_deg_x", "rms_urad_x", "peak_urad_x", "pred_rms_urad_x",
                  "freq_hz_y", "etf_db_y", "etf_phase_deg_y", "rms_urad_y", "peak_urad_y", "pred_rms_urad_y",
-                 "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "dropped", "faults", "file", "reason")
+                 "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "dropped", "faults", "file", "reason",
+                 "delay_settle_s", "model_delay_settle_s", "delay_error_ms")
 
 
 def _row(o: TrialOutcome) -> dict:
@@ -782,7 +790,8 @@ def _results_from(a: dict) -> dict:
         for k in AXIS_METRICS:
             out[f"{k}_{ax}"] = r.get(k)
     for k in TRIAL_METRICS:
-        out[k] = _trial_metric(a, k)
+        if k not in ADAPTATION_METRICS or a.get("adaptation"):   # (only the blend adapts)
+            out[k] = _trial_metric(a, k)
     return out
 
 

@@ -172,10 +172,18 @@ def cmd_design(args: argparse.Namespace) -> int:
     import numpy as np
 
     from rig.control.models import design_velocity_loop
-    from rig.control.sampled import lifted_loop
+    from rig.control.sampled import analytic_loop
     from rig.core.config import resolve_gains
 
     cfg = _load_trial_config(args)
+    try:
+        freqs = [float(x) for x in args.freqs_out.split(",")]
+    except ValueError:
+        raise ConfigError(f"--freqs-out expects comma-separated frequencies in Hz, got {args.freqs_out!r}") from None
+    if cfg.controller.kind == "blend":
+        from rig.cli.design import print_blend_design
+
+        return print_blend_design(cfg, freqs)
     g = resolve_gains(cfg.controller, cfg.bench)
     print(f"controller {cfg.controller.kind} at {cfg.controller.rate_hz:g} Hz: C_p = {g.cp:g}"
           + (f", F = 1/(1 + {g.ff_T_s:g} s)" if g.ff_T_s else "")
@@ -183,9 +191,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     for w in g.warnings:
         print(f"  warning: {w}")
     print("  " + design_velocity_loop(cfg.servo.rate_hz, cfg.servo.crossover_hz).summary())
-    loop = lifted_loop(cfg)
+    loop = analytic_loop(cfg)
     print(f"  sampled loop: spectral radius {loop.spectral_radius:.4f} ({'stable' if loop.stable else 'UNSTABLE'})")
-    freqs = [float(x) for x in args.freqs.split(",")]
     e = loop.etf(freqs)
     print("  f [Hz]   |E/R| [dB]   phase [deg]")
     for fi, ei in zip(freqs, e):
@@ -243,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Resolve the controller gains (Section V auto-tune), design C_v for the servo "
                                    "rate and compute the exact ETF of the sampled-data loop.")
     _add_trial_options(p)
-    p.add_argument("--freqs-out", dest="freqs", default="0.1,0.2,0.5,1,2,5,10", metavar="LIST",
+    # (dest freqs_out: "--freqs" is the multisine's, from the trial options)
+    p.add_argument("--freqs-out", dest="freqs_out", default="0.1,0.2,0.5,1,2,5,10", metavar="LIST",
                    help="frequencies to print (default 0.1,0.2,0.5,1,2,5,10)")
     p.set_defaults(func=cmd_design)
     # Commands of other modules register themselves here (campaigns/analysis; services).

@@ -28,7 +28,7 @@ import numpy as np
 from rig.control.blocks import DelayTaps, feedforward_filter
 from rig.control.kalman import steady_state, transition
 from rig.control.models import design_velocity_loop, discretize_plant
-from rig.core.config import BLEND_CORE_GAIN, TrialConfig, resolve_gains
+from rig.core.config import BLEND_CORE_GAIN, ConfigError, TrialConfig, resolve_gains
 
 
 @dataclass(frozen=True)
@@ -456,7 +456,7 @@ class AdaptedBlendLoop:
     def stable(self) -> bool:
         return self.spectral_radius < 1.0 - 1e-9
 
-    def optimum(self, f: float) -> tuple[tuple[float, float], complex]:
+    def optimum(self, f: float, start: tuple[float, float] | None = None) -> tuple[tuple[float, float], complex]:
         """The weighting in the box that minimises |E/R| at ``f``, and E/R there.
 
         |E/R| over the box is a long, curved valley at low frequency (both weights act on the
@@ -479,7 +479,7 @@ class AdaptedBlendLoop:
         def cost(x) -> float:
             return float(np.log(abs(S(x)) + 1e-300))
 
-        starts = sorted(self._grid, key=cost)[:2]
+        starts = sorted(self._grid, key=cost)[:1 if start is not None else 2] + ([start] if start is not None else [])
         span = hi - lo
         for start in starts:
             x0 = np.array(start, float)
@@ -487,15 +487,25 @@ class AdaptedBlendLoop:
             step = np.where(x0 + 0.15 * span <= hi, 0.15 * span, -0.15 * span)
             simplex = np.array([x0, x0 + [step[0], 0.0], x0 + [0.0, step[1]]])
             minimize(cost, x0, method="Nelder-Mead",
-                     options={"initial_simplex": simplex, "xatol": 1e-6, "fatol": 1e-4, "maxfev": 150})
+                     options={"initial_simplex": simplex, "xatol": 1e-5, "fatol": 1e-3, "maxfev": 80})
         w = min(cache, key=lambda k: abs(cache[k]))
         return w, cache[w]
 
+    def _sweep(self, freqs_hz) -> list[tuple[tuple[float, float], complex]]:
+        """The optimum at each frequency, each search also starting from its neighbour's."""
+        f = np.atleast_1d(np.asarray(freqs_hz, float))
+        out: list = [None] * f.size
+        prev = None
+        for i in np.argsort(f):
+            out[i] = self.optimum(float(f[i]), prev)
+            prev = out[i][0]
+        return out
+
     def weights(self, freqs_hz) -> list[tuple[float, float]]:
-        return [self.optimum(float(f))[0] for f in np.atleast_1d(freqs_hz)]
+        return [w for w, _ in self._sweep(freqs_hz)]
 
     def etf(self, freqs_hz) -> np.ndarray:
-        return np.array([self.optimum(float(f))[1] for f in np.atleast_1d(freqs_hz)])
+        return np.array([s for _, s in self._sweep(freqs_hz)])
 
     def etf_db(self, freqs_hz) -> np.ndarray:
         return 20 * np.log10(np.abs(self.etf(freqs_hz)))
@@ -516,12 +526,13 @@ def _settled_design(cfg: TrialConfig):
     c = cfg.controller
     if c.delay_id.source != "stamp":
         return blend_design(cfg)
-    from rig.control.delay_id import GainSchedule
-
     tau = _timing(cfg, True).tau_m_ns * 1e-9
-    sched = blend_schedule(cfg, tau, tau)
-    e = sched.entry(0)
-    return e.gains if e.gains is not None else blend_design(cfg)
+    e = blend_schedule(cfg, tau, tau).entry(0)
+    if e.gains is None:
+        raise ConfigError(f"delay identification: no stable gain set for the measured delay {tau * 1e3:g} ms "
+                          f"(re-tuned for +-{identified_uncertainty(cfg) * 1e3:g} ms; worst spectral radius "
+                          f"{e.radius:.4f} after {e.backed_off} back-offs)")
+    return e.gains
 
 
 def blend_schedule(cfg: TrialConfig, lo: float, hi: float):
