@@ -204,17 +204,17 @@ class Adaptation:
     cp: np.ndarray
     steps: list[DelayStep] = field(default_factory=list)
     delay_error: float | None = None             # |estimate - truth| at the end, s
+    truth: np.ndarray | None = None              # the true delay (last frame's) at each sample, s
 
     @property
     def delay_settle_s(self) -> float | None:
-        """The longest time any delay step took to be estimated within tolerance (inf: never)."""
-        vals = [s.estimate_settle_s for s in self.steps]
-        return None if not vals else max(math.inf if v is None else v for v in vals)
+        """The longest time any delay step took to be estimated within tolerance (None: no step,
+        or one was never followed)."""
+        return _longest([s.estimate_settle_s for s in self.steps])
 
     @property
     def model_delay_settle_s(self) -> float | None:
-        vals = [s.model_settle_s for s in self.steps]
-        return None if not vals else max(math.inf if v is None else v for v in vals)
+        return _longest([s.model_settle_s for s in self.steps])
 
     def to_dict(self) -> dict:
         return {"weights": {ax: list(w) for ax, w in self.weights.items()},
@@ -224,6 +224,10 @@ class Adaptation:
                 "delay_steps": [s.to_dict() for s in self.steps],
                 "delay_settle_s": self.delay_settle_s, "model_delay_settle_s": self.model_delay_settle_s,
                 "delay_error_ms": None if self.delay_error is None else self.delay_error * 1e3}
+
+
+def _longest(vals: list[float | None]) -> float | None:
+    return None if not vals or any(v is None for v in vals) else max(vals)
 
 
 @dataclass
@@ -400,6 +404,7 @@ def _adaptation(log: LogContents) -> Adaptation | None:
     idx = np.searchsorted(ft, ad.t, side="right") - 1
     ok = idx >= 0
     truth = np.where(ok, fd[np.maximum(idx, 0)], np.nan)
+    out.truth = truth
     out.delay_error = float(abs(ad["tau_hat"][-1] - truth[-1])) if ok[-1] else None
     changes = np.nonzero(np.abs(np.diff(fd)) > 0.5 * DELAY_TOLERANCE_S)[0]
     for k in changes:

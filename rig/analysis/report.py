@@ -39,8 +39,9 @@ from rig.analysis.analyze import (  # noqa: E402
     sweep,
 )
 
-COLORS = {"dual": "tab:gray", "sp": "tab:blue", "sp_tp": "tab:green", "sp_vff": "tab:orange", "dccc": "tab:red"}
-NAMES = {"dual": "dual loop", "sp": "SP", "sp_tp": "SP+TP", "sp_vff": "SP+VFF", "dccc": "DCCC"}
+COLORS = {"dual": "tab:gray", "sp": "tab:blue", "sp_tp": "tab:green", "sp_vff": "tab:orange", "dccc": "tab:red",
+          "blend": "tab:purple"}
+NAMES = {"dual": "dual loop", "sp": "SP", "sp_tp": "SP+TP", "sp_vff": "SP+VFF", "dccc": "DCCC", "blend": "blend"}
 
 
 @dataclass
@@ -100,6 +101,11 @@ def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
         fig_manoeuvre(man, errors=False))
     add("fig12_errors.png", "Manoeuvring target: errors (Fig. 12)", "True tracking error R - Y, SP and DCCC.",
         fig_manoeuvre(man, errors=True))
+    if any(c.controller == "blend" for c in curves) or any(a.controller == "blend" for a in analyses):
+        from rig.analysis import report_beyond as rb
+
+        for name, title, caption, fig in rb.figures(analyses, baseline):
+            add(name, title, caption, fig)
     rep.html.write_text(_html(src, analyses, index, figs, curves))
     return rep
 
@@ -137,12 +143,13 @@ def fig_etf(curves: list[SweepCurve], title: str, phase: bool = True):
         seen[c.controller] = k + 1
         color = COLORS.get(c.controller, "k")
         name = NAMES.get(c.controller, c.controller) + c.label[len(c.controller):]
-        h = c.analytic(f)
-        axs[0, 0].semilogx(f, 20 * np.log10(np.abs(h)), _style(k), color=color, lw=1.2, label=name)
+        fc = f if c.controller != "blend" else f[::6]     # (the adapted blend's analysis is an optimisation)
+        h = c.analytic(fc)
+        axs[0, 0].semilogx(fc, 20 * np.log10(np.maximum(np.abs(h), 1e-6)), _style(k), color=color, lw=1.2, label=name)
         pf = [p.freq_hz for p in c.points]
         axs[0, 0].semilogx(pf, [p.db for p in c.points], "o", color=color, ms=5, mfc="none")
         if phase:
-            axs[1, 0].semilogx(f, np.degrees(np.angle(h)), _style(k), color=color, lw=1.2)
+            axs[1, 0].semilogx(fc, np.degrees(np.angle(h)), _style(k), color=color, lw=1.2)
             axs[1, 0].semilogx(pf, [p.phase_deg for p in c.points], "o", color=color, ms=5, mfc="none")
     axs[0, 0].set_ylabel("|E/R| [dB]")
     axs[0, 0].set_title(title + " (lines: analytic; circles: measured)")
@@ -291,7 +298,7 @@ def _manoeuvre(analyses: list[TrialAnalysis]) -> dict[str, TrialAnalysis]:
 def fig_manoeuvre(man: dict[str, TrialAnalysis], errors: bool):
     if not man:
         return None
-    kinds = [k for k in ("dual", "sp", "sp_tp", "sp_vff", "dccc") if k in man]
+    kinds = [k for k in ("dual", "sp", "sp_tp", "sp_vff", "dccc", "blend") if k in man]
     ax_name = next((ax for ax, d in (man[kinds[0]].waveform or {}).items() if d.get("type") == "manoeuvre"), "x")
     first = man[kinds[0]]
     if errors:
