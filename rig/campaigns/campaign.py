@@ -107,6 +107,10 @@ AXIS_METRICS = ("rms_urad", "peak_urad", "pred_rms_urad")
 POINT_METRICS = ("etf_db", "etf_phase_deg", "pred_gain_db", "pred_phase_deg", "past_phase_deg")
 TRIAL_METRICS = ("dropped", "faults", "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "aborted", "recovery_s",
                  "fault_peak_urad", "mirror_peak_mrad")
+# The blend's delay identification (rig.analysis.analyze.Adaptation): seconds until the estimate /
+# the model delay stayed within 1 ms of the true delay after its last change, and the final error.
+ADAPTATION_METRICS = ("delay_settle_s", "model_delay_settle_s", "delay_error_ms")
+TRIAL_METRICS = TRIAL_METRICS + ADAPTATION_METRICS
 METRICS = POINT_METRICS + AXIS_METRICS + TRIAL_METRICS
 
 
@@ -233,6 +237,9 @@ class Campaign:
 
 
 def _trial_metric(res: dict, metric: str) -> float | None:
+    if metric in ADAPTATION_METRICS:
+        v = (res.get("adaptation") or {}).get(metric)
+        return None if v is None else float(v)
     tm = res.get("timing", {})
     if metric == "dropped":
         return float(sum(res.get("dropped", {}).values()))
@@ -830,7 +837,8 @@ INDEX_COLUMNS = ("id", "group", "controller", "variant", "fault", "waveform", "s
                  "freq_hz_x", "etf_db_x", "etf_phase_deg_x", "rms_urad_x", "peak_urad_x", "pred_rms_urad_x",
                  "freq_hz_y", "etf_db_y", "etf_phase_deg_y", "rms_urad_y", "peak_urad_y", "pred_rms_urad_y",
                  "frame_latency_ms", "command_latency_ms", "tick_jitter_ms", "dropped", "faults", "recovery_s",
-                 "fault_peak_urad", "mirror_peak_mrad", "file", "reason", "verdict_reason")
+                 "fault_peak_urad", "mirror_peak_mrad", "file", "reason", "verdict_reason",
+                 "delay_settle_s", "model_delay_settle_s", "delay_error_ms")
 
 
 def _row(o: TrialOutcome) -> dict:
@@ -863,6 +871,8 @@ def _results_from(a: dict) -> dict:
         for k in AXIS_METRICS:
             out[f"{k}_{ax}"] = r.get(k)
     for k in TRIAL_METRICS:
+        if k in ADAPTATION_METRICS and not a.get("adaptation"):
+            continue                                           # (only the blend adapts)
         v = _trial_metric(a, k)
         out[k] = None if isinstance(v, float) and math.isinf(v) else v   # never recovered: no number
     return out

@@ -236,13 +236,17 @@ def cmd_design(args: argparse.Namespace) -> int:
     cfg = _load_trial_config(args)
     d = design(cfg)
     g = d.gains
+    if cfg.controller.kind == "blend":      # beyond the paper: its own design (rig.cli.design)
+        from rig.cli.design import print_blend_design
+
+        return print_blend_design(d, freqs)
     print(f"controller {cfg.controller.kind} at {cfg.controller.rate_hz:g} Hz: C_p = {g.cp:g}"
           + (f", F = 1/(1 + {g.ff_T_s:g} s)" if g.ff_T_s else "")
           + f"{' (auto-tuned, Section V)' if g.auto else ''}; dtau = {cfg.controller.dtau * 1e3:g} ms")
     for w in g.warnings:
         print(f"  warning: {w}")
     print("  " + d.velocity_loop.summary())
-    loop = lifted_loop(cfg, g)
+    loop = lifted_loop(cfg, gains=g)
     print(f"  sampled loop: spectral radius {loop.spectral_radius:.4f} ({'stable' if loop.stable else 'UNSTABLE'})")
     e = loop.etf(freqs)
     print("  f [Hz]   |E/R| [dB]   phase [deg]")

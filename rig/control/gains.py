@@ -52,8 +52,18 @@ def section_v_gains(*, uses_model: bool, uses_feedforward: bool, tau_m_s: float,
     return Gains(k, T, auto, tuple(warnings))
 
 
+BLEND_CORE_GAIN = 0.7   # blend: core C_p = BLEND_CORE_GAIN / dtau (docs/beyond.md)
+
+
 def gains_of(c, frame_rate_hz: float) -> Gains:
-    """:func:`section_v_gains` for a ControllerConfig ``c`` (the numbers it holds)."""
+    """:func:`section_v_gains` for a ControllerConfig ``c`` (the numbers it holds); for the
+    ``blend`` kind (beyond the paper) its core SP gain."""
+    if c.kind == "blend":
+        # The core SP loop 30 % inside Section V's bound 1/dtau: SP's sampled loop at 1/dtau is
+        # unstable with tau_m = tau - dtau, and the blend must stay stable at every weighting.
+        given = c.blend.cp if c.blend.cp is not None else c.cp
+        cp = given if given is not None else BLEND_CORE_GAIN / c.dtau
+        return Gains(cp, None, given is None, ())
     return section_v_gains(uses_model=c.uses_model, uses_feedforward=c.uses_feedforward, tau_m_s=c.tau_m_s,
                            delay_uncertainty=c.delay_uncertainty, frame_rate_hz=frame_rate_hz, rate_hz=c.rate_hz,
                            cp=c.cp, ff_T_s=c.ff_T_s)

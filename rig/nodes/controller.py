@@ -189,6 +189,26 @@ class Controller:
             h = self.hist[a]
             self.hist[a] = deque([self.ym[a]] * h.maxlen, maxlen=h.maxlen)
 
+    def _law(self, a: int, t_ns: int, e: float, r: float, ym: float) -> tuple[float, float, float, float]:
+        """One axis' command for this tick while tracking: (u, rhat, vhat, ff) before the velocity
+        clamp (a subclass, rig.nodes.blend, brings its own law; the target-lost ramp is the step's)."""
+        kind = self.kind
+        rhat = r
+        vhat = ff = 0.0
+        if kind == "dual":
+            return self.gains.cp * e, rhat, vhat, ff
+        kf = self.kalman[a]
+        t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
+        if kind in ("sp_tp", "dccc") and kf.initialised:
+            rhat = kf.position_at(t_pred)
+        u = self.gains.cp * (rhat - ym)
+        if self.ff is not None:
+            if kf.initialised:
+                vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
+            ff = self.ff[a].step(vhat)
+            u += ff
+        return u, rhat, vhat, ff
+
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
         for st in inbox.get(SERVO_STATE.name, ()):
@@ -206,9 +226,8 @@ class Controller:
                                f"target lost, command to zero in {self.lost_ramp_ns / 1e6:g} ms", m.Severity.ERROR)
         stale = self.stale
         lost_scale = max(0.0, 1.0 - (t_ns - self.lost_ns) / self.lost_ramp_ns) if stale else 0.0
-        cp = self.gains.cp
         limit = self.cfg.velocity_limit
-        kind = self.kind
+        law = self._law
         sample: list[float] = []
         u_out = [0.0] * AXES
         clipped = False
@@ -217,24 +236,11 @@ class Controller:
             ymd = self._delayed(a)
             r = e + ymd
             ym = self.ym[a]
-            kf = self.kalman[a]
-            rhat = r
-            vhat = ff = 0.0
             if stale:
                 # Target lost: ramp the last command to zero (the servo holds the mirror, then cuts).
-                u = self.u_at_loss[a] * lost_scale
-            elif kind == "dual":
-                u = cp * e
+                u, rhat, vhat, ff = self.u_at_loss[a] * lost_scale, r, 0.0, 0.0
             else:
-                t_pred = t_ns if self.every_tick or not kf.initialised else kf.t_meas_ns + self.delay_ns
-                if kind in ("sp_tp", "dccc") and kf.initialised:
-                    rhat = kf.position_at(t_pred)
-                u = cp * (rhat - ym)
-                if self.ff is not None:
-                    if kf.initialised:
-                        vhat = kf.velocity_at(t_pred) if kind == "dccc" else kf.velocity
-                    ff = self.ff[a].step(vhat)
-                    u += ff
+                u, rhat, vhat, ff = law(a, t_ns, e, r, ym)
             if u > limit or u < -limit:
                 u = limit if u > 0 else -limit
                 clipped = True
