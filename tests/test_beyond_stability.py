@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from rig.cli.main import main
+from rig.control.gains import gains_of
 from rig.control.sampled import AdaptedBlendLoop, analytic_loop, blend_check, blend_design, blend_loop
-from rig.core.config import ConfigError, resolve_gains
+from rig.core.config import ConfigError
 from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
@@ -17,7 +18,7 @@ from tests.conftest import trial_cfg
 def test_autotune_scales_the_core_gain_and_ws_corner_with_the_delay_uncertainty():
     cfg = trial_cfg(controller={"kind": "blend"})
     d = blend_design(cfg)
-    assert resolve_gains(cfg.controller, cfg.bench).cp == pytest.approx(70.0) == d.cp
+    assert gains_of(cfg.controller, cfg.bench.frame_rate_hz).cp == pytest.approx(70.0) == d.cp
     assert d.corner_hz == pytest.approx(0.283 / 0.010 / (2 * math.pi))
     wide = blend_design(trial_cfg(controller={"kind": "blend", "delay_uncertainty": 1.0}))
     assert wide.cp == pytest.approx(35.0) and wide.corner_hz == pytest.approx(d.corner_hz / 2)
@@ -27,7 +28,7 @@ def test_autotune_scales_the_core_gain_and_ws_corner_with_the_delay_uncertainty(
 def test_every_weighting_stays_stable_with_the_model_delay_off_by_50_percent(tau_m):
     # The paper's mismatch study: the gains of dtau = 10 ms, the model delay 10 or 30 ms, tau = 20 ms.
     cfg = trial_cfg(controller={"kind": "blend", "tau_m_s": tau_m, "delay_uncertainty": 0.010 / tau_m})
-    assert resolve_gains(cfg.controller, cfg.bench).cp == pytest.approx(70.0)
+    assert gains_of(cfg.controller, cfg.bench.frame_rate_hz).cp == pytest.approx(70.0)
     loop = analytic_loop(cfg)
     assert isinstance(loop, AdaptedBlendLoop) and loop.stable
 
