@@ -46,7 +46,8 @@ def test_model_loop_at_the_frame_rate_rings_at_nyquist_with_the_papers_sp_gain()
     # The real velocity loop's lag pulls it just inside (|z| ~ 0.96): a 25 Hz ringing that takes
     # seconds to die, with the ETF peaking far above 0 dB. At 1 kHz the same gain is well damped.
     # (a command every frame: the servo's command timeout must exceed two controller periods)
-    at_frame_rate = lifted_loop(trial_cfg(controller={"kind": "sp", "rate_hz": 50.0}, servo={"cmd_timeout_frames": 3.0}))
+    at_frame_rate = lifted_loop(trial_cfg(controller={"kind": "sp", "rate_hz": 50.0},
+                                          servo={"cmd_timeout_frames": 3.0}))
     at_1khz = lifted_loop(trial_cfg(controller={"kind": "sp", "rate_hz": 1000.0}))
     assert at_frame_rate.spectral_radius > 0.95
     assert at_frame_rate.etf_db([24.0])[0] > 15.0
