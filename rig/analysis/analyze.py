@@ -18,6 +18,10 @@ Per trial (:func:`analyze_log` -> :class:`TrialAnalysis`):
 * **timing** from the headers: frame latency (boresight ``available_ns - stamp_ns``), frame
   interval jitter, controller tick period and jitter (velocity-command stamps), and the latency
   from a frame's arrival to the first command that used it;
+* **adaptation** (the blend controller): the weights it settled at per axis, and the delay
+  estimate and model delay against the true delay of each frame (``available_ns - stamp_ns``):
+  after each change of the true delay, how long until the estimate (and the model delay) stay
+  within 1 ms of it;
 * **integrity**: header sequence gaps per topic and source (dropped messages), fault counts
   (final count per source and code from ``rig/faults``), undecodable payloads, TRIAL_STOP;
 * **verdict**: completed or aborted and why (the TRIAL_STOP event's JSON), and the effect of each
@@ -49,7 +53,7 @@ import numpy as np
 from rig.core import messages as m
 from rig.core.config import loop_part
 from rig.analysis.effects import FaultEffect, fault_effects, verdict_of_event
-from rig.core.topics import BORESIGHT, EVENTS, FAULTS, MOTOR, TELEMETRY, TRUTH, VELOCITY_CMD
+from rig.core.topics import ADAPTATION, BORESIGHT, EVENTS, FAULTS, MOTOR, TELEMETRY, TRUTH, VELOCITY_CMD
 from rig.logs.mcap import LogContents, read_messages
 from rig.signals.metrics import (
     Signals,
@@ -181,6 +185,61 @@ class Traces:
         return self.values[key]
 
 
+DELAY_TOLERANCE_S = 0.001   # "within 1 ms of the truth"
+
+
+@dataclass
+class DelayStep:
+    """A change of the true frame delay and how the controller's delay estimate followed it."""
+
+    t_s: float
+    from_s: float
+    to_s: float
+    estimate_settle_s: float | None      # after the change, until the estimate stays within tolerance
+    model_settle_s: float | None         # the same for the model delay in use
+
+    def to_dict(self) -> dict:
+        return {"t_s": self.t_s, "from_ms": self.from_s * 1e3, "to_ms": self.to_s * 1e3,
+                "estimate_settle_s": self.estimate_settle_s, "model_settle_s": self.model_settle_s}
+
+
+@dataclass
+class Adaptation:
+    """The blend controller's adaptation stream (``controller/adaptation``)."""
+
+    t: np.ndarray
+    weights: dict[str, tuple[float, float]]      # axis -> the final (w1, w2)
+    tau_hat: np.ndarray                          # s
+    tau_m: np.ndarray                            # s
+    cp: np.ndarray
+    steps: list[DelayStep] = field(default_factory=list)
+    delay_error: float | None = None             # |estimate - truth| at the end, s
+    truth: np.ndarray | None = None              # the true delay (last frame's) at each sample, s
+
+    @property
+    def delay_settle_s(self) -> float | None:
+        """The longest time any delay step took to be estimated within tolerance (None: no step,
+        or one was never followed)."""
+        return _longest([s.estimate_settle_s for s in self.steps])
+
+    @property
+    def model_delay_settle_s(self) -> float | None:
+        return _longest([s.model_settle_s for s in self.steps])
+
+    def to_dict(self) -> dict:
+        return {"weights": {ax: list(w) for ax, w in self.weights.items()},
+                "tau_hat_ms_final": float(self.tau_hat[-1] * 1e3) if self.tau_hat.size else None,
+                "tau_m_ms_final": float(self.tau_m[-1] * 1e3) if self.tau_m.size else None,
+                "cp_final": float(self.cp[-1]) if self.cp.size else None,
+                "delay_steps": [s.to_dict() for s in self.steps],
+                "delay_settle_s": self.delay_settle_s, "model_delay_settle_s": self.model_delay_settle_s,
+                "delay_error_ms": None if self.delay_error is None else self.delay_error * 1e3}
+
+
+def _longest(vals: list[float | None]) -> float | None:
+    return None if not vals or any(v is None for v in vals) else max(vals)
+
+
 @dataclass
 class TrialAnalysis:
     path: str
@@ -209,6 +268,7 @@ class TrialAnalysis:
     verdict: str = "incomplete"              # completed | aborted | incomplete (no TRIAL_STOP)
     reason: str = ""
     fault_effects: list[FaultEffect] = field(default_factory=list)
+    adaptation: Adaptation | None = None
 
     @property
     def aborted(self) -> bool:
@@ -279,7 +339,9 @@ class TrialAnalysis:
                 "provenance": self.metadata.get("provenance", {}), "design": self.metadata.get("design", {}),
                 "verdict": self.verdict, "reason": self.reason,
                 "mirror_peak_mrad": None if self.mirror_peak is None else self.mirror_peak * 1e3,
-                "fault_effects": [e.to_dict() for e in self.fault_effects]}
+                "fault_effects": [e.to_dict() for e in self.fault_effects],
+                "adaptation": self.adaptation.to_dict() if self.adaptation is not None else None}
+
 
 
 def _u(x: float | None) -> float | None:
@@ -373,7 +435,51 @@ def analyze_log(log: LogContents, traces: bool = False, settle_s: float | None =
         warnings.append(f"{log.undecodable} undecodable payload(s)")
     if traces and truth.t.size and tel.t.size:
         res.traces = _traces(truth, tel)
+    res.adaptation = _adaptation(log)
     return res
+
+
+def _adaptation(log: LogContents) -> Adaptation | None:
+    blocks = log.messages.get(ADAPTATION.name, [])
+    if not blocks:
+        return None
+    ad = concat_blocks(blocks)
+    if not ad.t.size:
+        return None
+    weights = {ax: (float(ad[f"w1_{ax}"][-1]), float(ad[f"w2_{ax}"][-1])) for ax in AXES}
+    out = Adaptation(ad.t, weights, ad["tau_hat"], ad["tau_m"], ad["cp"])
+    frames = sorted((b.available_ns, b.available_ns - b.header.stamp_ns)
+                    for b in log.messages.get(BORESIGHT.name, []) if b.available_ns)
+    if not frames:
+        return out
+    ft = np.array([f[0] for f in frames], np.int64) * 1e-9
+    fd = np.array([f[1] for f in frames], np.int64) * 1e-9
+    # The true delay at each adaptation sample: that of the last frame delivered by then.
+    idx = np.searchsorted(ft, ad.t, side="right") - 1
+    ok = idx >= 0
+    truth = np.where(ok, fd[np.maximum(idx, 0)], np.nan)
+    out.truth = truth
+    out.delay_error = float(abs(ad["tau_hat"][-1] - truth[-1])) if ok[-1] else None
+    changes = np.nonzero(np.abs(np.diff(fd)) > 0.5 * DELAY_TOLERANCE_S)[0]
+    for k in changes:
+        t0, before, after = float(ft[k + 1]), float(fd[k]), float(fd[k + 1])
+        nxt = float(ft[changes[changes > k][0] + 1]) if np.any(changes > k) else math.inf
+        win = (ad.t >= t0) & (ad.t < nxt)
+        out.steps.append(DelayStep(t0, before, after, _settle(ad.t[win], ad["tau_hat"][win], truth[win], t0),
+                                   _settle(ad.t[win], ad["tau_m"][win], truth[win], t0)))
+    return out
+
+
+def _settle(t: np.ndarray, est: np.ndarray, truth: np.ndarray, t0: float) -> float | None:
+    """Time from t0 after which ``est`` stays within DELAY_TOLERANCE_S of ``truth`` (None: never)."""
+    if not t.size:
+        return None
+    bad = np.nonzero(~(np.abs(est - truth) <= DELAY_TOLERANCE_S))[0]
+    if not bad.size:
+        return max(0.0, float(t[0] - t0))
+    if bad[-1] == t.size - 1:
+        return None
+    return float(t[bad[-1] + 1] - t0)
 
 
 def _json(text: str | None) -> Any:
@@ -742,12 +848,12 @@ class SweepCurve:
         return loop_config(self.config)
 
     def analytic(self, freqs) -> np.ndarray:
-        """The exact ETF of this sampled-data loop (rig.sampled.lifted_loop) at ``freqs``."""
+        """The exact ETF of this sampled-data loop (rig.control.sampled.analytic_loop) at ``freqs``."""
         if self._lifted is None:
-            from rig.control.sampled import lifted_loop
+            from rig.control.sampled import analytic_loop
             from rig.core.config import load_config
 
-            self._lifted = lifted_loop(load_config(cli=self.config, environ={}))
+            self._lifted = analytic_loop(load_config(cli=self.config, environ={}))
         return self._lifted.etf(freqs)
 
     def to_dict(self) -> dict:
@@ -820,7 +926,7 @@ def sweep(analyses: Iterable[TrialAnalysis]) -> list[SweepCurve]:
             c.curves.append((a.trial_id, cv))
     for c in curves.values():
         c.points.sort(key=lambda p: p.freq_hz)
-    order = {k: i for i, k in enumerate(("dual", "sp", "sp_tp", "sp_vff", "dccc"))}
+    order = {k: i for i, k in enumerate(("dual", "sp", "sp_tp", "sp_vff", "dccc", "blend"))}
     return sorted(curves.values(), key=lambda c: (c.label != c.controller, order.get(c.controller, 9), c.label))
 
 
@@ -856,6 +962,16 @@ def format_trial(a: TrialAnalysis) -> str:
         parts.append(f"tick {tm.tick_interval.mean:.3f} ms (jitter {tm.tick_interval.std:.4f})")
     if parts:
         lines.append("  timing: " + ", ".join(parts))
+    ad = a.adaptation
+    if ad is not None:
+        ws = ", ".join(f"{ax} ({w[0]:+.3f}, {w[1]:+.3f})" for ax, w in ad.weights.items())
+        lines.append(f"  blend: settled weights (w1, w2) {ws}; core C_p {ad.cp[-1]:.4g}; delay estimate "
+                     f"{ad.tau_hat[-1] * 1e3:.2f} ms, model delay {ad.tau_m[-1] * 1e3:.2f} ms")
+        for s in ad.steps:
+            est = "never" if s.estimate_settle_s is None else f"{s.estimate_settle_s:.2f} s"
+            mod = "never" if s.model_settle_s is None else f"{s.model_settle_s:.2f} s"
+            lines.append(f"  delay step at {s.t_s:.2f} s: {s.from_s * 1e3:.1f} -> {s.to_s * 1e3:.1f} ms; estimate within "
+                         f"1 ms after {est}, model delay after {mod}")
     lines.append(f"  dropped {a.dropped_total}" + (f" ({', '.join(f'{k}={v}' for k, v in a.dropped.items())})"
                                                    if a.dropped else "")
                  + f", faults {a.faults_total}" + (f" ({', '.join(f'{k}={v}' for k, v in sorted(a.faults.items()))})"

@@ -39,6 +39,7 @@ MOTOR = Topic("servo/motor", m.MotorCommandBlock, "motor drive and velocity comm
 SERVO_STATE = Topic("servo/state", m.ServoState, "the servo's drive on change: cut (and why) or driving again")
 TARGET = Topic("target/setpoint", m.TargetSetpointBlock, "commanded target trajectory, blocks")
 TRUTH = Topic("bench/truth", m.BenchTruthBlock, "true target and mirror angles (virtual bench only)")
+ADAPTATION = Topic("controller/adaptation", m.AdaptationBlock, "blend controller: weights, delay estimate, gains")
 EVENTS = Topic("trial/events", m.TrialEvent, "trial start/stop and notes")
 FAULTS = Topic("rig/faults", m.Fault, "faults and counted rejections of every service")
 STATUS = Topic("rig/status", m.ServiceStatus, "per-service heartbeat: rate, jitter, latency, counters (1 Hz)")
@@ -63,7 +64,8 @@ PLOT_PREDICTION = Topic("plot/prediction", m.PlotSample, "Kalman prediction rhat
 PLOT_DRIVE = Topic("plot/drive", m.PlotSample, "motor drive per axis (drive units)")
 PLOT = (PLOT_ERROR, PLOT_TARGET, PLOT_MIRROR, PLOT_PREDICTION, PLOT_DRIVE)
 
-ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS, SERVO_STATE)
+ALL = (CAMERA_FRAME, BORESIGHT, VELOCITY_CMD, TELEMETRY, GYRO, MOTOR, TARGET, TRUTH, EVENTS, FAULTS, SERVO_STATE,
+       ADAPTATION)
 BY_NAME = {t.name: t for t in ALL}
 # Topics that exist on the wire of a distributed rig only (the in-process trial has no services).
 WIRE_ONLY = (STATUS, RAW_FRAMES, ESTOP, CLOCK)

@@ -19,6 +19,7 @@ import numpy as np
 from rig.core.config import TrialConfig
 from rig.core.node import Node
 from rig.core.topics import (
+    ADAPTATION,
     BORESIGHT,
     CAMERA_FRAME,
     CLOCK,
@@ -105,6 +106,10 @@ def _camera(d: RigDesign, as_service: bool) -> Node:
 
 
 def _controller(d: RigDesign, as_service: bool) -> Node:
+    if d.cfg.controller.kind == "blend":      # beyond the paper (docs/beyond.md)
+        from rig.nodes.blend import BlendController
+
+        return BlendController(d.cfg.controller, d.cfg.bench, d.cfg.log, d.gains, trial=d.cfg)
     from rig.nodes.controller import Controller
 
     return Controller(d.cfg.controller, d.cfg.bench, d.cfg.log, d.gains)
@@ -129,7 +134,8 @@ SERVICES: tuple[ServiceSpec, ...] = (
     ServiceSpec("camera", "camera driver + centroiding -> boresight error, frames", _camera, (BORESIGHT, CAMERA_FRAME),
                 (LINK_FRAME,), present=_synthetic_camera, uses=("bench.camera", "log.frames", "log.frame_decimation",
                                                                 "log.frame_crop")),
-    ServiceSpec("controller", "the DCCC family at its configured rate", _controller, (VELOCITY_CMD, TELEMETRY),
+    ServiceSpec("controller", "the DCCC family (and the blend) at its configured rate", _controller,
+                (VELOCITY_CMD, TELEMETRY, ADAPTATION),
                 uses=("controller", "bench.frame_rate_hz", "bench.frame_delay_s", "bench.frame_jitter_s", "bench.exposure_s",
                       "log.block_s"),
                 adjustable=("controller",)),

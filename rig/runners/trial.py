@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from rig.analysis.effects import fault_effects
-from rig.control.sampled import lifted_loop
+from rig.control.sampled import analytic_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict
 from rig.core.faultplan import FaultSchedule
@@ -84,7 +84,7 @@ def prepare(cfg: TrialConfig) -> PreparedTrial:
     """Validate waveform, gains and stability; raise ConfigError with a one-line reason."""
     d = design(cfg)
     gains = d.gains
-    loop = lifted_loop(cfg, gains)
+    loop = analytic_loop(cfg, gains)   # the blend: every weighting it may settle at
     if not loop.stable:
         raise ConfigError(f"unstable gains: {cfg.controller.kind} with C_p={gains.cp:g}"
                           + (f", T={gains.ff_T_s:g} s" if gains.ff_T_s else "")
