@@ -46,19 +46,27 @@ def make_cfg():
     return trial_cfg
 
 
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true",
+                     help="also run the tests marked slow (the blend controller's studies: minutes each)")
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "zenoh: opens Zenoh sessions or starts service processes (multi-process)")
+    config.addinivalue_line("markers", "slow: a long study, skipped unless --slow (kept out of the CI budget)")
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if Path(str(item.fspath)).name in ZENOH_FILES:
             item.add_marker(pytest.mark.zenoh)
-        if item.get_closest_marker("zenoh") is not None:
-            # With pytest-xdist (./scripts/test runs two workers), the multi-process tests run one
-            # after the other on one worker, the single-process ones on the other: no two rigs
-            # race for the same free ports.
-            item.add_marker(pytest.mark.xdist_group("zenoh"))
+        # With pytest-xdist (./scripts/test runs two workers, --dist loadgroup): the multi-process
+        # tests run one after the other on one worker (no two rigs race for the same free ports),
+        # and every other file's tests stay together (its module fixtures are made once).
+        zenoh = item.get_closest_marker("zenoh") is not None
+        item.add_marker(pytest.mark.xdist_group("zenoh" if zenoh else Path(str(item.fspath)).name))
+        if item.get_closest_marker("slow") is not None and not config.getoption("--slow"):
+            item.add_marker(pytest.mark.skip(reason="a long study (minutes): run with --slow"))
 
 
 def _children() -> set[int]:

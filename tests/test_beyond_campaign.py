@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import tomllib
 
+import pytest
+
 from rig.analysis.report import build_report
 from rig.campaigns.campaign import build_campaign, load_campaign, run_campaign
 from rig.cli.main import main
@@ -56,6 +58,7 @@ def test_the_beyond_campaign_lists_its_trials(capsys):
     assert {t.controller for t in c.trials} == {"sp", "dccc", "blend"}
 
 
+@pytest.mark.slow
 def test_a_small_blend_campaign_checks_its_criteria_and_reports_the_blend_figures(tmp_path):
     c = build_campaign(tomllib.loads(SMALL), "beyond-small", SMALL)
     result = run_campaign(c, tmp_path, workers=1)

@@ -15,6 +15,9 @@ from rig.logs.mcap import read_messages
 from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
+# The blend controller's studies: long trials of a slow controller (skipped unless --slow).
+pytestmark = pytest.mark.slow
+
 STEP_S = 4.0
 
 

@@ -15,6 +15,9 @@ from rig.control.sampled import analytic_loop, lifted_loop
 from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
+# The blend controller's studies: long trials of a slow controller (skipped unless --slow).
+pytestmark = pytest.mark.slow
+
 # (x, y, duration): 2 s to settle, then whole periods of both axes
 PAIRS = [(0.1, 0.2, 12.0), (0.5, 1.0, 6.0), (2.0, 3.0, 4.0), (4.0, 5.0, 4.0), (6.0, 7.0, 4.0), (8.0, 10.0, 4.0)]
 SETTLE = 2.0

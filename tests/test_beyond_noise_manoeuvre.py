@@ -9,6 +9,9 @@ from rig.runners.trial import prepare, run_trial
 from rig.signals.waveforms import make_waveform
 from tests.conftest import trial_cfg
 
+# The blend controller's studies: long trials of a slow controller (skipped unless --slow).
+pytestmark = pytest.mark.slow
+
 AGILE = {"duration": 16, "turn": 0.5, "legs": "0.6,-0.9,1.0,-0.5,0.8,-1.0,0.4,-0.7,0.9,-0.8,0.5,-0.6,1.0,-0.9,0.7,"
                                                 "-0.4,0.8,-1.0,0.6,-0.7,0.9,-0.5,0.7,-0.8,1.0,-0.6,0.5,-0.9,0.8,-0.7"}
 

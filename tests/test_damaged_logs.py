@@ -113,7 +113,7 @@ def check_names_the_loss(text: str, path, what: str) -> None:
     lines = [ln for ln in text.splitlines() if "warning" in ln and ("damaged" in ln or "lost" in ln)]
     for ln in lines:
         for part in ln.split("; "):
-            if "lost" in part:
+            if re.search(r"\blost\b", part):      # (not a key such as lost_ramp_s in a message)
                 assert SPAN.search(part), f"{path} ({what}): a loss without its span: {part!r}"
     if lines:
         assert any(LOSS.search(ln) or NOTHING.search(ln) for ln in lines), f"{path} ({what}): {lines!r}"

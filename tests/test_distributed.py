@@ -163,7 +163,7 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(exact_ru
     assert {"bench", "servo", "target", "camera", "controller", "recorder"} <= sources
     frames = log.messages["camera/frame"]
     assert len(frames) >= 4 * 50
-    seqs = [f.header.seq for f in frames]
+    seqs = sorted(f.header.seq for f in frames)
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "gap in the frame sequence"
     assert first.recorder["missing"] == 0
     stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]

@@ -36,10 +36,10 @@ def _can_make_namespaces() -> str | None:
         return "needs root to make network namespaces"
     if shutil.which("ip") is None:
         return "needs iproute2 (ip)"
-    r = subprocess.run(["ip", "netns", "add", "ptsrig-probe"], capture_output=True, text=True)
+    r = subprocess.run(["ip", "netns", "add", f"ptsrig-probe-{os.getpid()}"], capture_output=True, text=True)
     if r.returncode != 0:
         return f"cannot make a network namespace here: {r.stderr.strip()}"
-    subprocess.run(["ip", "netns", "delete", "ptsrig-probe"], capture_output=True)
+    subprocess.run(["ip", "netns", "delete", f"ptsrig-probe-{os.getpid()}"], capture_output=True)
     return None
 
 

@@ -180,8 +180,18 @@ def _flat(d: dict, prefix: str = "") -> dict:
         if isinstance(v, dict) and k != "params":
             out.update(_flat(v, f"{prefix}{k}."))
         else:
-            out[f"{prefix}{k}"] = v
+            out[f"{prefix}{k}"] = _plain(v)
     return out
+
+
+def _plain(v):
+    """A value as JSON gives it back (tuples as lists): a config that went over the wire compares
+    equal to the same config in memory."""
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
 
 
 def _under(key: str, prefixes: tuple[str, ...]) -> bool:
