@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from drivers.virtual import camera as vcam
+from rig.vision import render as vcam
 
 from rig.core.config import load_config
 from rig.runners.trial import prepare, run_trial
