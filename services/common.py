@@ -15,7 +15,7 @@ from rig.core.topics import CLOCK
 from rig.hosts.clock import Peers, follower_clock
 from rig.hosts.core import Barrier, HostCore, plan_for
 from rig.hosts.host import Probes, ServiceHost, ZenohTransport
-from rig.hosts.session import can_bus_config, make_config
+from rig.hosts.session import can_bus_config, service_config
 from rig.nodes.design import RigDesign, design
 
 
@@ -46,7 +46,8 @@ def can_port(ctx: ServiceContext) -> CanPort:
     s = ctx.cfg.services
     kwargs: dict = {}
     if s.can_interface == "zenoh":
-        kwargs["zenoh_config"] = (make_config(ctx.zenoh_config_path) if ctx.zenoh_config_path and s.can_zenoh == "auto"
+        kwargs["zenoh_config"] = (service_config(ctx.name, ctx.zenoh_config_path)
+                                  if ctx.zenoh_config_path and s.can_zenoh == "auto"
                                   else can_bus_config(ctx.name, s.base_port))
     try:
         return CanPort(s.can_interface, s.can_channel, **kwargs)
@@ -93,7 +94,8 @@ def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Li
     c = node_or_core if isinstance(node_or_core, HostCore) else core(node_or_core, from_zero=trial_world(ctx))
     if ctx.cfg.services.exact and tick_hz is None:
         tick_hz = EXACT_IDLE_HZ
-    transport = ZenohTransport(ctx.session, ctx.rig_id, frozenset() if ctx.cfg.services.exact else frozenset({CLOCK.name}))
+    transport = ZenohTransport(ctx.session, ctx.rig_id, frozenset() if ctx.cfg.services.exact else frozenset({CLOCK.name}),
+                               sender=ctx.name)
     return ServiceHost(ctx.name, c, clock if clock is not None else follower_clock(ctx.cfg, ctx.name),
                        transport, tick_hz or ctx.cfg.services.host_tick_hz, links or {}, ctx.notifier, probes,
                        peers=peers)

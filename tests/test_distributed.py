@@ -23,7 +23,8 @@ import zenoh
 
 from rig.core import messages as m
 from rig.core.config import to_toml
-from rig.core.topics import VELOCITY_CMD, key
+from rig.core.faultplan import parse_faults
+from rig.core.topics import STATUS, VELOCITY_CMD, key
 from rig.hosts.clock import FollowedClock
 from rig.hosts.distributed import (
     distributed_defaults,
@@ -112,22 +113,13 @@ def exact_runs(tmp_path_factory):
     (SIGSTOP, what a VM stall does) for 0.5 s of wall time mid-trial."""
     d = tmp_path_factory.mktemp("exact")
     first = run_distributed(prepare(exact_cfg(free_base_port())), d / "a.mcap", log_dir=d / "logs-a")
-    plan = [("servo", 1.0), ("controller", 1.8), ("camera", 2.6), ("bench", 3.2)]
-    stopped: dict[str, float] = {}
-    resumed: set[str] = set()
-
-    def during(t, sup):
-        for name, at in plan:
-            if t > at and name not in stopped and all(n in resumed for n in stopped):
-                sup.kill(name, signal.SIGSTOP, restart=True)
-                stopped[name] = time.monotonic()
-            elif name in stopped and name not in resumed and time.monotonic() - stopped[name] >= 0.5:
-                sup.kill(name, signal.SIGCONT, restart=True)
-                resumed.add(name)
-
+    # One after the other (while a service is stopped, the rig's time waits for it).
+    stops = [("servo", 1.0), ("controller", 1.8), ("camera", 2.6), ("bench", 3.2)]
+    cfg = dataclasses.replace(exact_cfg(free_base_port()), faults=parse_faults(
+        [f"stop@{at}s:0.5s,service={name}" for name, at in stops]))
     with busy_cores():
-        second = run_distributed(prepare(exact_cfg(free_base_port())), d / "b.mcap", during=during,
-                                 log_dir=d / "logs-b")
+        second = run_distributed(prepare(cfg), d / "b.mcap", log_dir=d / "logs-b")
+    resumed = {note.split("service=")[1].split(" ")[0] for note in second.injected}
     return first, second, resumed
 
 
@@ -178,15 +170,10 @@ def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command
     base = free_base_port()
     cfg = rig_cfg(base, duration_s=4.0, controller={"kind": "dccc"}, bench={"camera": {"backend": "ideal"}},
                   waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
-    killed = {}
-
-    def during(t, sup):   # t: the trial's time on the rig's (bench) clock
-        if t > 2.0 and not killed:
-            sup.kill("controller")
-            killed["t"] = t
-
-    res = run_distributed(prepare(cfg), tmp_path / "kill.mcap", during=during, log_dir=tmp_path / "logs")
-    assert not res.completed and "controller lost" in res.reason
+    cfg = dataclasses.replace(cfg, faults=parse_faults(["kill@2s,service=controller"]))
+    res = run_distributed(prepare(cfg), tmp_path / "kill.mcap", log_dir=tmp_path / "logs")
+    killed = {"t": float(res.injected[0].rsplit("t = ", 1)[1].split(" ")[0])}
+    assert not res.completed and "controller lost" in res.reason and "kill@2s" in res.reason
     log = read_messages(res.out)
     motor = concat_blocks(log.messages["servo/motor"])
     vcmd = np.hypot(motor["vcmd_x"], motor["vcmd_y"])
@@ -200,6 +187,41 @@ def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command
     assert json.loads(stop.json)["verdict"] == "aborted" and "controller" in json.loads(stop.json)["reason"]
     faults = {f.code for f in log.messages.get("rig/faults", [])}
     assert "velocity_cmd_timeout" in faults and "peer_lost:controller" in faults
+
+
+def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_trial_says_its_log_is_not_whole(
+        tmp_path):
+    """`rig trial --distributed --fault restart@...,service=recorder`: the recorder is killed
+    (SIGKILL) mid-trial and restarted; it continues the trial in trial.seg2.mcap; the trial runs
+    to its end, lists what it rode through and exits 4; the tools read both files as one trial
+    and name the gap; what the killed recorder had taken in is on disk up to its last flush."""
+    # long enough for the recorder to be back (a new interpreter, ~2-4 s of wall time) well before the end
+    cfg = rig_cfg(free_base_port(), duration_s=6.0, settle_s=0.5, bench={"camera": {"backend": "ideal"}})
+    config = tmp_path / "rig.toml"
+    config.write_text(to_toml(cfg))
+    out = tmp_path / "rec.mcap"
+    run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--config", str(config),
+                          "--fault", "restart@1s,service=recorder", "--out", str(out), "--quiet"],
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert run.returncode == 4, run.stdout + run.stderr
+    assert "injected: restart@1s,service=recorder at t = " in run.stdout
+    assert "rode through: recorder lost at t = " in run.stdout
+    assert "log is not whole" in run.stderr and "the recorder restarted" in run.stderr
+    killed_at = float(run.stdout.split("injected: restart@1s,service=recorder at t = ")[1].split(" ")[0])
+    log = read_messages(out)
+    assert [p.name for p in log.segments] == ["rec.mcap", "rec.seg2.mcap"]
+    assert "not recorded between rec.mcap and rec.seg2.mcap (the recorder restarted)" in log.warning
+    assert log.metadata["trial"]["seed"] == str(cfg.seed)
+    truth = concat_blocks(log.messages["bench/truth"])
+    assert truth.t[0] < 0.1 and truth.t[-1] > cfg.duration_s - 0.1      # both ends of the trial
+    # The first segment alone: what the killed recorder had on disk, up to shortly before the kill
+    # (its last flush, 100 ms of log time; bounded looser here for a loaded machine).
+    alone = tmp_path / "first-only.mcap"
+    alone.write_bytes(out.read_bytes())
+    before = concat_blocks(read_messages(alone).messages["bench/truth"])
+    assert killed_at - 0.5 < before.t[-1] <= killed_at + 0.05
+    stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
+    assert json.loads(stop.json)["verdict"] == "completed"
 
 
 # ----------------------------------------------------------------------------- a rig without controller
@@ -225,7 +247,7 @@ def open_rig(tmp_path_factory):
 
 
 def statuses(session, rig_id, seconds=1.5):
-    sub = session.declare_subscriber(f"rig/{rig_id}/rig/status", zenoh.handlers.FifoChannel(256))
+    sub = session.declare_subscriber(key(rig_id, STATUS), zenoh.handlers.FifoChannel(256))
     latest = {}
     end = time.monotonic() + seconds
     while time.monotonic() < end:

@@ -5,7 +5,8 @@
 
 A user mistake (bad option, bad config, unstable gains) prints one line ``rig: error: ...``
 and exits with status 2, before any file is written. A trial ends with its verdict as the last
-line; a trial aborted by a fault exits with status 3 (rig.runners.verdict).
+line; a trial aborted by a fault exits with status 3, a distributed trial that completed but
+whose log is not whole (the recorder restarted, a damaged segment) with 4 (rig.runners.verdict).
 """
 
 from __future__ import annotations
@@ -107,14 +108,21 @@ def _fmt(x: float | None, scale: float = 1.0, spec: str = "9.3f") -> str:
 def cmd_trial(args: argparse.Namespace) -> int:
     from rig.runners.trial import prepare, run_trial
 
+    from rig.core.faultplan import DISTRIBUTED_KINDS
+
     cfg = _load_trial_config(args)
     if args.distributed:
         from rig.hosts.distributed import distributed_defaults
 
-        if cfg.faults:
-            raise ConfigError("--fault / faults are injected in-process only: the services do not apply a fault "
-                              "schedule yet (drop --distributed)")
+        node_faults = [f.label for f in cfg.faults if f.kind not in DISTRIBUTED_KINDS]
+        if node_faults:
+            raise ConfigError(f"--fault {node_faults[0]}: injected in-process only (the services apply no fault "
+                              f"schedule); with --distributed: {', '.join(DISTRIBUTED_KINDS)}")
         cfg = distributed_defaults(cfg)
+    else:
+        process_faults = [f.label for f in cfg.faults if f.kind in DISTRIBUTED_KINDS]
+        if process_faults:
+            raise ConfigError(f"--fault {process_faults[0]}: a fault of a service's process: add --distributed")
     prep = prepare(cfg)
     for w in prep.warnings:
         print(f"rig: warning: {w}", file=sys.stderr)
@@ -198,6 +206,7 @@ def _print_metrics(metrics, settle_s: float) -> None:
 
 def _distributed_trial(args, prep, out, show) -> int:
     from rig.hosts.distributed import run_distributed
+    from rig.runners.verdict import EXIT_ABORTED, EXIT_DATA_LOST
 
     if out is None:
         raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
@@ -215,9 +224,19 @@ def _distributed_trial(args, prep, out, show) -> int:
           f"{timing}, {rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {res.out}")
     if res.metrics is not None:
         _print_metrics(res.metrics, cfg.settle_s)
+    for note in res.injected:
+        print(f"  injected: {note}")
+    for note in res.rode_through:
+        print(f"  rode through: {note}")
     if not res.completed:
         print(f"rig: trial aborted: {res.reason}", file=sys.stderr)
-        return 3
+        if res.log_warning:
+            print(f"rig: {res.log_warning}", file=sys.stderr)
+        return EXIT_ABORTED
+    if res.rode_through or res.log_warning:
+        print(f"rig: trial completed, but its log is not whole: {res.log_warning or '; '.join(res.rode_through)}",
+              file=sys.stderr)
+        return EXIT_DATA_LOST
     return 0
 
 
@@ -290,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     from rig.cli.common import add_live_options
     from rig.core.faultplan import kinds_help
-    from rig.runners.verdict import CUT_ABORT_S, EXIT_ABORTED
+    from rig.runners.verdict import CUT_ABORT_S, EXIT_ABORTED, EXIT_DATA_LOST
 
     p = sub.add_parser("trial", help="run one virtual trial (in-process, simulated time) and log it to MCAP",
                        formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -303,7 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 f"when the drive at\nthe motor has been cut for {CUT_ABORT_S:g} s without a break, or when a "
                                 "node raises.\n\nexit status: 0 completed (faults ridden through are listed with their "
                                 f"effect), 2 a user\nmistake (nothing run), {EXIT_ABORTED} aborted (the last line names "
-                                "what, where, when and the\nactive faults).")
+                                "what, where, when and the\nactive faults), "
+                                f"{EXIT_DATA_LOST} (--distributed) completed but its log is not whole (the\nrecorder "
+                                "restarted: the trial is in segments with a gap, named).")
     _add_trial_options(p)
     p.add_argument("--out", default="trial.mcap", metavar="FILE", help="MCAP output (default trial.mcap)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
@@ -319,7 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --distributed: run on a standing rig (`rig up`, systemd): its target, controller and "
                         "recorder take the trial's config; a trial needing anything else changed is refused")
     p.add_argument("--rig", metavar="ID", help="with --attach: the standing rig's id (default: the config's rig_id)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="with --distributed: Zenoh JSON5 config")
+    p.add_argument("--zenoh-config", metavar="FILE|DIR",
+                   help="with --distributed: Zenoh JSON5 config, or a folder of one per user (DIR/<service>.json5 "
+                        "for each service, DIR/operator.json5 for this command: each its own credentials)")
     p.add_argument("--log-dir", metavar="DIR", help="with --distributed: write service logs to DIR")
     p.add_argument("--live", action="store_true",
                    help="serve the trial's channels to Foxglove over WebSocket while it runs (frames cropped around "

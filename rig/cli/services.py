@@ -159,11 +159,14 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     from rig.core import messages as m
     from rig.core.topics import STATUS, key, liveliness_key, service_of_token
-    from rig.hosts.session import client_config, open_session
+    from rig.hosts.session import access_of, client_config, open_session
 
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
-    session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
+    conf = client_config(args.zenoh_config, cfg.services.base_port)
+    if not args.json:
+        print(f"access: {access_of(conf)}")
+    session = open_session(conf)
     try:
         sub = session.declare_subscriber(key(rig_id, STATUS), zenoh.handlers.FifoChannel(256))
         live = sorted(service_of_token(str(r.ok.key_expr)) for r in
@@ -357,8 +360,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="rig TOML config (defaults < file < RIG_* env < --set)")
     p.add_argument("--rig", metavar="ID", help="rig id (default: the config's rig_id, 'sim')")
-    p.add_argument("--zenoh-config", metavar="FILE",
-                   help="Zenoh JSON5 config (default: peer mode on loopback, explicit endpoints, no multicast)")
+    p.add_argument("--zenoh-config", metavar="FILE|DIR",
+                   help="Zenoh JSON5 config, or a folder of one per user (DIR/<service>.json5, DIR/operator.json5 "
+                        "for the tools; deploy/zenoh/make-service-configs.sh writes them) (default: peer mode on "
+                        "loopback, explicit endpoints, no multicast)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override, dotted key; repeatable")
 
 

@@ -112,6 +112,16 @@ class Kind:
     name: str
     doc: str
     params: Mapping[str, Param] = field(default_factory=dict)
+    distributed: bool = False      # a fault of a service's process (rig trial --distributed only)
+    needs_duration: bool = False
+
+
+def _service_name(v: Any, what: str) -> str:
+    # The rig's services are known above this layer (rig.nodes.graph); the runner checks the name.
+    if not isinstance(v, str) or not re.fullmatch(r"[a-z][a-z0-9_]*", v):
+        raise FaultPlanError(f"{what} must be a service name (bench, servo, target, camera, controller, recorder), "
+                             f"got {v!r}")
+    return v
 
 
 KINDS: dict[str, Kind] = {k.name: k for k in (
@@ -135,7 +145,16 @@ KINDS: dict[str, Kind] = {k.name: k for k in (
     Kind("target_stall", "the target service stalls: no new setpoints (the target mirror holds the last)"),
     Kind("stall", "a node freezes (takes no step; what arrives meanwhile is lost), then carries on",
          {"node": Param(None, _one_of(*STALLABLE), ", ".join(STALLABLE))}),
+    # -- faults of the services' processes (rig trial --distributed): the supervisor does them
+    Kind("kill", "--distributed: a service's process is killed (SIGKILL) and not restarted",
+         {"service": Param(None, _service_name, "the service")}, distributed=True),
+    Kind("restart", "--distributed: a service's process is killed (SIGKILL) and restarted at once",
+         {"service": Param(None, _service_name, "the service")}, distributed=True),
+    Kind("stop", "--distributed: a service's process is stopped (SIGSTOP) for DURATION seconds of wall time "
+         "(its lockstep peers wait meanwhile), then continued (SIGCONT)",
+         {"service": Param(None, _service_name, "the service")}, distributed=True, needs_duration=True),
 )}
+DISTRIBUTED_KINDS = tuple(k.name for k in KINDS.values() if k.distributed)
 
 
 def kinds_help() -> str:
@@ -199,6 +218,8 @@ def make_fault(kind: Any, at: Any, duration: Any = None, params: Mapping[str, An
     dur = None if duration is None else parse_seconds(duration, f"{kind}: duration")
     if dur is not None and dur <= 0:
         raise FaultPlanError(f"{kind}: duration must be > 0, got {duration!r}")
+    if dur is None and spec.needs_duration:
+        raise FaultPlanError(f"{kind}: needs a duration ({kind}@T:DURATION)")
     given = dict(params or {})
     unknown = sorted(set(given) - set(spec.params))
     if unknown:

@@ -83,9 +83,21 @@ def prefix(rig_id: str) -> str:
     return f"rig/{rig_id}/"
 
 
-def key(rig_id: str, topic: "Topic | str") -> str:
-    """The Zenoh key of ``topic`` (a Topic or its name, or ``RECORDER_CONTROL``) on rig ``rig_id``."""
-    return prefix(rig_id) + (topic.name if isinstance(topic, Topic) else topic)
+# Topics every service publishes (its faults, its heartbeat): on the wire each sender has its own
+# key under the topic, rig/<rig-id>/rig/status/<service>, so that an access-control list can let
+# each service write only its own (deploy/zenoh/router.json5); in MCAP they are one channel.
+SHARED = frozenset({FAULTS.name, STATUS.name})
+
+
+def key(rig_id: str, topic: "Topic | str", sender: str | None = None) -> str:
+    """The Zenoh key of ``topic`` (a Topic or its name, or ``RECORDER_CONTROL``) on rig ``rig_id``.
+
+    A shared topic's key names its ``sender``; without one it is the key expression of every
+    sender's (what a subscriber wants; Zenoh refuses to publish on it)."""
+    name = topic.name if isinstance(topic, Topic) else topic
+    if name in SHARED:
+        return f"{prefix(rig_id)}{name}/{sender or '*'}"
+    return prefix(rig_id) + name
 
 
 def liveliness_key(rig_id: str, service: str = "*") -> str:
@@ -99,6 +111,16 @@ def service_of_token(token_key: str) -> str:
 
 
 def topic_of_key(k: str, rig_id: str) -> Topic | None:
-    """The topic of a Zenoh key ``rig/<rig-id>/<service>/<name>``, or None."""
+    """The topic of a Zenoh key ``rig/<rig-id>/<service>/<name>`` (a shared topic's with its
+    sender after it), or None."""
     p = prefix(rig_id)
-    return WIRE.get(k[len(p):]) if k.startswith(p) else None
+    if not k.startswith(p):
+        return None
+    name = k[len(p):]
+    topic = WIRE.get(name)
+    if topic is None:
+        head, _, sender = name.rpartition("/")
+        topic = WIRE.get(head) if head in SHARED and sender and "*" not in sender else None
+    elif name in SHARED:
+        return None        # a shared topic is never published without its sender
+    return topic

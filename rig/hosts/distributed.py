@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import sys
 import tempfile
 import time
@@ -28,9 +29,11 @@ import zenoh
 from drivers import check_names
 from rig.core import messages as m
 from rig.core.config import ConfigError, to_toml
+from rig.core.faultplan import event_json
 from rig.core.topics import (
     CLOCK,
     EVENTS,
+    FAULTS,
     RECORDER_CONTROL,
     key,
     liveliness_key,
@@ -38,6 +41,7 @@ from rig.core.topics import (
 )
 from rig.hosts.clock import follower_clock
 from rig.hosts.host import ZenohTransport
+from rig.hosts.service_faults import Action, ServiceFaultPlan
 from rig.hosts.session import client_config, open_session
 from rig.logs.mcap import read_messages
 from rig.nodes.graph import services_for
@@ -58,6 +62,9 @@ class DistributedResult:
     rig_id: str = ""
     sim_s: float = 0.0                  # virtual time the trial ran
     run_wall_s: float = 0.0             # wall time from TRIAL_START to its end (start-up and stop not counted)
+    rode_through: list[str] = dataclasses.field(default_factory=list)   # faults the trial ran on through
+    injected: list[str] = dataclasses.field(default_factory=list)       # --fault: what was done, when
+    log_warning: str | None = None      # what the log lacks (a gap between segments, a sealed file)
 
     @property
     def realtime_factor(self) -> float:
@@ -74,30 +81,48 @@ class TrialWatch:
     their liveliness token or whose process gave up), is the trial running, done, or aborted, and
     why. After a loss the rig runs on for ``grace_ns`` of its time, so that the log shows how it
     went safe (the drive cut, the command ramped down), unless the bench itself is gone (then its
-    time is gone too). The reason names the service and the trial time."""
+    time is gone too). The reason names the service and the trial time.
 
-    def __init__(self, services: list[str], origin_ns: int, duration_ns: int, grace_ns: int = 500_000_000) -> None:
+    A service in ``restartable`` (the recorder, when its process is supervised) is not needed to
+    keep the loop safe: its loss is ridden through (listed in ``rode``) while its process is
+    restarted, and ends the trial only if it gives up. A fatal fault of any service (a recording
+    that cannot be written, the bench's limit switch, an e-stop) ends the trial at once."""
+
+    def __init__(self, services: list[str], origin_ns: int, duration_ns: int, grace_ns: int = 500_000_000,
+                 restartable: frozenset[str] = frozenset()) -> None:
         self.services = set(services)
         self.origin_ns = origin_ns
         self.end_ns = origin_ns + duration_ns
         self.grace_ns = grace_ns
+        self.restartable = restartable
         self.reason: str | None = None
+        self.rode: list[str] = []
+        self.during: tuple[str, ...] = ()       # the injected faults in effect now (labels)
         self._stop_at: int | None = None
         self._now = False
+
+    def _at(self, t_ns: int | None) -> str:
+        return "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
 
     def _fault(self, what: str, t_ns: int | None, immediately: bool) -> None:
         if self.reason is not None:
             return
-        at = "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
-        self.reason = f"{what}{at}"
+        during = f" during {', '.join(self.during)}" if self.during else ""
+        self.reason = f"{what}{self._at(t_ns)}{during}"
         if immediately or t_ns is None:
             self._now = True
         else:
             self._stop_at = min(t_ns + self.grace_ns, self.end_ns)
 
     def lost(self, service: str, t_ns: int | None) -> None:
-        if service in self.services:
+        if service in self.restartable:
+            self.rode.append(f"{service} lost{self._at(t_ns)} and restarted (what it missed is not in the log)")
+        elif service in self.services:
             self._fault(f"{service} lost (its liveliness token went)", t_ns, immediately=service == "bench")
+
+    def fatal(self, source: str, code: str, text: str, t_ns: int | None) -> None:
+        """A service reported a fatal fault: the trial ends now."""
+        self._fault(f"{source}.{code}: {text}", t_ns, immediately=True)
 
     def failed(self, services: list[str], t_ns: int | None) -> None:
         if services:
@@ -120,6 +145,34 @@ class TrialWatch:
         return self._stop_at if self._stop_at is not None else self.end_ns
 
 
+def _on_fault(data: bytes, fatal: list) -> None:
+    """On Zenoh's thread: a service's fault; the fatal ones end the trial."""
+    try:
+        f = m.decode(m.Fault, data)
+    except m.DecodeError:
+        return
+    if f.severity == m.Severity.FATAL:
+        fatal.append((f.header.source, f.code, f.text))   # when: the rig's time it is seen (stamps differ per service)
+
+
+_SIGNALS = {"kill": signal.SIGKILL, "restart": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
+
+
+def _do_fault(action: Action, sup, pub, seq: int, t_ns: int, origin: int, injected: list[str]) -> int:
+    """Do one service fault with the supervisor and announce it (FAULT_START / FAULT_END in the
+    log); returns the next event sequence number."""
+    if action.what in _SIGNALS:
+        sup.kill(action.service, _SIGNALS[action.what], restart=action.what in ("restart", "stop", "cont"))
+    if action.start:
+        injected.append(f"{action.fault.label} at t = {(t_ns - origin) * 1e-9:.3f} s")
+    kind = m.EventKind.FAULT_START if action.start else m.EventKind.FAULT_END
+    msg = m.TrialEvent(header=m.header(t_ns, seq, "trial"), kind=int(kind),
+                       text=f"fault {action.fault.label} {'starts' if action.start else 'ends'}",
+                       json=event_json(action.index, action.fault))
+    pub.put(msg.SerializeToString())
+    return seq + 1
+
+
 def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float, sup=None) -> None:
     """Until every one of ``names`` has its liveliness token; a service whose process gave up
     (``sup``) or the timeout (a bound for a machine that cannot start them at all) is an error."""
@@ -127,7 +180,7 @@ def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: fl
     missing = set(names)
     while time.monotonic() < deadline:
         if sup is not None:
-            failed = sup.poll()
+            failed = [n for n in sup.poll() if n in names]
             if failed:
                 raise ConfigError(f"service(s) exited while starting: {', '.join(failed)} (see their logs; "
                                   "--log-dir DIR keeps them)")
@@ -195,10 +248,11 @@ def service_call(session: zenoh.Session, rig_id: str, name: str, payload: dict, 
     return {"ok": False, "error": f"{name}: no answer within {timeout:g} s"}
 
 
-def ad_hoc_rig(cfg):
-    """The config of an ad-hoc trial's own rig: its own rig id, free loopback ports and CAN bus
-    (two trials, or a trial and `rig up`, side by side on one machine never meet), and the trial
-    mode (on the bench's clock: the world holds at t = 0 until TRIAL_START, stops at the end)."""
+def ad_hoc_rig(cfg, own_ports: bool = True):
+    """The config of an ad-hoc trial's own rig: its own rig id, free loopback ports (unless its
+    Zenoh config is a file's: ``own_ports`` False) and CAN bus (two trials, or a trial and
+    `rig up`, side by side on one machine never meet), and the trial mode (on the bench's clock:
+    the world holds at t = 0 until TRIAL_START, stops at the end)."""
     import os
     import secrets
 
@@ -206,7 +260,9 @@ def ad_hoc_rig(cfg):
 
     s = cfg.services
     base = s.base_port
-    if base == BASE_PORT:
+    if not own_ports:
+        pass
+    elif base == BASE_PORT:
         base = free_port_plan()
     elif not plan_is_free(base):
         raise ConfigError(f"services.base_port = {base}: the ports of that plan are in use (another rig on this "
@@ -231,12 +287,18 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
 
     cfg = prep.cfg
     check_names(cfg.services)
-    run_cfg = cfg if (attach or zenoh_config) else ad_hoc_rig(cfg)
+    # Its own services (not attached): its own rig, on the loopback default or through the
+    # deployment's Zenoh config (a router: the ports are the config's).
+    run_cfg = cfg if attach else ad_hoc_rig(cfg, own_ports=zenoh_config is None)
     rig_id = run_cfg.rig_id
     exact = run_cfg.services.exact and run_cfg.services.mode == "trial"
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     names = services_for(run_cfg)
+    plan = ServiceFaultPlan(cfg.faults, names)
+    if plan and attach:
+        raise ConfigError("--fault kill/restart/stop act on the processes this trial starts: drop --attach")
+    injected: list[str] = []
     sup = None
     recording = False
     tmp = tempfile.TemporaryDirectory(prefix="rig-trial-")
@@ -264,6 +326,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         wait_live(session, rig_id, names, timeout=600.0 if sup is not None else 30.0, sup=sup)
         lost: list[str] = []
         transport.watch(lambda service, alive: None if alive else lost.append(service))
+        fatal: list = []
+        transport.subscribe(FAULTS.name, lambda _k, data: _on_fault(data, fatal))
         if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
             wait_clock(clock, rig_id, timeout=120.0)
         if attach:
@@ -287,14 +351,21 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         _, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
                                                                     "seed": cfg.seed}, origin)
         pub.put(data)
+        seq = 1
         t_run = time.perf_counter()
-        watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9))
+        watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9),
+                           restartable=frozenset({"recorder"}) if sup is not None else frozenset())
         next_report = time.monotonic()
         while True:
             t_now = clock.now()
             for service in lost:
                 watch.lost(service, t_now)
             lost.clear()
+            while fatal:
+                watch.fatal(*fatal.pop(0), t_now)
+            for action in plan.due(((t_now or origin) - origin) * 1e-9, time.monotonic()):
+                seq = _do_fault(action, sup, pub, seq, t_now or origin, origin, injected)
+            watch.during = tuple(plan.active.values())
             if sup is not None:
                 watch.failed(sup.poll(), t_now)
             state = watch.state(t_now)
@@ -310,7 +381,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         run_wall = time.perf_counter() - t_run
         verdict = "completed" if watch.reason is None else "aborted"
         t_stop = min(clock.now() or watch.stop_ns, watch.stop_ns)
-        _, data = _event(m.EventKind.TRIAL_STOP, 1, "trial stop" if verdict == "completed" else "trial aborted",
+        for action in plan.finish():
+            seq = _do_fault(action, sup, pub, seq, t_stop, origin, injected)
+        _, data = _event(m.EventKind.TRIAL_STOP, seq, "trial stop" if verdict == "completed" else "trial aborted",
                          {"verdict": verdict, "reason": watch.reason or ""}, t_stop)
         pub.put(data)
         if sup is not None:
@@ -319,9 +392,15 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup.stop(only=[n for n in names if n != "recorder"])
         else:
             time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
+        if watch.rode and sup is not None:
+            # a restarted recorder still starting: it finishes the trial's last segment
+            wait_live(session, rig_id, ["recorder"], timeout=600.0, sup=sup)
         summary = recorder_call(session, rig_id, "stop")
         recording = False
     finally:
+        if sup is not None:
+            for action in plan.finish():       # never leave a process stopped
+                sup.kill(action.service, signal.SIGCONT, restart=True)
         if session is not None:
             if recording:  # interrupted: stop the target and finish the file anyway, best effort
                 try:
@@ -341,7 +420,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     log = read_messages(out, {"bench/truth"})
     if not log.messages.get("bench/truth"):
         if verdict == "aborted":
-            return DistributedResult(None, out, summary, wall, None, origin, verdict, reason or "", rig_id)
+            return DistributedResult(None, out, summary, wall, None, origin, verdict, reason or "", rig_id,
+                                     injected=injected, log_warning=log.warning)
         raise ConfigError(f"{out}: the recorder's log has no bench/truth (is the bench service running, and "
                           f"is this the recorder's file?)")
     truth = concat_blocks(log.messages["bench/truth"])
@@ -353,7 +433,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s) if len(shifted.t) else None
     sim_s = float(shifted.t[-1]) if len(shifted.t) else 0.0
     return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s,
-                             run_wall)
+                             run_wall, list(watch.rode) if watch is not None else [], injected, log.warning)
 
 
 def distributed_defaults(cfg, quiet: bool = False):

@@ -110,12 +110,14 @@ class ZenohTransport:
     is the exception: the next one replaces it, and it must never back-pressure the bench.
     """
 
-    def __init__(self, session, rig_id: str, droppable: frozenset[str] = frozenset({CLOCK.name})) -> None:
+    def __init__(self, session, rig_id: str, droppable: frozenset[str] = frozenset({CLOCK.name}),
+                 sender: str | None = None) -> None:
         import zenoh
 
         self._z = zenoh
         self.session = session
         self.rig_id = rig_id
+        self.sender = sender            # the service whose shared topics (status, faults) these are
         self.droppable = droppable      # in lockstep nothing is: every tick announces what comes
         self.hops: dict[str, deque] = {}   # topic -> latencies (us) from publication to receipt
         self._pubs: dict[str, Any] = {}
@@ -128,7 +130,7 @@ class ZenohTransport:
             cc = z.CongestionControl.DROP if topic in self.droppable else z.CongestionControl.BLOCK
             prio = (z.Priority.REAL_TIME if topic in REALTIME else z.Priority.DATA_LOW if topic in BULK
                     else z.Priority.DATA)
-            pub = self.session.declare_publisher(key(self.rig_id, topic), congestion_control=cc,
+            pub = self.session.declare_publisher(key(self.rig_id, topic, self.sender), congestion_control=cc,
                                                  reliability=z.Reliability.RELIABLE, priority=prio)
             self._pubs[topic] = pub
         return pub

@@ -74,7 +74,7 @@ def replay(path: str | Path, session: zenoh.Session, rig_id: str, speed: float |
                 time.sleep(delay)
         pub = pubs.get(topic)
         if pub is None:
-            pub = session.declare_publisher(key(rig_id, topic), congestion_control=zenoh.CongestionControl.BLOCK,
+            pub = session.declare_publisher(key(rig_id, topic, "replay"), congestion_control=zenoh.CongestionControl.BLOCK,
                                             reliability=zenoh.Reliability.RELIABLE)
             pubs[topic] = pub
         pub.put(message.data)

@@ -103,11 +103,31 @@ def make_config(path: str | Path | None = None, *, mode: str | None = None, list
     return conf
 
 
+OPERATOR = "operator"   # the user of the tools' sessions (rig status, estop, trial) in a deployment
+
+
+def config_path(path: str | Path | None, user: str) -> Path | None:
+    """The Zenoh config file of ``user`` (a service, or :data:`OPERATOR` for the tools):
+    ``path`` itself if it is a file (every process shares it), or ``path/<user>.json5`` if it is
+    a folder of per-user configs (as ``deploy/zenoh/make-service-configs.sh`` writes them, each
+    with its own credentials for the router's access control)."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        p = p / f"{user}.json5"
+        if not p.is_file():
+            raise ConfigError(f"zenoh config folder {path}: no {user}.json5 (deploy/zenoh/make-service-configs.sh "
+                              f"writes one per user)")
+    return p
+
+
 def service_config(service: str, path: str | Path | None = None, base_port: int = BASE_PORT,
                    peers: Iterable[str] = SERVICES, overrides: Iterable[str] = ()) -> zenoh.Config:
-    """The config of one service: the file if given, else the default mesh on loopback."""
+    """The config of one service: the file (or the service's file in a folder) if given, else
+    the default mesh on loopback."""
     if path is not None:
-        return make_config(path, overrides=overrides)
+        return make_config(config_path(path, service), overrides=overrides)
     others = [endpoint(s, base_port) for s in peers if s != service]
     listen = [endpoint(service, base_port)] if service in SERVICES else []
     return make_config(None, listen=listen, connect=others, overrides=overrides)
@@ -121,10 +141,27 @@ def can_bus_config(service: str, base_port: int = BASE_PORT) -> zenoh.Config:
 
 def client_config(path: str | Path | None = None, base_port: int = BASE_PORT,
                   overrides: Iterable[str] = ()) -> zenoh.Config:
-    """A tool's session (rig status, rig trial --distributed, tests): connects to every service."""
+    """A tool's session (rig status, rig trial --distributed, tests): connects to every service
+    (with a config folder: the operator's file)."""
     if path is not None:
-        return make_config(path, overrides=overrides)
+        return make_config(config_path(path, OPERATOR), overrides=overrides)
     return make_config(None, listen=[], connect=[endpoint(s, base_port) for s in SERVICES], overrides=overrides)
+
+
+def access_of(conf: zenoh.Config) -> str:
+    """How a session built from ``conf`` meets the rig, in words for ``rig status``: as an
+    authenticated user (a deployment: a router's access control decides what it may do) or
+    unauthenticated (the loopback default: every local process may command the rig)."""
+    def get(k: str):
+        try:
+            return json.loads(conf.get_json(k))
+        except Exception:  # noqa: BLE001 - a key the config does not have
+            return None
+    user = get("transport/auth/usrpwd/user")
+    protocols = get("transport/link/protocols") or []
+    if user:
+        return f"authenticated as {user}" + (" over TLS" if protocols == ["tls"] else " (links not TLS-only)")
+    return "no authentication: every process that reaches these endpoints may command this rig (loopback default)"
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -147,7 +147,7 @@ class McapRecorder:
                     continue
                 if self._chunk_t0 is None:
                     self._chunk_t0 = log_ns
-                elif log_ns - self._chunk_t0 >= self.flush_ns:
+                elif abs(log_ns - self._chunk_t0) >= self.flush_ns:   # (a time base that jumps back too)
                     self._flush()
                     self._chunk_t0 = log_ns
                 # Counted first: a chunk the writer closes in add_message holds this message too.

@@ -4,7 +4,10 @@ queries (``link/control``); the recorder service (``services/recorder.py``) perf
 
 A trial starts and stops by a query on ``recorder/control`` (``cmd=start`` with the trial's
 metadata as JSON payload, ``cmd=stop``, ``cmd=info``) or by TRIAL_START / TRIAL_STOP events on
-``trial/events``. Each payload is checked against its topic's schema (garbage is counted, never
+``trial/events``. While a trial is recorded its *journal* (which file, which segment, the trial's
+metadata) is kept beside the file; a recorder that was killed in the middle of a trial and is
+restarted is given that journal (``resume``) and continues the trial in the next segment
+(:mod:`rig.logs.segments`: the tools read the segments as one trial, the gap named). Each payload is checked against its topic's schema (garbage is counted, never
 written, never fatal), the publishers' sequence numbers are tracked per (topic, source), and the
 gaps go into the file's ``recorder`` metadata.
 """
@@ -20,9 +23,11 @@ from pathlib import Path
 from typing import Any
 
 from rig.core import messages as m
+from rig.core.faults import FaultCounter
 from rig.core.node import Out
 from rig.core.topics import ALL, ESTOP, EVENTS, RECORDER_CONTROL, STATUS, topic_of_key
 from rig.logs.plot import PlotDeriver
+from rig.logs.segments import segment_path
 
 RECORDED = ALL + (STATUS, ESTOP)
 RAW, CONTROL, MCAP = "link/raw", "link/control", "link/mcap"
@@ -50,24 +55,46 @@ class StreamStats:
 
 class RecorderNode:
     name = "recorder"
-    subscriptions = (RAW, CONTROL)
+    subscriptions = (RAW, CONTROL, MCAP)    # MCAP in: the writer's failures (disk full, ...)
 
     def __init__(self, rig_id: str, out_dir: Path, period_ns: int = 1_000_000, compression: str = "lz4",
-                 plot_rate_hz: float = 500.0) -> None:
+                 plot_rate_hz: float = 500.0, resume: dict | None = None) -> None:
         self.plot_rate_hz = plot_rate_hz
         self.rig_id = rig_id
         self.out_dir = Path(out_dir)
         self.period_ns = period_ns
         self.compression = compression
         self.path: Path | None = None
+        self.first: Path | None = None      # the trial's first segment (its name for every tool)
+        self.segment = 1
         self.trials = 0
+        self.faults = FaultCounter("recorder")
+        self.failures = 0
         self._reset()
+        self._pending = self._resume(resume) if resume else []
+
+    def _journal(self, metadata: dict) -> dict:
+        return {"rig_id": self.rig_id, "first": str(self.first), "segment": self.segment, "metadata": metadata}
+
+    def _resume(self, journal: dict) -> list[Out]:
+        """Continue the trial of ``journal`` in its next segment (the file being written when the
+        last recorder died is left as it is: the tools salvage it)."""
+        first, segment, metadata = journal.get("first"), journal.get("segment"), journal.get("metadata")
+        if not (isinstance(first, str) and isinstance(segment, int) and isinstance(metadata, dict)):
+            log.warning("recorder: ignoring a damaged journal: %r", journal)
+            return []
+        self.first, self.segment = Path(first), segment + 1
+        self.path = segment_path(self.first, self.segment)
+        metadata = {**metadata, "segment": {"index": str(self.segment), "first": self.first.name}}
+        log.warning("recorder: continuing trial %s in segment %d (%s)", self.first.name, self.segment, self.path)
+        return [Out(MCAP, ("open", self.path, self.compression, metadata, self._journal(metadata)))]
 
     def _reset(self) -> None:
         self.streams: dict[tuple[str, str], StreamStats] = {}
         self.undecodable: Counter[str] = Counter()
         self.unknown: Counter[str] = Counter()
         self.written = 0
+        self.failure: str | None = None      # why this trial's file could not be written
         self.start_ns = 0
         self.plots = PlotDeriver(self.plot_rate_hz)   # plot/* channels, as the in-process trial logs them
 
@@ -79,9 +106,10 @@ class RecorderNode:
         stem = name or time.strftime("trial-%Y%m%d-%H%M%S", time.gmtime(t_ns / 1e9)) + f"-{self.trials}"
         if not stem.endswith(".mcap"):
             stem += ".mcap"
-        self.path = self.out_dir / Path(stem).name   # a name, not a path: stays in the recorder's folder
+        self.path = self.first = self.out_dir / Path(stem).name   # a name: stays in the recorder's folder
+        self.segment = 1
         self.start_ns = t_ns
-        outs.append(Out(MCAP, ("open", self.path, self.compression, metadata)))
+        outs.append(Out(MCAP, ("open", self.path, self.compression, metadata, self._journal(metadata))))
         return outs
 
     def _stop(self, t_ns: int) -> list[Out]:
@@ -90,13 +118,15 @@ class RecorderNode:
         summary = self.summary()
         outs = [Out(MCAP, ("close", {"recorder": {k: json.dumps(v) for k, v in summary.items()}}))]
         log.info("recorder: finished %s (%d messages, %d missing)", self.path, self.written, summary["missing"])
-        self.path = None
+        self.path = self.first = None
         return outs
 
     def summary(self) -> dict[str, Any]:
         return {
-            "file": str(self.path) if self.path else None,
+            "file": str(self.first) if self.first else None,     # the trial's name (its first segment)
+            "segment": self.segment,
             "written": self.written,
+            "failure": self.failure,
             "missing": sum(s.missing for s in self.streams.values()),
             "undecodable": dict(self.undecodable),
             "unknown_keys": dict(self.unknown),
@@ -137,7 +167,9 @@ class RecorderNode:
         return outs
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
-        outs: list[Out] = []
+        outs, self._pending = self._pending, []
+        for failure in inbox.get(MCAP, ()):
+            outs += self._failed(t_ns, failure)
         # Samples first: a stop query must not cut off what arrived with it.
         for key, data, t_rx in inbox[RAW]:
             outs += self._sample(key, data, t_rx)
@@ -148,7 +180,7 @@ class RecorderNode:
                     outs.append(Out(CONTROL, (token, {"ok": False, "error": "file must be a string, metadata an object"})))
                     continue
                 outs += self._start(t_ns, name, meta)
-                outs.append(Out(CONTROL, (token, {"ok": True, "file": str(self.path)})))
+                outs.append(Out(CONTROL, (token, {"ok": True, "file": str(self.first)})))
             elif cmd == "stop":
                 info = self.summary()
                 outs += self._stop(t_ns)
@@ -158,6 +190,19 @@ class RecorderNode:
             else:
                 outs.append(Out(CONTROL, (token, {"ok": False, "error": f"unknown command {cmd!r}"})))
         return outs
+
+    def _failed(self, t_ns: int, failure: str) -> list[Out]:
+        """The file cannot be written (disk full, read-only, a size limit): a fatal fault that ends
+        the trial (the runner aborts on it), and no more writes; the writer sealed what it had."""
+        if self.path is None:
+            return []
+        text = f"recording {self.path.name} failed: {failure}"
+        log.error("recorder: %s", text)
+        self.failures += 1
+        self.failure = text
+        out = self.faults.record(t_ns, "recording_failed", text, m.Severity.FATAL)
+        outs = self._stop(t_ns)
+        return ([out] if out is not None else []) + outs
 
     def finish(self, t_ns: int) -> list[Out]:
         return self._stop(t_ns)

@@ -24,6 +24,7 @@ from rig.core.topics import EVENTS, FAULTS, TRUTH
 CUT_ABORT_S = 2.0        # the drive cut this long without a break: the trial aborts
 COMPLETED, ABORTED = "completed", "aborted"
 EXIT_ABORTED = 3         # `rig trial` exit status of an aborted trial
+EXIT_DATA_LOST = 4       # a distributed trial that completed but whose log is not whole (the recorder restarted)
 
 
 @dataclass
