@@ -11,7 +11,7 @@ import pytest
 
 from rig.campaigns.campaign import build_campaign, load_campaign, run_campaign
 from rig.core.config import ConfigError
-from rig.core.faultplan import KINDS, FaultSpec
+from rig.core.faultplan import DISTRIBUTED_KINDS, KINDS, FaultSpec
 
 CAMPAIGN = """
 [campaign]
@@ -106,6 +106,6 @@ def test_the_index_holds_each_trials_fault_and_verdict_and_the_campaign_writes_t
 def test_the_builtin_faults_campaign_injects_every_kind_and_has_a_reference_and_an_abort():
     c = load_campaign("faults")
     kinds = {f.kind for t in c.trials for f in t.cfg.faults}
-    assert kinds == set(KINDS)
+    assert kinds == set(KINDS) - set(DISTRIBUTED_KINDS)   # a campaign runs in-process
     assert any(not t.cfg.faults for t in c.trials)
     assert any(any(f.duration is None for f in t.cfg.faults) for t in c.trials if t.group == "abort")

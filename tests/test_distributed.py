@@ -224,6 +224,28 @@ def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_tr
     assert json.loads(stop.json)["verdict"] == "completed"
 
 
+def test_a_full_disk_under_the_recorder_ends_the_distributed_trial_at_once_and_keeps_what_is_on_disk(tmp_path):
+    """The recorder's folder fills up mid-trial: its failed write is a fatal fault, the trial
+    ends at once (exit 3, the reason names the file and the cause), and what is on disk reads."""
+    from tests.test_file_errors import tmpfs
+
+    cfg = rig_cfg(free_base_port(), duration_s=8.0, settle_s=0.5, bench={"camera": {"backend": "ideal"}})
+    config = tmp_path / "rig.toml"
+    config.write_text(to_toml(cfg))
+    with tmpfs(tmp_path / "full", "600k") as d:
+        run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--config", str(config),
+                              "--out", str(d / "full.mcap"), "--quiet"], capture_output=True, text=True,
+                             timeout=900, cwd=tmp_path)
+        assert run.returncode == 3, run.stdout + run.stderr
+        assert "trial aborted: recorder.recording_failed: recording full.mcap failed" in run.stderr
+        assert "No space left on device" in run.stderr and "Traceback" not in run.stderr
+        stopped_at = float(run.stderr.split("recording_failed")[1].split(" at t = ")[1].split(" s")[0])
+        log = read_messages(d / "full.mcap")
+    truth = concat_blocks(log.messages["bench/truth"])
+    assert truth.t[0] < 0.1 and 0.2 < truth.t[-1] and stopped_at - truth.t[-1] < 1.0   # stopped within 1 s
+    assert stopped_at < cfg.duration_s - 1.0 and "No space left on device" in log.warning
+
+
 # ----------------------------------------------------------------------------- a rig without controller
 
 @pytest.fixture(scope="module")

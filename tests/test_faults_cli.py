@@ -17,7 +17,7 @@ import pytest
 from rig.cli.main import main
 from rig.core import messages as m
 from rig.core.config import MIRROR_STOP_RAD, ServoConfig
-from rig.core.faultplan import KINDS
+from rig.core.faultplan import DISTRIBUTED_KINDS, KINDS
 from rig.logs.mcap import read_messages
 from rig.signals.metrics import concat_blocks
 
@@ -59,7 +59,7 @@ def stop_event(log):
 
 
 def test_there_is_a_case_for_every_fault_kind():
-    assert {f.split("@")[0] for f in CASES.values()} == set(KINDS)
+    assert {f.split("@")[0] for f in CASES.values()} == set(KINDS) - set(DISTRIBUTED_KINDS)   # (those: test_distributed)
 
 
 @pytest.mark.parametrize("name", list(CASES))

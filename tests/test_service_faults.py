@@ -32,8 +32,7 @@ def test_a_kill_is_done_once_when_the_rigs_time_reaches_it():
     p = plan("kill@2s,service=controller")
     assert p.due(1.9, 0.0) == []
     acts = p.due(2.0, 0.0)
-    assert [(a.what, a.service, a.start) for a in acts] == [("kill", "controller", True),
-                                                            ("done", "controller", False)]
+    assert [(a.what, a.service, a.start) for a in acts] == [("kill", "controller", True)]
     assert p.due(3.0, 1.0) == [] and p.active == {0: "kill@2s,service=controller"}
 
 

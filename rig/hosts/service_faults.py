@@ -56,8 +56,7 @@ class ServiceFaultPlan:
                 self.active[i] = f.label
                 if f.kind == "stop":
                     self._cont_at[i] = wall_s + f.duration
-                else:
-                    out.append(Action("done", svc, i, f, False))   # a kill is over once done
+                # a kill or a restart has no end: what follows it is its effect (to the trial's end)
             elif i in self._cont_at and wall_s >= self._cont_at[i]:
                 del self._cont_at[i]
                 self.active.pop(i, None)
