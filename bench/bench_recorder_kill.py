@@ -36,7 +36,7 @@ def one_run(at: float, duration: float, folder: Path) -> dict:
                                                 "bench": {"camera": {"backend": "ideal"}}}, environ={}), quiet=True)
     cfg = dataclasses.replace(cfg, faults=parse_faults([f"restart@{at:.3f}s,service=recorder"]))
     out = folder / "kill.mcap"
-    res = run_distributed(prepare(cfg), out)
+    res = run_distributed(prepare(cfg), out, log_dir=folder / "logs")   # the services' logs out of the table
     killed = float(res.injected[0].rsplit("t = ", 1)[1].split(" ")[0])
     alone = folder / "first-only.mcap"            # the first segment without its successors
     shutil.copyfile(out, alone)

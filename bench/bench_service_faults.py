@@ -5,7 +5,8 @@ the rig did and what the trial said, measured from each log alone (the README's 
 
 Each run is `rig trial --distributed --fault KIND@AT[:2s],service=NAME` through the trial
 runner (six processes, exact lockstep on the bench's clock, DCCC on a 1 mrad 0.5 Hz circle, ideal
-camera). Printed per run, as a Markdown row: the verdict and `rig trial`'s exit status, the
+camera; the synthetic camera for the camera service's own rows, which the ideal camera does
+without). Printed per run, as a Markdown row: the verdict and `rig trial`'s exit status, the
 reason (or what was ridden through), from the log: when the drive at the motor reached zero after
 the fault (bench truth: the drive the motor driver applied), when the servo's velocity command did
 (its own log), the peak true error from the fault on, the largest mirror angle of the trial
@@ -39,8 +40,9 @@ def fmt(x, spec=".1f"):
 
 def one(kind: str, service: str, at: float, duration: float, folder: Path) -> str:
     spec = f"{kind}@{at:g}s" + (":2s" if kind == "stop" else "") + f",service={service}"
+    camera = "synthetic" if service == "camera" else "ideal"
     cfg = distributed_defaults(load_config(cli={
-        "duration_s": duration, "settle_s": 1.0, "bench": {"camera": {"backend": "ideal"}},
+        "duration_s": duration, "settle_s": 1.0, "bench": {"camera": {"backend": camera}},
         "waveform": {"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}}}, environ={}), quiet=True)
     cfg = dataclasses.replace(cfg, faults=parse_faults([spec]))
     t0 = time.perf_counter()

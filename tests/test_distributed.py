@@ -220,8 +220,9 @@ def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_tr
     alone.write_bytes(out.read_bytes())
     before = concat_blocks(read_messages(alone).messages["bench/truth"])
     assert killed_at - 0.5 < before.t[-1] <= killed_at + 0.05
-    stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
-    assert json.loads(stop.json)["verdict"] == "completed"
+    stop = json.loads([e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1].json)
+    assert stop["verdict"] == "completed" and stop["injected"][0].startswith("restart@1s,service=recorder at t = ")
+    assert stop["rode_through"][0].startswith("recorder lost at t = ")
 
 
 def test_a_full_disk_under_the_recorder_ends_the_distributed_trial_at_once_and_keeps_what_is_on_disk(tmp_path):

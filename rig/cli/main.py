@@ -221,7 +221,7 @@ def _distributed_trial(args, prep, out, show) -> int:
               else f"on the bench's clock in lockstep ({s.lockstep}) at {res.realtime_factor:.2f}x real time "
                    f"({res.wall_s:.1f} s of wall time with start-up)")
     print(f"trial (distributed, rig {res.rig_id}): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s "
-          f"{timing}, {rec.get('written', 0)} messages recorded, {rec.get('missing', 0)} missing -> {res.out}")
+          f"{timing}, {res.on_disk} messages on disk, {rec.get('missing', 0)} missing in transit -> {res.out}")
     if res.metrics is not None:
         _print_metrics(res.metrics, cfg.settle_s)
     for note in res.injected:

@@ -65,6 +65,7 @@ class DistributedResult:
     rode_through: list[str] = dataclasses.field(default_factory=list)   # faults the trial ran on through
     injected: list[str] = dataclasses.field(default_factory=list)       # --fault: what was done, when
     log_warning: str | None = None      # what the log lacks (a gap between segments, a sealed file)
+    on_disk: int = 0                    # messages the log's files hold (what the recorder really wrote)
 
     @property
     def realtime_factor(self) -> float:
@@ -384,7 +385,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         for action in plan.finish():
             seq = _do_fault(action, sup, pub, seq, t_stop, origin, injected)
         _, data = _event(m.EventKind.TRIAL_STOP, seq, "trial stop" if verdict == "completed" else "trial aborted",
-                         {"verdict": verdict, "reason": watch.reason or ""}, t_stop)
+                         {"verdict": verdict, "reason": watch.reason or "",
+                          # again here: a FAULT_START sent to a recorder that was then killed is lost
+                          "injected": list(injected), "rode_through": list(watch.rode)}, t_stop)
         pub.put(data)
         if sup is not None:
             # Producers first: on SIGTERM they flush their partial blocks, which the recorder still
@@ -392,10 +395,17 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup.stop(only=[n for n in names if n != "recorder"])
         else:
             time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
-        if watch.rode and sup is not None:
+        recorder_gone = sup is not None and not sup.running("recorder")
+        if watch.rode and sup is not None and not recorder_gone:
             # a restarted recorder still starting: it finishes the trial's last segment
-            wait_live(session, rig_id, ["recorder"], timeout=600.0, sup=sup)
-        summary = recorder_call(session, rig_id, "stop")
+            try:
+                wait_live(session, rig_id, ["recorder"], timeout=600.0, sup=sup)
+            except ConfigError:
+                recorder_gone = True
+        if recorder_gone:   # killed for good: its file stays as it left it (the tools salvage it)
+            summary = {}
+        else:
+            summary = recorder_call(session, rig_id, "stop")
         recording = False
     finally:
         if sup is not None:
@@ -421,7 +431,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     if not log.messages.get("bench/truth"):
         if verdict == "aborted":
             return DistributedResult(None, out, summary, wall, None, origin, verdict, reason or "", rig_id,
-                                     injected=injected, log_warning=log.warning)
+                                     injected=injected, log_warning=log.warning, on_disk=log.on_disk)
         raise ConfigError(f"{out}: the recorder's log has no bench/truth (is the bench service running, and "
                           f"is this the recorder's file?)")
     truth = concat_blocks(log.messages["bench/truth"])
@@ -433,7 +443,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     metrics = trial_metrics(shifted, freqs[0] if len(freqs) == 1 else None, cfg.settle_s) if len(shifted.t) else None
     sim_s = float(shifted.t[-1]) if len(shifted.t) else 0.0
     return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s,
-                             run_wall, list(watch.rode) if watch is not None else [], injected, log.warning)
+                             run_wall, list(watch.rode) if watch is not None else [], injected, log.warning,
+                             log.on_disk)
 
 
 def distributed_defaults(cfg, quiet: bool = False):

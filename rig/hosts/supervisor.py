@@ -135,6 +135,16 @@ class Supervisor:
                 child.log.close()
         return codes
 
+    def running(self, name: str) -> bool:
+        """Whether service ``name``'s process runs, or will run again (it is being restarted)."""
+        child = self.children.get(name)
+        if child is None or child.proc is None:
+            return False
+        rc = child.proc.poll()
+        if rc is None:
+            return True
+        return rc not in (0, 2) and child.restarts < self.max_restarts   # (as poll() decides)
+
     def kill(self, name: str, sig: int = signal.SIGKILL, restart: bool = False) -> None:
         """Send ``sig`` to service ``name`` (fault injection: kill, stop/continue); a deliberately
         killed service is not restarted unless ``restart``."""

@@ -297,6 +297,7 @@ class LogContents:
     segments: list[Path] = field(default_factory=list)
     origin_ns: int | None = None     # log time of the trial's TRIAL_START, if it was read
     log_time_offset_ns: int = 0      # subtracted from log_times already (TIME_METADATA)
+    on_disk: int = 0                 # messages readable in the files (every topic, decoded or not)
 
     def count(self, topic: str) -> int:
         return len(self.messages.get(topic, ()))
@@ -365,6 +366,7 @@ def _read_messages(path: Path, topics) -> LogContents:
             out.losses.append(gap)
             notes.append(_describe(gap, out))
         _account(report)
+        out.on_disk += report.read_messages
         if report.sealed is not None:
             why = report.sealed.get("reason", "its writer stopped early")
             notes.append(f"{name}: {why}" if len(out.segments) > 1 else why)
