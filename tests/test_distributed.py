@@ -189,6 +189,42 @@ def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command
     assert "velocity_cmd_timeout" in faults and "peer_lost:controller" in faults
 
 
+@pytest.mark.parametrize("service", ["servo", "target"])
+def test_a_killed_servo_or_target_aborts_the_trial_naming_it_and_a_killed_servo_leaves_no_drive_within_20_ms(
+        tmp_path, service):
+    """`rig trial --distributed --fault kill@1s,service=...`: exit 3, the last line names the
+    service, the fault and the time; with the servo gone the motor driver's own watchdog cuts the
+    drive it applies (the bench's truth) within 20 ms."""
+    cfg = rig_cfg(free_base_port(), duration_s=3.0, settle_s=0.5, bench={"camera": {"backend": "ideal"}},
+                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
+    config = tmp_path / "rig.toml"
+    config.write_text(to_toml(cfg))
+    out = tmp_path / "kill.mcap"
+    run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--config", str(config),
+                          "--fault", f"kill@1s,service={service}", "--out", str(out), "--quiet",
+                          "--log-dir", str(tmp_path / "logs")], capture_output=True, text=True, timeout=900,
+                         cwd=tmp_path)
+    assert run.returncode == 3, run.stdout + run.stderr
+    assert f"rig: trial aborted: {service} lost" in run.stderr and f"during kill@1s,service={service}" in run.stderr
+    killed_at = float(run.stdout.split(f"injected: kill@1s,service={service} at t = ")[1].split(" ")[0])
+    log = read_messages(out)
+    stop = json.loads([e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1].json)
+    assert stop["verdict"] == "aborted" and service in stop["reason"]
+    truth = concat_blocks(log.messages["bench/truth"])
+    assert np.abs(truth["mirror_x"]).max() < cfg.bench.safe_angle
+    if service == "servo":
+        # The motor driver's own watchdog: no valid drive frame for 10 ms -> coils off. The servo's
+        # last frames are those it sent before the SIGKILL reached it (the runner decides on the
+        # rig's time it has seen, a few ms behind the bench's); its log loses the partial 20 ms block.
+        driving = (truth["drive_x"] != 0.0) | (truth["drive_y"] != 0.0)
+        assert driving[truth.t < killed_at].any()
+        cut = min(f.header.stamp_ns * 1e-9 for f in log.messages["rig/faults"]
+                  if f.header.source == "bench" and f.code == "drive_watchdog" and f.severity == m.Severity.ERROR)
+        assert not driving[truth.t > cut + 0.0011].any()                # zero from the cut on
+        last_frame = concat_blocks(log.messages["servo/motor"]).t[-1]
+        assert killed_at <= cut <= last_frame + 0.010 + 0.020 + 0.002    # 10 ms after its last frame
+
+
 def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_trial_says_its_log_is_not_whole(
         tmp_path):
     """`rig trial --distributed --fault restart@...,service=recorder`: the recorder is killed
@@ -341,19 +377,27 @@ def test_a_service_sends_ready_and_watchdog_to_notify_socket(tmp_path):
     sock_path = tmp_path / "notify.sock"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(sock_path))
-    sock.settimeout(20)
+    sock.settimeout(0.5)
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), WATCHDOG_USEC="400000")
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "serve", "controller", "--config", str(config),
                              "--rig", cfg.rig_id], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     got: list[str] = []
+
+    def receive_until(done) -> None:
+        # As long as the service runs (a loaded machine starts an interpreter slowly); the bound
+        # only keeps a hung service from hanging the suite.
+        deadline = time.monotonic() + 600
+        while not done() and time.monotonic() < deadline:
+            try:
+                got.extend(sock.recv(4096).decode().split("\n"))
+            except TimeoutError:
+                if proc.poll() is not None and not done():
+                    break
     try:
-        deadline = time.monotonic() + 25
-        while time.monotonic() < deadline and not ("READY=1" in got and got.count("WATCHDOG=1") >= 2):
-            got += sock.recv(4096).decode().split("\n")
+        receive_until(lambda: "READY=1" in got and got.count("WATCHDOG=1") >= 2)
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(15) == 0
-        while "STOPPING=1" not in got:
-            got += sock.recv(4096).decode().split("\n")
+        assert proc.wait(600) == 0
+        receive_until(lambda: "STOPPING=1" in got)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -148,3 +148,24 @@ def test_only_a_recent_journal_of_this_rig_is_continued(tmp_path):
     assert read_journal(tmp_path, "r1") is None and not path.exists()   # a stale one is removed
     path.write_text("{not json")
     assert read_journal(tmp_path, "r1") is None
+
+
+def test_a_partition_cuts_the_link_and_mends_it_after_its_duration_of_wall_time():
+    p = plan("partition@1s:3s")
+    assert p.partitions
+    assert [(a.what, a.start) for a in p.due(1.0, 10.0)] == [("cut", True)]
+    assert p.due(1.0, 12.9) == [] and p.active == {0: "partition@1s:3s"}
+    assert [(a.what, a.start) for a in p.due(1.0, 13.0)] == [("mend", False)]
+    q = plan("partition@1s:3s")
+    q.due(1.0, 0.0)
+    assert [a.what for a in q.finish()] == ["mend"]     # never left apart
+
+
+def test_partition_needs_a_duration_and_refuses_a_zenoh_config_of_the_users(capsys, tmp_path):
+    with pytest.raises(FaultPlanError, match="needs a duration"):
+        parse_fault("partition@1s")
+    zc = tmp_path / "z.json5"
+    zc.write_text("{}")
+    assert main(["trial", "--distributed", "--duration", "1", "--zenoh-config", str(zc),
+                 "--fault", "partition@0.5s:1s"]) == 2
+    assert "makes the two hosts' Zenoh configs itself" in capsys.readouterr().err

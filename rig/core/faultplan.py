@@ -153,6 +153,9 @@ KINDS: dict[str, Kind] = {k.name: k for k in (
     Kind("stop", "--distributed: a service's process is stopped (SIGSTOP) for DURATION seconds of wall time "
          "(its lockstep peers wait meanwhile), then continued (SIGCONT)",
          {"service": Param(None, _service_name, "the service")}, distributed=True, needs_duration=True),
+    Kind("partition", "--distributed: the network between the rig's two hosts (bench, servo, target | camera, "
+         "controller, recorder: the services then run in two network namespaces; root only) is cut for DURATION "
+         "seconds of wall time", distributed=True, needs_duration=True),
 )}
 DISTRIBUTED_KINDS = tuple(k.name for k in KINDS.values() if k.distributed)
 

@@ -159,10 +159,14 @@ def _on_fault(data: bytes, fatal: list) -> None:
 _SIGNALS = {"kill": signal.SIGKILL, "restart": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
 
 
-def _do_fault(action: Action, sup, pub, seq: int, t_ns: int, origin: int, injected: list[str]) -> int:
-    """Do one service fault with the supervisor and announce it (FAULT_START / FAULT_END in the
-    log); returns the next event sequence number."""
-    if action.what in _SIGNALS:
+def _do_fault(action: Action, sup, hosts, pub, seq: int, t_ns: int, origin: int, injected: list[str]) -> int:
+    """Do one service fault with the supervisor (or cut / mend the link between the ``hosts``) and
+    announce it (FAULT_START / FAULT_END in the log); returns the next event sequence number."""
+    if action.what == "cut":
+        hosts.cut()
+    elif action.what == "mend":
+        hosts.mend()
+    elif action.what in _SIGNALS:
         sup.kill(action.service, _SIGNALS[action.what], restart=action.what in ("restart", "stop", "cont"))
     if action.start:
         injected.append(f"{action.fault.label} at t = {(t_ns - origin) * 1e-9:.3f} s")
@@ -298,7 +302,19 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     names = services_for(run_cfg)
     plan = ServiceFaultPlan(cfg.faults, names)
     if plan and attach:
-        raise ConfigError("--fault kill/restart/stop act on the processes this trial starts: drop --attach")
+        raise ConfigError("--fault kill/restart/stop/partition act on the processes this trial starts: drop --attach")
+    hosts = None
+    if plan.partitions:
+        from rig.hosts.netns import TwoHosts, why_not
+
+        if zenoh_config is not None:
+            raise ConfigError("--fault partition makes the two hosts' Zenoh configs itself: drop --zenoh-config")
+        cannot = why_not()
+        if cannot:
+            raise ConfigError(f"--fault partition: {cannot}")
+        # the CAN bus stays on host A's loopback (all its members are there)
+        run_cfg = dataclasses.replace(run_cfg, services=dataclasses.replace(run_cfg.services, can_zenoh="loopback"))
+        hosts = TwoHosts(names, run_cfg.services.base_port)
     injected: list[str] = []
     sup = None
     recording = False
@@ -312,10 +328,14 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     origin = 0
     run_wall = 0.0
     try:
+        if hosts is not None:
+            hosts.up()
+            zenoh_config = str(hosts.configs(Path(tmp.name) / "zenoh"))
         if not attach:
             config = Path(tmp.name) / "rig.toml"
             config.write_text(to_toml(run_cfg))
-            sup = Supervisor(names, config, rig_id, zenoh_config, out.parent, log_dir, echo=False)
+            sup = Supervisor(names, config, rig_id, zenoh_config, out.parent, log_dir, echo=False,
+                             prefix=hosts.prefix if hosts is not None else None)
             sup.start()
         session = open_session(client_config(zenoh_config, run_cfg.services.base_port))
         clock = follower_clock(run_cfg)
@@ -365,7 +385,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             while fatal:
                 watch.fatal(*fatal.pop(0), t_now)
             for action in plan.due(((t_now or origin) - origin) * 1e-9, time.monotonic()):
-                seq = _do_fault(action, sup, pub, seq, t_now or origin, origin, injected)
+                seq = _do_fault(action, sup, hosts, pub, seq, t_now or origin, origin, injected)
             watch.during = tuple(plan.active.values())
             if sup is not None:
                 watch.failed(sup.poll(), t_now)
@@ -383,7 +403,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         verdict = "completed" if watch.reason is None else "aborted"
         t_stop = min(clock.now() or watch.stop_ns, watch.stop_ns)
         for action in plan.finish():
-            seq = _do_fault(action, sup, pub, seq, t_stop, origin, injected)
+            seq = _do_fault(action, sup, hosts, pub, seq, t_stop, origin, injected)
         _, data = _event(m.EventKind.TRIAL_STOP, seq, "trial stop" if verdict == "completed" else "trial aborted",
                          {"verdict": verdict, "reason": watch.reason or "",
                           # again here: a FAULT_START sent to a recorder that was then killed is lost
@@ -408,9 +428,12 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             summary = recorder_call(session, rig_id, "stop")
         recording = False
     finally:
+        if hosts is not None:
+            hosts.mend()                       # never leave the hosts apart
         if sup is not None:
             for action in plan.finish():       # never leave a process stopped
-                sup.kill(action.service, signal.SIGCONT, restart=True)
+                if action.what == "cont":
+                    sup.kill(action.service, signal.SIGCONT, restart=True)
         if session is not None:
             if recording:  # interrupted: stop the target and finish the file anyway, best effort
                 try:
@@ -423,6 +446,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             session.close()
         if sup is not None:
             sup.stop()
+        if hosts is not None:
+            hosts.down()
         tmp.cleanup()
     wall = time.perf_counter() - t_wall
     reason = watch.reason if watch is not None else "interrupted"

@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Callable
 
 from rig.nodes.graph import STOP_ORDER
 
@@ -51,9 +51,13 @@ class Supervisor:
     max_restarts: int = 3
     children: dict[str, Child] = field(default_factory=dict)
     echo: bool = True
+    # what a service's command line starts with (``ip netns exec NS`` for a host of its own)
+    prefix: Callable[[str], list[str]] | None = None
 
     def _argv(self, name: str) -> list[str]:
         argv = [sys.executable, "-m", "rig.cli", "serve", name, "--rig", self.rig_id, "--config", str(self.config)]
+        if self.prefix is not None:
+            argv = self.prefix(name) + argv
         if self.zenoh_config:
             argv += ["--zenoh-config", self.zenoh_config]
         if self.out_dir is not None and name == "recorder":
