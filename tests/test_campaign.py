@@ -11,6 +11,7 @@ import pytest
 
 from rig.campaigns.campaign import load_campaign
 from rig.cli.main import main
+from rig.core import messages as m
 from rig.core.config import ConfigError
 from rig.logs.mcap import read_messages
 
@@ -205,25 +206,43 @@ def test_a_distributed_campaign_runs_on_the_live_services_and_resumes(tmp_path, 
         services.base_port = {base}
         services.can_channel = "c{base}"
 
+        [[faults]]
+        label = "none"
+
+        [[faults]]
+        label = "stop-servo"                  # a process fault from the campaign file
+        kind = "stop"
+        at = 1.0
+        duration = 1.0
+        service = "servo"
+
         [[group]]
         name = "etf"
         controllers = ["dccc"]
         waveforms = [{{name = "sine", amplitude = "1mrad", freq = 0.5, axes = "x", duration_s = 4}}]
+        faults = ["none", "stop-servo"]
 
         [[criteria]]
         metric = "rms_urad"
         axis = "x"
         max = 1000.0
+
+        [[criteria]]
+        metric = "aborted"
+        max = 0
         """, "live.toml")
     out = tmp_path / "live"
     code, _, err = run([src, "-o", out, "--distributed", "--quiet"], capsys)
     assert code == 0, err
-    (trial,) = index(out).values()
-    assert trial["status"] == "ran" and trial["pass"]
-    log = read_messages(out / trial["file"])
-    assert log.metadata["trial"]["mode"] == "distributed" and log.count("controller/velocity_cmd") > 3000
+    rows = index(out)
+    assert len(rows) == 2 and all(r["status"] == "ran" and r["pass"] for r in rows.values())
+    for trial in rows.values():
+        log = read_messages(out / trial["file"])
+        assert log.metadata["trial"]["mode"] == "distributed" and log.count("controller/velocity_cmd") > 3000
+        kinds = [e.kind for e in log.messages["trial/events"]]
+        assert (m.EventKind.FAULT_START in kinds) == ("stop-servo" in trial["id"])
     code, _, err = run([src, "-o", out, "--distributed", "--quiet"], capsys)
-    assert code == 0 and index(out)[trial["id"]]["status"] == "skipped"
+    assert code == 0 and all(r["status"] == "skipped" for r in index(out).values())
 
 
 def test_trial_ids_are_deterministic_from_the_parameters(tmp_path):

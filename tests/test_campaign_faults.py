@@ -109,3 +109,15 @@ def test_the_builtin_faults_campaign_injects_every_kind_and_has_a_reference_and_
     assert kinds == set(KINDS) - set(DISTRIBUTED_KINDS)   # a campaign runs in-process
     assert any(not t.cfg.faults for t in c.trials)
     assert any(any(f.duration is None for f in t.cfg.faults) for t in c.trials if t.group == "abort")
+
+
+def test_the_builtin_service_faults_campaign_stops_kills_and_restarts_the_services_and_needs_distributed():
+    with pytest.raises(ConfigError, match="run the campaign with --distributed"):
+        load_campaign("service-faults")
+    c = load_campaign("service-faults", distributed=True)
+    faults = [f for t in c.trials for f in t.cfg.faults]
+    assert {f.kind for f in faults} == {"stop", "kill", "restart"} <= set(DISTRIBUTED_KINDS)
+    assert {f["service"] for f in faults if f.kind == "stop"} == {"bench", "servo", "target", "controller", "recorder"}
+    assert any(not t.cfg.faults for t in c.trials)
+    with pytest.raises(ConfigError, match="injected in-process only"):
+        load_campaign("faults", distributed=True)

@@ -206,6 +206,7 @@ def test_a_killed_servo_or_target_aborts_the_trial_naming_it_and_a_killed_servo_
                          cwd=tmp_path)
     assert run.returncode == 3, run.stdout + run.stderr
     assert f"rig: trial aborted: {service} lost" in run.stderr and f"during kill@1s,service={service}" in run.stderr
+    assert run.stdout.splitlines()[-1].startswith(f"verdict: aborted: {service} lost")
     killed_at = float(run.stdout.split(f"injected: kill@1s,service={service} at t = ")[1].split(" ")[0])
     log = read_messages(out)
     stop = json.loads([e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1].json)
@@ -243,6 +244,7 @@ def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_tr
     assert "injected: restart@1s,service=recorder at t = " in run.stdout
     assert "rode through: recorder lost at t = " in run.stdout
     assert "log is not whole" in run.stderr and "the recorder restarted" in run.stderr
+    assert run.stdout.splitlines()[-1].startswith("verdict: completed, log not whole: recorder lost at t = ")
     killed_at = float(run.stdout.split("injected: restart@1s,service=recorder at t = ")[1].split(" ")[0])
     log = read_messages(out)
     assert [p.name for p in log.segments] == ["rec.mcap", "rec.seg2.mcap"]

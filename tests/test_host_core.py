@@ -391,3 +391,22 @@ def test_the_host_measures_input_latency_on_the_rigs_clock_from_the_services_pro
     tr.deliver(BORESIGHT.name, b.SerializeToString())
     host._read(5 * MS, 5 * MS)
     assert list(host.stats.clock_latency_us) == [pytest.approx(2000.0)]
+
+
+def test_a_port_plan_is_busy_while_a_service_listens_and_free_again_when_only_time_wait_is_left():
+    import socket
+
+    from rig.hosts.session import plan_is_free
+
+    with socket.socket() as listener:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        assert not plan_is_free(port)
+        # a connection closed by the listener's side leaves that side in TIME_WAIT
+        client = socket.create_connection(("127.0.0.1", port))
+        conn, _ = listener.accept()
+        conn.close()
+        client.close()
+    assert plan_is_free(port) or not all(plan_is_free(port + i) for i in range(1, 6))   # (unless another took it)

@@ -114,6 +114,15 @@ def chromium() -> str | None:
     return next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")) if p), None)
 
 
+def test_every_figure_scales_to_the_page_column_without_a_browser(report):
+    """What the Chromium test measures, checked where there is no browser: the page's column has a
+    width and every figure is an <img> that the style sheet shrinks to it."""
+    _, out = report
+    html = (out / "index.html").read_text()
+    assert re.search(r"body \{[^}]*max-width: \d+px", html) and re.search(r"img \{[^}]*max-width: 100%", html)
+    assert html.count("<img ") == len(FIGURES) and "width=" not in html.split("<body", 1)[1]
+
+
 @pytest.mark.skipif(chromium() is None, reason="no headless Chromium (Debian: apt-get install chromium)")
 def test_the_report_has_no_horizontal_scroll_at_1400_px_in_headless_chromium(report, tmp_path):
     import json

@@ -570,6 +570,7 @@ _VERDICTS: dict[str, str | None] = {}
 
 def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None:
     """Build every config and waveform; check gains and stability once per loop configuration."""
+    from rig.core.faultplan import DISTRIBUTED_KINDS
     from rig.runners.trial import prepare
 
     verdicts = _VERDICTS
@@ -581,9 +582,14 @@ def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None
             raise ConfigError(f"trial {t.id}: {exc}") from None
         except WaveformError as exc:
             raise ConfigError(f"trial {t.id}: waveform: {exc}") from None
-        if distributed and cfg.faults:
-            raise ConfigError(f"trial {t.id}: faults are injected in-process only: the services do not apply a "
-                              "fault schedule yet (run it without --distributed)")
+        node = [f.label for f in cfg.faults if f.kind not in DISTRIBUTED_KINDS]
+        process = [f.label for f in cfg.faults if f.kind in DISTRIBUTED_KINDS]
+        if distributed and node:
+            raise ConfigError(f"trial {t.id}: fault {node[0]} is injected in-process only (the services apply no "
+                              f"fault schedule): run it without --distributed")
+        if not distributed and process:
+            raise ConfigError(f"trial {t.id}: fault {process[0]} is a fault of a service's process: run the "
+                              "campaign with --distributed")
         t.cfg = cfg
         t.config_json = config_json(cfg)
         t.axis_freqs = {"x": list(wf.x.frequencies()), "y": list(wf.y.frequencies())}

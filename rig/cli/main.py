@@ -228,15 +228,19 @@ def _distributed_trial(args, prep, out, show) -> int:
         print(f"  injected: {note}")
     for note in res.rode_through:
         print(f"  rode through: {note}")
+    sys.stdout.flush()
     if not res.completed:
         print(f"rig: trial aborted: {res.reason}", file=sys.stderr)
         if res.log_warning:
             print(f"rig: {res.log_warning}", file=sys.stderr)
+        print(f"verdict: aborted: {res.reason}")
         return EXIT_ABORTED
     if res.rode_through or res.log_warning:
         print(f"rig: trial completed, but its log is not whole: {res.log_warning or '; '.join(res.rode_through)}",
               file=sys.stderr)
+        print(f"verdict: completed, log not whole: {'; '.join(res.rode_through) or res.log_warning}")
         return EXIT_DATA_LOST
+    print("verdict: completed")
     return 0
 
 

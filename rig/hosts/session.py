@@ -37,6 +37,9 @@ def plan_is_free(base_port: int) -> bool:
 
     for port in port_plan(base_port):
         with socket.socket() as sock:
+            # As a listener binds (Zenoh sets SO_REUSEADDR): the last trial's connections in
+            # TIME_WAIT do not hold a port, a service still listening on it does.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 sock.bind(("127.0.0.1", port))
             except OSError:
