@@ -146,6 +146,22 @@ class TrialWatch:
         return self._stop_at if self._stop_at is not None else self.end_ns
 
 
+def _reach_recorder(session: zenoh.Session, rig_id: str, sup, bound_s: float = 600.0) -> bool:
+    """Until the (restarted) recorder answers this session, as long as its process runs (the bound
+    only keeps a hung one from hanging the runner); False: it is gone."""
+    deadline = time.monotonic() + bound_s
+    while time.monotonic() < deadline:
+        try:
+            wait_live(session, rig_id, ["recorder"], timeout=max(1.0, deadline - time.monotonic()), sup=sup)
+            recorder_call(session, rig_id, "info", timeout=2.0)
+            return True
+        except ConfigError:
+            if not sup.running("recorder"):
+                return False
+            time.sleep(0.2)
+    return False
+
+
 def _on_fault(data: bytes, fatal: list) -> None:
     """On Zenoh's thread: a service's fault; the fatal ones end the trial."""
     try:
@@ -402,6 +418,12 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         run_wall = time.perf_counter() - t_run
         verdict = "completed" if watch.reason is None else "aborted"
         t_stop = min(clock.now() or watch.stop_ns, watch.stop_ns)
+        recorder_gone = sup is not None and not sup.running("recorder")
+        if watch.rode and sup is not None and not recorder_gone:
+            # A restarted recorder still starting, or not yet reached again by this session (a peer
+            # that went away is reconnected to after a while): it must hear the stop event and
+            # finish the trial's last segment. A query answered proves the link.
+            recorder_gone = not _reach_recorder(session, rig_id, sup)
         for action in plan.finish():
             seq = _do_fault(action, sup, hosts, pub, seq, t_stop, origin, injected)
         _, data = _event(m.EventKind.TRIAL_STOP, seq, "trial stop" if verdict == "completed" else "trial aborted",
@@ -415,13 +437,6 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup.stop(only=[n for n in names if n != "recorder"])
         else:
             time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
-        recorder_gone = sup is not None and not sup.running("recorder")
-        if watch.rode and sup is not None and not recorder_gone:
-            # a restarted recorder still starting: it finishes the trial's last segment
-            try:
-                wait_live(session, rig_id, ["recorder"], timeout=600.0, sup=sup)
-            except ConfigError:
-                recorder_gone = True
         if recorder_gone:   # killed for good: its file stays as it left it (the tools salvage it)
             summary = {}
         else:
