@@ -77,7 +77,8 @@ def run_trial_task(trial_id: str, fragment: dict, expected_config_json: str, pat
         if distributed:
             from rig.hosts.distributed import run_distributed
 
-            res = run_distributed(prepared, Path(path))
+            # the services' own logs beside the trial's, not on the campaign's terminal
+            res = run_distributed(prepared, Path(path), log_dir=Path(path).parent / "service-logs" / trial_id)
         else:
             res = run_trial(prepared, part)
             os.replace(part, path)
