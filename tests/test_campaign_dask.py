@@ -225,7 +225,10 @@ def test_a_bad_cluster_option_is_one_line_and_exit_2(tmp_path, capsys, args, mes
     assert code == 2 and err.startswith("rig: error:") and err.count("\n") == 1 and message in err, err
 
 
-def test_a_scheduler_that_is_not_there_is_one_line_and_exit_2(tmp_path, capsys):
+def test_a_scheduler_that_is_not_there_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    from rig.campaigns import cluster
+
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 2)   # how long it tries is not what is tested
     src = tmp_path / "dask.toml"
     src.write_text(textwrap.dedent(CAMPAIGN))
     code = main(["campaign", str(src), "-o", str(tmp_path / "out"), "--scheduler", f"127.0.0.1:{free_port()}"])
