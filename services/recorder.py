@@ -39,12 +39,12 @@ def journal_path(out_dir: Path, rig_id: str) -> Path:
     return Path(out_dir) / f".recording-{rig_id}.json"
 
 
-def read_journal(out_dir: Path, rig_id: str, now: float | None = None) -> dict | None:
+def read_journal(out_dir: Path, rig_id: str) -> dict | None:
     """The journal of a trial that a killed recorder was recording, if it is recent (a trial
     still running); a stale or unreadable one is removed and ignored."""
     path = journal_path(out_dir, rig_id)
     try:
-        age = (time.time() if now is None else now) - path.stat().st_mtime
+        age = time.time() - path.stat().st_mtime
         journal = json.loads(path.read_text())
     except FileNotFoundError:
         return None

@@ -570,7 +570,7 @@ _VERDICTS: dict[str, str | None] = {}
 
 def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None:
     """Build every config and waveform; check gains and stability once per loop configuration."""
-    from rig.core.faultplan import DISTRIBUTED_KINDS
+    from rig.core.faultplan import misplaced
     from rig.runners.trial import prepare
 
     verdicts = _VERDICTS
@@ -582,14 +582,10 @@ def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None
             raise ConfigError(f"trial {t.id}: {exc}") from None
         except WaveformError as exc:
             raise ConfigError(f"trial {t.id}: waveform: {exc}") from None
-        node = [f.label for f in cfg.faults if f.kind not in DISTRIBUTED_KINDS]
-        process = [f.label for f in cfg.faults if f.kind in DISTRIBUTED_KINDS]
-        if distributed and node:
-            raise ConfigError(f"trial {t.id}: fault {node[0]} is injected in-process only (the services apply no "
-                              f"fault schedule): run it without --distributed")
-        if not distributed and process:
-            raise ConfigError(f"trial {t.id}: fault {process[0]} is a fault of a service's process: run the "
-                              "campaign with --distributed")
+        why = misplaced(cfg.faults, distributed)
+        if why:
+            raise ConfigError(f"trial {t.id}: {why}: run the campaign "
+                              + ("without --distributed" if distributed else "with --distributed"))
         t.cfg = cfg
         t.config_json = config_json(cfg)
         t.axis_freqs = {"x": list(wf.x.frequencies()), "y": list(wf.y.frequencies())}

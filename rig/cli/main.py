@@ -108,21 +108,16 @@ def _fmt(x: float | None, scale: float = 1.0, spec: str = "9.3f") -> str:
 def cmd_trial(args: argparse.Namespace) -> int:
     from rig.runners.trial import prepare, run_trial
 
-    from rig.core.faultplan import DISTRIBUTED_KINDS
+    from rig.core.faultplan import misplaced
 
     cfg = _load_trial_config(args)
+    why = misplaced(cfg.faults, args.distributed)
+    if why:
+        raise ConfigError(f"--{why}" + ("" if args.distributed else ": add --distributed"))
     if args.distributed:
         from rig.hosts.distributed import distributed_defaults
 
-        node_faults = [f.label for f in cfg.faults if f.kind not in DISTRIBUTED_KINDS]
-        if node_faults:
-            raise ConfigError(f"--fault {node_faults[0]}: injected in-process only (the services apply no fault "
-                              f"schedule); with --distributed: {', '.join(DISTRIBUTED_KINDS)}")
         cfg = distributed_defaults(cfg)
-    else:
-        process_faults = [f.label for f in cfg.faults if f.kind in DISTRIBUTED_KINDS]
-        if process_faults:
-            raise ConfigError(f"--fault {process_faults[0]}: a fault of a service's process: add --distributed")
     prep = prepare(cfg)
     for w in prep.warnings:
         print(f"rig: warning: {w}", file=sys.stderr)

@@ -160,6 +160,19 @@ KINDS: dict[str, Kind] = {k.name: k for k in (
 DISTRIBUTED_KINDS = tuple(k.name for k in KINDS.values() if k.distributed)
 
 
+def misplaced(faults: Sequence["FaultSpec"], distributed: bool) -> str | None:
+    """Why a fault of ``faults`` cannot run in this kind of trial (None: they all can): a node's
+    fault is injected in-process only, a process's fault needs the services' processes. The
+    caller adds where (which option, which trial) and what to do."""
+    for f in faults:
+        if distributed and f.kind not in DISTRIBUTED_KINDS:
+            return (f"fault {f.label} is injected in-process only (the services apply no fault schedule; "
+                    f"with --distributed: {', '.join(DISTRIBUTED_KINDS)})")
+        if not distributed and f.kind in DISTRIBUTED_KINDS:
+            return f"fault {f.label} is a fault of a service's process"
+    return None
+
+
 def kinds_help() -> str:
     """Each kind and its parameters (with defaults), for ``--help``."""
     lines = []

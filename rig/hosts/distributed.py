@@ -187,10 +187,8 @@ def _do_fault(action: Action, sup, hosts, pub, seq: int, t_ns: int, origin: int,
     if action.start:
         injected.append(f"{action.fault.label} at t = {(t_ns - origin) * 1e-9:.3f} s")
     kind = m.EventKind.FAULT_START if action.start else m.EventKind.FAULT_END
-    msg = m.TrialEvent(header=m.header(t_ns, seq, "trial"), kind=int(kind),
-                       text=f"fault {action.fault.label} {'starts' if action.start else 'ends'}",
-                       json=event_json(action.index, action.fault))
-    pub.put(msg.SerializeToString())
+    pub.put(_event(kind, seq, f"fault {action.fault.label} {'starts' if action.start else 'ends'}",
+                   event_json(action.index, action.fault), t_ns)[1])
     return seq + 1
 
 
@@ -233,8 +231,10 @@ def recorder_call(session: zenoh.Session, rig_id: str, cmd: str, payload: dict |
     raise ConfigError(f"the recorder of rig {rig_id!r} did not answer {cmd!r}")
 
 
-def _event(kind: m.EventKind, seq: int, text: str, extra: dict, t: int) -> tuple[int, bytes]:
-    msg = m.TrialEvent(header=m.header(t, seq, "trial"), kind=int(kind), text=text, json=json.dumps(extra))
+def _event(kind: m.EventKind, seq: int, text: str, extra: dict | str, t: int) -> tuple[int, bytes]:
+    """A trial event of the runner's; ``extra``: its JSON (a dict, or text already encoded)."""
+    msg = m.TrialEvent(header=m.header(t, seq, "trial"), kind=int(kind), text=text,
+                       json=extra if isinstance(extra, str) else json.dumps(extra))
     return t, msg.SerializeToString()
 
 
@@ -281,11 +281,9 @@ def ad_hoc_rig(cfg, own_ports: bool = True):
 
     s = cfg.services
     base = s.base_port
-    if not own_ports:
-        pass
-    elif base == BASE_PORT:
+    if own_ports and base == BASE_PORT:
         base = free_port_plan()
-    elif not plan_is_free(base):
+    elif own_ports and not plan_is_free(base):
         raise ConfigError(f"services.base_port = {base}: the ports of that plan are in use (another rig on this "
                           f"machine; `rig status --set services.base_port={base}` shows it); leave base_port unset "
                           "for free ports")

@@ -93,8 +93,7 @@ class Supervisor:
             rc = child.proc.poll() if child.proc else None
             if rc is None:
                 continue
-            # 0: it stopped on purpose; 2: its configuration is wrong (restarting cannot help).
-            if rc in (0, 2) or child.restarts >= self.max_restarts:
+            if self._gave_up(child, rc):
                 failed.append(child.name)
                 continue
             delay = min(5.0, 0.5 * 2 ** child.restarts)
@@ -145,9 +144,12 @@ class Supervisor:
         if child is None or child.proc is None:
             return False
         rc = child.proc.poll()
-        if rc is None:
-            return True
-        return rc not in (0, 2) and child.restarts < self.max_restarts   # (as poll() decides)
+        return rc is None or not self._gave_up(child, rc)
+
+    def _gave_up(self, child: Child, rc: int) -> bool:
+        """A child that exited with ``rc`` is not restarted: 0, it stopped on purpose; 2, its
+        configuration is wrong (restarting cannot help); or it has had its restarts."""
+        return rc in (0, 2) or child.restarts >= self.max_restarts
 
     def kill(self, name: str, sig: int = signal.SIGKILL, restart: bool = False) -> None:
         """Send ``sig`` to service ``name`` (fault injection: kill, stop/continue); a deliberately

@@ -69,7 +69,6 @@ class RecorderNode:
         self.segment = 1
         self.trials = 0
         self.faults = FaultCounter("recorder")
-        self.failures = 0
         self._reset()
         self._pending = self._resume(resume) if resume else []
 
@@ -198,7 +197,6 @@ class RecorderNode:
             return []
         text = f"recording {self.path.name} failed: {failure}"
         log.error("recorder: %s", text)
-        self.failures += 1
         self.failure = text
         out = self.faults.record(t_ns, "recording_failed", text, m.Severity.FATAL)
         outs = self._stop(t_ns)

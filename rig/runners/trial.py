@@ -26,7 +26,7 @@ from rig.analysis.effects import fault_effects
 from rig.control.sampled import analytic_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict
-from rig.core.faultplan import DISTRIBUTED_KINDS, FaultSchedule
+from rig.core.faultplan import FaultSchedule, misplaced
 from rig.core.provenance import git_revision, package_version
 from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
 from rig.logs.mcap import McapRecorder
@@ -138,9 +138,9 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
     """
     cfg = prep.cfg
-    process_faults = [f.label for f in cfg.faults if f.kind in DISTRIBUTED_KINDS]
-    if process_faults:   # never silently ignored: an in-process trial has no processes to kill
-        raise ConfigError(f"fault {process_faults[0]}: a fault of a service's process (rig trial --distributed)")
+    why = misplaced(cfg.faults, distributed=False)
+    if why:   # never silently ignored: an in-process trial has no processes to kill
+        raise ConfigError(f"{why} (rig trial --distributed)")
     schedule = FaultSchedule(cfg.faults, cfg.seed)
     nodes = inject(in_process_nodes(prep.design), schedule)
     base_ns = round(1e9 / cfg.bench.physics_rate_hz)
