@@ -1,10 +1,13 @@
 """Real-time factor of a virtual trial and where the time goes.
 
-    python bench/bench_trial.py [--duration 20] [--compression lz4] [--frames all|none] [--camera synthetic|ideal]
+    python bench/bench_trial.py [--duration 20] [--compression lz4] [--frames all|none]
+                                [--camera synthetic|ideal] [--crop N] [--full-frame-every S] [--no-log]
+    python bench/bench_trial.py --cases      # the issue's cases in one run, with their goals
 
-Default: the acceptance case, a 20 s two-axis DCCC trial at the paper's rates (5 kHz physics and
-velocity loop, 1 kHz controller, 50 Hz full 640x480 frames rendered and centroided), everything
-logged to MCAP. Prints the real-time factor and a breakdown: physics, control, rendering,
+A 20 s two-axis DCCC trial at the paper's rates (5 kHz physics and velocity loop, 1 kHz
+controller, 50 Hz 640x480 frames rendered and centroided), logged to MCAP as the defaults say
+(a 64x64 crop around the spot every frame and a whole frame every second). Prints the
+real-time factor, the size on disk and a breakdown: physics, control, rendering,
 centroiding, encoding, logging.
 """
 
@@ -27,8 +30,36 @@ def main() -> None:
     ap.add_argument("--compression", default="lz4", choices=("lz4", "zstd", "none"))
     ap.add_argument("--frames", default="all", choices=("all", "none"))
     ap.add_argument("--camera", default="synthetic", choices=("synthetic", "ideal"))
-    ap.add_argument("--crop", type=int, default=0, help="log NxN frame crops (0: full frames)")
+    ap.add_argument("--crop", type=int, default=64, help="log NxN frame crops (0: every frame whole)")
+    ap.add_argument("--full-frame-every", type=float, default=1.0, metavar="S",
+                    help="with crops, a whole frame every S s (0: never)")
+    ap.add_argument("--no-log", action="store_true", help="run without writing an MCAP")
+    ap.add_argument("--cases", action="store_true", help="run the acceptance cases and print their table")
     args = ap.parse_args()
+    if args.cases:
+        cases(args)
+        return
+    one(args, verbose=True)
+
+
+# (label, crop, whole frame every S, log, goal): issue 13's acceptance cases
+CASES = [("default: 64x64 crops + a whole frame every 1 s", 64, 1.0, True, None),
+         ("64x64 crops, every frame", 64, 0.0, True, 30.0),
+         ("every frame whole", 0, 0.0, True, 12.0),
+         ("logging off", 64, 1.0, False, 45.0)]
+
+
+def cases(args) -> None:
+    rows = []
+    for label, crop, whole, log, goal in CASES:
+        args.crop, args.full_frame_every, args.no_log = crop, whole, not log
+        rtf, size = one(args, verbose=False)
+        rows.append((label, rtf, size, goal))
+        print(f"  {label:48} {rtf:5.1f}x  {size / 1e6:7.1f} MB" + (f"  (goal >= {goal:g}x)" if goal else ""),
+              flush=True)
+
+
+def one(args, verbose: bool) -> tuple[float, int]:
 
     render_s = [0.0]
     original = vcam.SyntheticCamera.render
@@ -43,12 +74,15 @@ def main() -> None:
     vcam.SyntheticCamera.render = timed_render
     cfg = load_config(cli={"duration_s": args.duration, "bench": {"camera": {"backend": args.camera}},
                            "log": {"compression": args.compression, "frames": args.frames,
-                                   "frame_crop": args.crop}}, environ={})
+                                   "frame_crop": args.crop, "full_frame_s": args.full_frame_every}},
+                      environ={})
     prep = prepare(cfg)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
-        res = run_trial(prep, out, profile=True)
-        size = out.stat().st_size
+        res = run_trial(prep, None if args.no_log else out, profile=verbose)
+        size = 0 if args.no_log else out.stat().st_size
+    if not verbose:
+        return res.realtime_factor, size
     t = res.timing
     steps = {k[5:]: v for k, v in t.items() if k.startswith("step:")}
     rows = [
@@ -62,12 +96,16 @@ def main() -> None:
     ]
     accounted = sum(v for _, v in rows)
     rows.append(("scheduler, routing, queue hand-off (rest)", res.wall_s - accounted))
-    print(f"{args.duration:g} s two-axis {cfg.controller.kind} trial, camera {args.camera}, frames {args.frames}, "
-          f"{args.compression}: {res.messages} messages, {size / 1e6:.1f} MB")
-    print(f"wall {res.wall_s:.2f} s -> real-time factor {res.realtime_factor:.1f}x (goal >= 20x)")
+    frames = ("no frames" if args.frames == "none" else "every frame whole" if not args.crop else
+              f"{args.crop}x{args.crop} crops" + (f" + a whole frame every {args.full_frame_every:g} s"
+                                                  if args.full_frame_every else ""))
+    print(f"{args.duration:g} s two-axis {cfg.controller.kind} trial, camera {args.camera}, {frames}, "
+          f"{args.compression}: {res.messages} messages, {size / 1e6:.1f} MB" + (" (not logged)" if args.no_log else ""))
+    print(f"wall {res.wall_s:.2f} s -> real-time factor {res.realtime_factor:.1f}x")
     for name, v in rows:
         print(f"  {name:45} {v:7.3f} s  {100 * v / res.wall_s:5.1f} %")
     print(f"  {'(writer thread, in parallel: MCAP chunks + compression)':45} {t.get('log_writer_thread', 0.0):7.3f} s")
+    return res.realtime_factor, size
 
 
 if __name__ == "__main__":

@@ -64,7 +64,8 @@ def trial_digests(**over) -> tuple[str, str]:
     """(digest, legacy digest) of the fixed trial's payloads."""
     cfg = trial_cfg(duration_s=1.5, settle_s=0.5, seed=7,
                     bench={"gyro_noise": 1e-4, "frame_jitter_s": 0.001, "gyro_lsb": 1e-6},
-                    log={"frame_crop": 32}, **over)
+                    # (full_frame_s = 0: crops only, as every crop was logged when the digest was recorded)
+                    log={"frame_crop": 32, "full_frame_s": 0}, **over)
     h, legacy = hashlib.sha256(), hashlib.sha256()
     for topic, t_ns, data in run_trial(prepare(cfg), keep_payloads=True).payloads:
         for digest, payload in ((h, data), (legacy, without_issue10_fields(topic, data))):

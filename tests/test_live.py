@@ -87,7 +87,8 @@ async def watch(url: str, enough, limit: int = 200_000) -> tuple[dict, dict]:
 def test_rig_trial_live_serves_frames_and_scalar_channels_while_the_trial_runs(tmp_path):
     started = time.time_ns()
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "trial", "--live", "--live-port", "0", "--live-wait",
-                             "--live-speed", "4", "--duration", "4", "--out", str(tmp_path / "t.mcap"), "--quiet"],
+                             "--live-speed", "4", "--duration", "4", "--out", str(tmp_path / "t.mcap"), "--quiet",
+                             "--frame-crop", "0"],         # whole frames logged: the live view crops them
                             stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         url = live_url(proc)

@@ -78,3 +78,26 @@ def test_tap_sees_every_delivered_message_and_finish_delivers_in_flight_ones():
 def test_a_period_that_is_not_a_multiple_of_the_base_is_refused():
     with pytest.raises(ValueError):
         Scheduler(100).add(Recorder("odd", 150))
+
+
+def _odd_rates_run():
+    s = Scheduler(10)
+    nodes = [Recorder("a", 70, publish=lambda t: [Out("x", ("a", t))]),
+             Recorder("ev", 0, ["x", "y"], publish=lambda t: [Out("z", ("ev", t))]),
+             Recorder("b", 110, ["z"], publish=lambda t: [Out("y", ("b", t), deliver_ns=t + 35)]),
+             Recorder("c", 10, ["x", "y", "z"])]
+    for n in nodes:
+        s.add(n)
+    s.run_until(3000)
+    return [(n.calls, n.seen) for n in nodes]
+
+
+def test_the_precomputed_cycle_of_rates_runs_exactly_what_tick_by_tick_runs(monkeypatch):
+    import rig.runners.scheduler as sched
+
+    table = _odd_rates_run()                      # cycle of 7 x 11 ticks, computed once
+    monkeypatch.setattr(sched, "MAX_CYCLE", 10)   # too long a cycle: due nodes found tick by tick
+    assert _odd_rates_run() == table
+    calls = dict(zip("a ev b c".split(), (c for c, _ in table)))
+    assert calls["a"] == list(range(0, 3000, 70)) and calls["b"] == list(range(0, 3000, 110))
+    assert calls["ev"] == sorted(set(calls["a"]) | {t + 40 for t in calls["b"] if t + 40 < 3000})

@@ -40,8 +40,15 @@ def test_trial_log_holds_every_frame_and_decodes_them_as_foxglove_raw_images(tri
     log = read_messages(trial_log)
     frames = log.messages["camera/frame"]
     assert len(frames) == 3 * 50
-    f = frames[10]
+    # The default: a 64x64 crop around the spot every frame, a whole frame every second (the first too).
+    whole = [i for i, f in enumerate(frames) if (f.width, f.height) == (640, 480)]
+    assert whole == [0, 50, 100]
+    f = frames[50]
     assert (f.width, f.height, f.encoding, f.step) == (640, 480, "mono8", 640) and len(f.data) == 640 * 480
+    assert (f.roi_x, f.roi_y) == (0, 0)
+    crop = frames[10]
+    assert (crop.width, crop.height, crop.step, crop.sensor_width) == (64, 64, 64, 640) and len(crop.data) == 64 * 64
+    assert 0 < crop.roi_x < 640 - 64 and 0 < crop.roi_y < 480 - 64
     assert [fr.header.seq for fr in frames] == list(range(len(frames)))
     assert log.count("camera/boresight") == 150
     assert log.count("controller/velocity_cmd") == 3000
@@ -104,11 +111,26 @@ def test_existing_output_is_not_overwritten_without_force(tmp_path, capsys):
 
 def test_frames_can_be_decimated_and_cropped(tmp_path):
     out = tmp_path / "t.mcap"
-    assert main(["trial", "--duration", "2", "--out", str(out), "--frame-decimation", "5", "--frame-crop", "64",
-                 "--quiet"]) == 0
+    assert main(["trial", "--duration", "2", "--out", str(out), "--frame-decimation", "5", "--frame-crop", "48",
+                 "--full-frame-every", "0", "--quiet"]) == 0
     frames = read_messages(out).messages["camera/frame"]
-    assert len(frames) == 20 and {(f.width, f.height) for f in frames} == {(64, 64)}
+    assert len(frames) == 20 and {(f.width, f.height) for f in frames} == {(48, 48)}
     assert all(f.sensor_width == 640 for f in frames)
+
+
+def test_every_frame_is_logged_whole_with_frame_crop_0(tmp_path):
+    out = tmp_path / "t.mcap"
+    assert main(["trial", "--duration", "0.5", "--out", str(out), "--frame-crop", "0", "--quiet"]) == 0
+    frames = read_messages(out).messages["camera/frame"]
+    assert len(frames) == 25 and {(f.width, f.height, len(f.data)) for f in frames} == {(640, 480, 640 * 480)}
+
+
+def test_a_whole_frame_is_logged_as_often_as_full_frame_every_says(tmp_path):
+    out = tmp_path / "t.mcap"
+    assert main(["trial", "--duration", "2", "--out", str(out), "--full-frame-every", "0.5", "--quiet"]) == 0
+    frames = read_messages(out).messages["camera/frame"]
+    whole = [f.header.stamp_ns for f in frames if f.width == 640]
+    assert whole == [0, 500_000_000, 1_000_000_000, 1_500_000_000]
 
 
 def test_a_1_khz_velocity_loop_logs_one_cycle_per_period_with_nothing_rejected(tmp_path):

@@ -140,6 +140,8 @@ def _trial_line(md: dict[str, str]) -> str:
     if log:
         crop = log.get("frame_crop")
         frames = "full frames" if not crop else f"{crop} px frame crops"
+        if crop and log.get("full_frame_s"):
+            frames += f" and a full frame every {log['full_frame_s']:g} s"
         if log.get("frame_decimation", 1) != 1:
             frames += f" (every {log['frame_decimation']}th)"
         parts.append("no frames" if log.get("frames") == "none" else frames)

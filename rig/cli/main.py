@@ -57,6 +57,7 @@ def _trial_overrides(args: argparse.Namespace) -> dict:
     put("log.frames", getattr(args, "frames", None))
     put("log.frame_decimation", getattr(args, "frame_decimation", None))
     put("log.frame_crop", getattr(args, "frame_crop", None))
+    put("log.full_frame_s", getattr(args, "full_frame_s", None))
     put("rig_id", getattr(args, "rig", None))
     out = merge(cli, parse_set(args.set or []))
     if getattr(args, "fault", None):
@@ -331,7 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-log", action="store_true", help="do not write an MCAP (summary only)")
     p.add_argument("--frames", choices=("all", "none"), help="log camera frames (default all)")
     p.add_argument("--frame-decimation", type=int, metavar="N", help="log every Nth frame (default 1)")
-    p.add_argument("--frame-crop", type=int, metavar="N", help="log NxN crops around the spot (default 0: full)")
+    p.add_argument("--frame-crop", type=int, metavar="N",
+                   help="log NxN crops around the spot (default 64; 0: every frame whole, ~13 MB/s)")
+    p.add_argument("--full-frame-every", type=float, metavar="S", dest="full_frame_s",
+                   help="with crops, also log a whole frame every S seconds (default 1; 0: never)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--distributed", action="store_true",
                    help="run across the services, on their clocks (real time, or the virtual bench's clock in "

@@ -222,7 +222,10 @@ class WaveformConfig:
 class LogConfig:
     frames: str = "all"                  # all | none
     frame_decimation: int = 1            # log every Nth frame
-    frame_crop: int = 0                  # 0: full frame; N: NxN crop around the spot
+    # What a user looks at: a crop around the spot every frame and a whole frame every second
+    # (about 20 MB for a 20 s trial against 266 MB for every whole frame: README "Disk").
+    frame_crop: int = 64                 # N: NxN crop around the spot; 0: every frame whole
+    full_frame_s: float = 1.0            # with crops, a whole frame this often (its first frame too); 0: never
     compression: str = "lz4"             # lz4 | zstd | none
     block_s: float = 0.02                # length of logged sample blocks (kHz streams)
     plot_rate_hz: float = 500.0          # per-sample plot channels (plot/*) derived from the blocks; 0: none
@@ -597,7 +600,7 @@ def _validate(obj: Any, where: str) -> None:
         if obj.compression not in ("lz4", "zstd", "none"):
             raise ConfigError(f"{where}compression must be lz4, zstd or none, got {obj.compression!r}")
         _positive(obj, where, "frame_decimation", "block_s")
-        _positive(obj, where, "frame_crop", "plot_rate_hz", allow_zero=True)
+        _positive(obj, where, "frame_crop", "full_frame_s", "plot_rate_hz", allow_zero=True)
     elif isinstance(obj, TrialConfig):
         _positive(obj, where, "duration_s")
         _positive(obj, where, "settle_s", "seed", allow_zero=True)

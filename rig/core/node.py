@@ -10,13 +10,14 @@ under the deterministic scheduler (:mod:`rig.runners.scheduler`) and, in a servi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 
-@dataclass(frozen=True, slots=True)
-class Out:
-    """A message a node publishes on ``topic``; ``deliver_ns`` delays its delivery."""
+class Out(NamedTuple):
+    """A message a node publishes on ``topic``; ``deliver_ns`` delays its delivery.
+
+    A named tuple, not a dataclass: nodes make one per message, 10^5 a simulated second in a
+    trial, and a tuple is made several times faster than a frozen dataclass."""
 
     topic: str
     msg: Any

@@ -2,8 +2,10 @@
 
 Input: :class:`drivers.camera.base.RawFrame` from any camera driver. Output per frame: one
 BoresightError (stamped at mid-exposure; ``status`` says when no usable spot was found, with
-NaN angles, never a wrong number) and, decimated and optionally cropped around the spot, the
-frame itself as a ``foxglove.RawImage`` for the recorder and viewers.
+NaN angles, never a wrong number) and, decimated (``log.frame_decimation``), the frame itself as a
+``foxglove.RawImage`` for the recorder and viewers: by default a crop around the spot
+(``log.frame_crop``) and a whole frame every ``log.full_frame_s``; every frame whole with
+``frame_crop = 0``.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class Camera:
         self.seq = 0
         self.frame_pub_seq = 0
         self.frames_seen = 0
+        self.full_slot: int | None = None      # the full_frame_s slot of the last whole frame logged
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
@@ -57,16 +60,30 @@ class Camera:
         self.seq += 1
         outs.append(Out(BORESIGHT.name, msg))
         if self.log.frames == "all" and self.frames_seen % self.log.frame_decimation == 0:
-            outs.append(Out(CAMERA_FRAME.name, self._frame_msg(raw, res)))
+            outs.append(Out(CAMERA_FRAME.name, self._frame_msg(raw, res, self._whole(raw.stamp_ns))))
         self.frames_seen += 1
         return outs
 
-    def _frame_msg(self, raw, res):
+    def _whole(self, stamp_ns: int) -> bool:
+        """Is this logged frame a whole one? Every frame without crops; with crops, the first frame
+        exposed in each ``log.full_frame_s`` of the camera's clock (by stamp, so every host and
+        every frame rate picks the same frames)."""
+        if not self.log.frame_crop:
+            return True
+        if not self.log.full_frame_s:
+            return False
+        slot = stamp_ns // round(self.log.full_frame_s * 1e9)
+        if slot == self.full_slot:
+            return False
+        self.full_slot = slot
+        return True
+
+    def _frame_msg(self, raw, res, whole: bool = False):
         img = raw.image
         h, w = img.shape
         x0 = y0 = 0
         crop = self.log.frame_crop
-        if crop and crop < min(w, h):
+        if crop and crop < min(w, h) and not whole:
             x0, y0 = crop_origin(w, h, res.cx, res.cy, crop) if res.ok else crop_origin(w, h, math.nan, math.nan, crop)
             img = img[y0:y0 + crop, x0:x0 + crop]
         hh, ww = img.shape

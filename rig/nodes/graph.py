@@ -133,7 +133,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
                 uses=("waveform", "bench.physics_rate_hz", "log.block_s"), adjustable=("waveform",)),
     ServiceSpec("camera", "camera driver + centroiding -> boresight error, frames", _camera, (BORESIGHT, CAMERA_FRAME),
                 (LINK_FRAME,), present=_synthetic_camera, uses=("bench.camera", "log.frames", "log.frame_decimation",
-                                                                "log.frame_crop")),
+                                                                "log.frame_crop", "log.full_frame_s")),
     ServiceSpec("controller", "the DCCC family (and the blend) at its configured rate", _controller,
                 (VELOCITY_CMD, TELEMETRY, ADAPTATION),
                 uses=("controller", "bench.frame_rate_hz", "bench.frame_delay_s", "bench.frame_jitter_s", "bench.exposure_s",

@@ -10,6 +10,7 @@ delay): the scheduler holds the message until then. Same nodes, same seeds -> sa
 from __future__ import annotations
 
 import heapq
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
@@ -33,6 +34,12 @@ class _Slot:
     every: int
     inbox: dict[str, list[Any]] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        self.lists = tuple(self.inbox.values())      # cleared after each step
+
+
+MAX_CYCLE = 100_000      # a longer cycle of rates (odd periods) is computed tick by tick instead
+
 
 class Scheduler:
     """Deterministic in-process host for a graph of nodes on a simulated clock."""
@@ -46,6 +53,8 @@ class Scheduler:
         self._pending: list[tuple[int, int, str, Any]] = []
         self._order = 0
         self._taps: list[tuple[Tap, frozenset[str] | None]] = []
+        self._routes: dict[str, tuple[tuple[Tap, ...], tuple[list[Any], ...]]] = {}
+        self._cycle: list[tuple[_Slot, ...]] | None = None
         self.t_ns = 0
         self.tick = 0
         self.step_seconds: dict[str, float] | None = None   # per-node CPU time, when profiling
@@ -64,18 +73,30 @@ class Scheduler:
         self._slots.append(slot)
         for topic in node.subscriptions:
             self._subs.setdefault(topic, []).append(slot)
+        self._routes.clear()
+        self._cycle = None
 
     def tap(self, fn: Tap, topics: Iterable[str] | None = None) -> None:
         """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``, optionally
         only on ``topics``."""
         self._taps.append((fn, frozenset(topics) if topics is not None else None))
+        self._routes.clear()
+
+    def _route(self, topic: str) -> tuple[tuple[Tap, ...], tuple[list[Any], ...]]:
+        """Who gets a message on ``topic``: the taps that observe it, then the subscribers' inboxes."""
+        route = self._routes.get(topic)
+        if route is None:
+            route = self._routes[topic] = (
+                tuple(fn for fn, only in self._taps if only is None or topic in only),
+                tuple(slot.inbox[topic] for slot in self._subs.get(topic, ())))
+        return route
 
     def _deliver(self, t_ns: int, topic: str, msg: Any) -> None:
-        for fn, only in self._taps:
-            if only is None or topic in only:
-                fn(t_ns, topic, msg)
-        for slot in self._subs.get(topic, ()):
-            slot.inbox[topic].append(msg)
+        fns, inboxes = self._routes.get(topic) or self._route(topic)
+        for fn in fns:
+            fn(t_ns, topic, msg)
+        for inbox in inboxes:
+            inbox.append(msg)
 
     def _publish(self, t_ns: int, outs: Iterable[Out]) -> None:
         for out in outs:
@@ -85,36 +106,61 @@ class Scheduler:
             else:
                 self._deliver(t_ns, out.topic, out.msg)
 
+    def _candidates(self, tick: int) -> tuple[_Slot, ...]:
+        """The slots that may run at ``tick``, in order: the periodic ones due, and every
+        event-driven one (it runs if it has input)."""
+        return tuple(s for s in self._slots if (s.every == 0 or tick % s.every == 0))
+
+    def _due_cycle(self) -> list[tuple[_Slot, ...]] | None:
+        """The candidates of every tick of one cycle of the rates (their least common multiple),
+        computed once: which nodes are due is a pure function of ``tick % cycle``."""
+        if self._cycle is None:
+            cycle = math.lcm(*(s.every for s in self._slots if s.every)) if self._slots else 1
+            self._cycle = [self._candidates(k) for k in range(cycle)] if cycle <= MAX_CYCLE else []
+        return self._cycle or None
+
     def run_until(self, end_ns: int, progress: Callable[[int], None] | None = None,
                   progress_every: int = 0) -> None:
         """Run every instant t with t < end_ns."""
         pending = self._pending
-        slots = self._slots
+        routes = self._routes
+        table = self._due_cycle()
+        cycle = len(table) if table else 0
+        timing = self.step_seconds
+        base = self.base_period_ns
         while self.t_ns < end_ns:
             t = self.t_ns
             while pending and pending[0][0] <= t:
                 _, _, topic, msg = heapq.heappop(pending)
                 self._deliver(t, topic, msg)
             tick = self.tick
-            for slot in slots:
-                every = slot.every
-                if (every and tick % every == 0) or (not every and any(slot.inbox.values())):
-                    inbox = slot.inbox
-                    try:
-                        if self.step_seconds is None:
-                            outs = slot.node.step(t, inbox)
-                        else:
-                            t0 = time.perf_counter()
-                            outs = slot.node.step(t, inbox)
-                            self.step_seconds[slot.node.name] += time.perf_counter() - t0
-                    except Exception as exc:
-                        raise NodeError(slot.node.name, t, exc) from exc
-                    for lst in inbox.values():
-                        lst.clear()
-                    if outs:
-                        self._publish(t, outs)
+            for slot in (table[tick % cycle] if table else self._candidates(tick)):
+                if not slot.every and not any(slot.lists):
+                    continue
+                try:
+                    if timing is None:
+                        outs = slot.node.step(t, slot.inbox)
+                    else:
+                        t0 = time.perf_counter()
+                        outs = slot.node.step(t, slot.inbox)
+                        timing[slot.node.name] += time.perf_counter() - t0
+                except Exception as exc:
+                    raise NodeError(slot.node.name, t, exc) from exc
+                for lst in slot.lists:
+                    lst.clear()
+                for out in outs or ():
+                    if out.deliver_ns is not None and out.deliver_ns > t:
+                        self._order += 1
+                        heapq.heappush(pending, (out.deliver_ns, self._order, out.topic, out.msg))
+                        continue
+                    topic, msg = out.topic, out.msg
+                    fns, inboxes = routes.get(topic) or self._route(topic)
+                    for fn in fns:
+                        fn(t, topic, msg)
+                    for inbox in inboxes:
+                        inbox.append(msg)
             self.tick = tick + 1
-            self.t_ns = self.tick * self.base_period_ns
+            self.t_ns = self.tick * base
             if progress is not None and progress_every and self.tick % progress_every == 0:
                 progress(self.t_ns)
 
