@@ -69,18 +69,26 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.skip(reason="a long study (minutes): run with --slow"))
 
 
+# multiprocessing's own servers: one per process, reused by every later campaign, gone with it
+_SERVERS = (b"multiprocessing.forkserver", b"multiprocessing.resource_tracker")
+
+
 def _children() -> set[int]:
-    """Live (not zombie) processes whose parent is this test process."""
+    """Live (not zombie) processes whose parent is this test process (multiprocessing's
+    fork server and resource tracker, which a local Dask cluster starts once, aside)."""
     me, out = os.getpid(), set()
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
             fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) != me or fields[0] == "Z":
+                continue
+            if any(s in (d / "cmdline").read_bytes() for s in _SERVERS):
+                continue
         except OSError:
             continue
-        if int(fields[1]) == me and fields[0] != "Z":
-            out.add(int(d.name))
+        out.add(int(d.name))
     return out
 
 

@@ -55,6 +55,25 @@ def dashboard_address(text: str | None) -> str | None:
     return f"{host or '127.0.0.1'}:{port}"
 
 
+WARM_MODULES = ("distributed", "rig.campaigns.tasks", "rig.campaigns.worker_setup", "rig.runners.trial",
+                "rig.analysis.analyze", "rig.logs.mcap")
+
+
+def _fork_workers_from_a_warm_server() -> None:
+    """Start the local workers from a fork server that has imported Dask and the trial code once.
+
+    Spawned workers (Dask's default) each start a Python and import Dask, numpy, scipy and the
+    rig (~2-3 s of CPU a worker on a small machine) before the first trial; forked from a server
+    that did it once they are up at once, and every later campaign in the same process reuses it.
+    The server is a fresh single-threaded process (not a fork of this one), as Dask's own test
+    suite uses it."""
+    import dask
+    from distributed.utils import get_mp_context
+
+    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    get_mp_context().set_forkserver_preload(list(WARM_MODULES))   # (before the server first starts)
+
+
 @dataclass
 class ClusterSpec:
     scheduler: str | None = None            # None: a local cluster on this machine
@@ -83,6 +102,7 @@ class Cluster:
                 except (OSError, TimeoutError) as exc:
                     raise ConfigError(f"cannot reach the Dask scheduler at {spec.scheduler}: {exc}") from None
             else:
+                _fork_workers_from_a_warm_server()
                 # Without a dashboard the scheduler still serves /health on HTTP: a free loopback port,
                 # not Dask's default 8787 (taken by any other cluster on the machine, with a warning).
                 http = {} if spec.dashboard else {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
