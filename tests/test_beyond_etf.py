@@ -23,9 +23,9 @@ PAIRS = [(0.1, 0.2, 12.0), (0.5, 1.0, 6.0), (2.0, 3.0, 4.0), (4.0, 5.0, 4.0), (6
 SETTLE = 2.0
 
 
-def pair_cfg(fx: float, fy: float, duration: float, **controller):
+def pair_cfg(fx: float, fy: float, duration: float, settle: float = SETTLE, **controller):
     return trial_cfg(controller={"kind": "blend", **controller}, bench={"camera": {"backend": "ideal"}},
-                     duration_s=duration, settle_s=SETTLE, log={"frames": "none"},
+                     duration_s=duration, settle_s=settle, log={"frames": "none"},
                      waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": str(fx), "y_freq": str(fy),
                                                           "y_phase": "0"}})
 
@@ -33,12 +33,12 @@ def pair_cfg(fx: float, fy: float, duration: float, **controller):
 _cache: dict = {}
 
 
-def measured(tmp_path_factory, fx: float, fy: float, duration: float, **controller):
+def measured(tmp_path_factory, fx: float, fy: float, duration: float, settle: float = SETTLE, **controller):
     """{axis: (freq, ETF dB, settled weights)} of one logged trial, analysed from its MCAP."""
-    key = (fx, fy, tuple(sorted((k, str(v)) for k, v in controller.items())))
+    key = (fx, fy, duration, settle, tuple(sorted((k, str(v)) for k, v in controller.items())))
     if key not in _cache:
         path = tmp_path_factory.mktemp("blend") / "trial.mcap"
-        run_trial(prepare(pair_cfg(fx, fy, duration, **controller)), path)
+        run_trial(prepare(pair_cfg(fx, fy, duration, settle, **controller)), path)
         a = analyze_path(path)
         _cache[key] = {ax: (p.freq_hz, p.db, a.adaptation.weights[ax]) for ax in ("x", "y")
                        for p in a.axes[ax].points}
@@ -71,22 +71,25 @@ def test_measured_etf_matches_the_analysed_adapted_loop_within_1_db(tmp_path_fac
         assert etf_db == pytest.approx(expect, abs=1.0), f"{f} Hz"
 
 
-# Known gaps (issue 15 stays open on them): at the lowest pairs the measured ETF and the LTI loop
-# at the settled weights differ by more than 0.5 dB (measured -68.4 vs -82.7 dB at 0.2 Hz, -51.9
-# vs -53.0 dB at 0.5 Hz): the weights still move at the end of the trial there.
-ADAPTED_GAPS = {(0.1, 0.2, 12.0): "weights not settled: -68.4 vs -82.7 dB at 0.2 Hz",
-                (0.5, 1.0, 6.0): "weights not settled: -51.9 vs -53.0 dB at 0.5 Hz"}
+# The weights move for the first seconds of a trial, longest at the lowest frequencies (the fit
+# sees one frame average per frame of a slow signal): there the measurement starts once they have
+# settled, still over whole periods. Measured: at 0.5 Hz the ETF over 2-6 s is 1.1 dB off the LTI
+# loop at the final weights, over 6-10 s 0.3 dB (the weights differ in the third digit); at
+# 0.2 Hz over 2-12 s 14 dB (-68.4 against -82.7), over 12-22 s 0.4 dB.
+SETTLED = {(0.1, 0.2, 12.0): (22.0, 12.0), (0.5, 1.0, 6.0): (10.0, 6.0)}
+DEEP_DB = -80.0   # below this |E/R| is < 1e-4: compared as a ratio to 1e-5 (0.01 urad a mrad), not in dB
 
 
-@pytest.mark.parametrize("fx,fy,duration", [
-    pytest.param(*p, marks=pytest.mark.xfail(strict=True, reason=ADAPTED_GAPS[p])) if p in ADAPTED_GAPS else p
-    for p in PAIRS])
+@pytest.mark.parametrize("fx,fy,duration", PAIRS)
 def test_an_adapted_trial_is_the_lti_loop_at_the_weights_it_settled_at(tmp_path_factory, fx, fy, duration):
-    cfg = pair_cfg(fx, fy, duration)
-    for ax, (f, etf_db, w) in measured(tmp_path_factory, fx, fy, duration).items():
-        if etf_db < -80.0:
-            continue        # below -80 dB the weights' last digits decide; the 0.1 Hz point is checked above
-        assert etf_db == pytest.approx(lifted_loop(cfg, w).etf_db([f])[0], abs=0.5), f"{f} Hz at w = {w}"
+    duration, settle = SETTLED.get((fx, fy, duration), (duration, SETTLE))
+    cfg = pair_cfg(fx, fy, duration, settle)
+    for ax, (f, etf_db, w) in measured(tmp_path_factory, fx, fy, duration, settle).items():
+        lti_db = lifted_loop(cfg, w).etf_db([f])[0]
+        if lti_db > DEEP_DB:
+            assert etf_db == pytest.approx(lti_db, abs=0.5), f"{f} Hz at w = {w}"
+        else:   # a null over the weights: the last digits of the fit set its depth in dB
+            assert abs(10 ** (etf_db / 20) - 10 ** (lti_db / 20)) < 1e-5, f"{f} Hz: {etf_db:.1f} vs {lti_db:.1f} dB"
 
 
 @pytest.mark.parametrize("weights,fx,fy,duration", [((0.5, 0.5), 0.5, 1.0, 6.0), ((1.0, 1.0), 2.0, 5.0, 4.0),
