@@ -2,6 +2,7 @@
 wall time goes, and how the result compares with the in-process trial.
 
     python bench/bench_distributed.py [--duration 10] [--camera synthetic|ideal] [--lockstep loop|servo|off]
+                                      [--frame-crop N]
 
 Runs the default six-service trial (separate processes, Zenoh on loopback, the velocity loop
 closed at 1 kHz over the CAN-over-Zenoh bus) with `rig trial --distributed`'s own runner, and
@@ -42,9 +43,12 @@ def main() -> None:
     ap.add_argument("--camera", default="synthetic", choices=("synthetic", "ideal"))
     ap.add_argument("--freq", default="0.5")
     ap.add_argument("--lockstep", default="loop", choices=LOCKSTEPS)
+    ap.add_argument("--frame-crop", type=int, default=None, metavar="N",
+                    help="log.frame_crop (default: the config's, 64; 0: every frame logged whole)")
     args = ap.parse_args()
+    log = {} if args.frame_crop is None else {"frame_crop": args.frame_crop}
     cfg = load_config(cli={"duration_s": args.duration, "bench": {"camera": {"backend": args.camera}},
-                           "services": {"lockstep": args.lockstep},
+                           "services": {"lockstep": args.lockstep}, "log": log,
                            "waveform": {"name": "sine", "params": {"amplitude": "1mrad", "freq": args.freq}}},
                       environ={})
     cfg = distributed_defaults(cfg, quiet=True)
