@@ -15,7 +15,9 @@ def build(ctx: ServiceContext) -> ServiceHost:
     node = service_node(ctx.design, "target")
     # In exact lockstep the target's clock runs the lead ahead of the bench's: each setpoint goes
     # out when its slot comes on that clock, every one of them (the bench waits for them).
-    player = SetpointPlayer(can_port(ctx), s.target_can_rate_hz, lead_ns=0 if s.exact else s.target_lead_ns,
+    port = can_port(ctx)
+    port.transmit_only()          # it reads nothing from the bus: not even received
+    player = SetpointPlayer(port, s.target_can_rate_hz, lead_ns=0 if s.exact else s.target_lead_ns,
                             catch_up=s.exact)
     # It wakes as often as it sends setpoints (on the wall clock), no more; in exact lockstep on the
     # bench's ticks.

@@ -103,3 +103,21 @@ def test_after_a_pause_in_the_stream_the_mirror_holds_until_the_new_setpoints_be
     play(player, 1185, 1195, driver)          # the next stream's slots from 1200 ms
     samples = driver.poll(1196 * MS)[0]
     assert np.allclose(samples.x, 1e-3 * 1012e-3)   # 1194..1198 ms: still the old setpoint
+
+
+def test_a_transmit_only_port_receives_none_of_the_rigs_frames_and_still_sends():
+    import can
+
+    with ports("tx-only") as (target, bench):
+        target.transmit_only()
+        ids = sorted(target.codec.standard_ids())
+        assert len(ids) == 10
+        for fid in ids:                                        # a frame of every id the rig uses
+            bench.bus.send(can.Message(arbitration_id=fid, is_extended_id=False, data=bytes(8)))
+        assert target.bus.recv(timeout=0.05) is None           # none gets through its filter
+        setpoints = bench.want("TargetSetpoint")
+        target.send("TargetSetpoint", x=0.002, y=0.0, counter=1)
+        bench.pump()
+        assert [round(s["x"], 6) for s, _ in setpoints] == [0.002]   # and it still sends
+        with pytest.raises(RuntimeError):
+            bench.transmit_only()                              # a port that reads cannot be made deaf

@@ -300,6 +300,10 @@ class CanCodec:
         self.rejected[reason] += 1
         return CanFrameError(reason, detail)
 
+    def standard_ids(self) -> set[int]:
+        """The standard (11-bit) ids the database defines."""
+        return {fid for fid, ext in self._by_id if not ext}
+
     def name_of(self, msg: can.Message) -> str | None:
         """The database message name of a frame's id (None if unknown), without decoding it."""
         spec = self._by_id.get((msg.arbitration_id, msg.is_extended_id))

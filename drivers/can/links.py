@@ -50,6 +50,17 @@ class CanPort:
                                   for n in self.queues])
         return self.queues[name]
 
+    def transmit_only(self) -> None:
+        """This service reads nothing from the bus (the target): the acceptance filter passes only
+        an id the rig's database does not use, so no frame of the rig reaches it (no Zenoh
+        subscription carries them, no kernel filter lets them through), instead of every frame
+        on the bus being received and dropped here. python-can has no "accept nothing" filter
+        (an empty list means "accept everything")."""
+        if self.queues:
+            raise RuntimeError("transmit_only() on a port that reads messages")
+        unused = max(set(range(0x7FF, 0x600, -1)) - self.codec.standard_ids())
+        self.bus.set_filters([{"can_id": unused, "can_mask": 0x7FF, "extended": False}])
+
     def accept_repeats(self, name: str) -> deque:
         """Take retransmissions of ``name`` (a frame repeating the previous counter): the queue
         of their counters, for the reader to answer again; they are not rejections."""
@@ -342,7 +353,8 @@ class SetpointPlayer(Link):
 
     def poll(self, now_ns: int) -> list[Any]:
         # Drain the bus even though the target reads nothing from it: frames left unread fill the
-        # receive FIFO, and with reliable BLOCK publishers that stalls every sender on the bus.
+        # receive FIFO, and with reliable BLOCK publishers that stalls every sender on the bus
+        # (a port made transmit_only receives none of the rig's frames: this costs nothing then).
         self.port.pump()
         due = []
         while self.queue and self.queue[0][0] - self.lead_ns <= now_ns:
