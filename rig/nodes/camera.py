@@ -78,7 +78,7 @@ class Camera:
         self.full_slot = slot
         return True
 
-    def _frame_msg(self, raw, res, whole: bool = False):
+    def _frame_msg(self, raw, res, whole: bool):
         img = raw.image
         h, w = img.shape
         x0 = y0 = 0

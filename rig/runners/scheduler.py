@@ -123,7 +123,6 @@ class Scheduler:
                   progress_every: int = 0) -> None:
         """Run every instant t with t < end_ns."""
         pending = self._pending
-        routes = self._routes
         table = self._due_cycle()
         cycle = len(table) if table else 0
         timing = self.step_seconds
@@ -148,17 +147,8 @@ class Scheduler:
                     raise NodeError(slot.node.name, t, exc) from exc
                 for lst in slot.lists:
                     lst.clear()
-                for out in outs or ():
-                    if out.deliver_ns is not None and out.deliver_ns > t:
-                        self._order += 1
-                        heapq.heappush(pending, (out.deliver_ns, self._order, out.topic, out.msg))
-                        continue
-                    topic, msg = out.topic, out.msg
-                    fns, inboxes = routes.get(topic) or self._route(topic)
-                    for fn in fns:
-                        fn(t, topic, msg)
-                    for inbox in inboxes:
-                        inbox.append(msg)
+                if outs:
+                    self._publish(t, outs)
             self.tick = tick + 1
             self.t_ns = self.tick * base
             if progress is not None and progress_every and self.tick % progress_every == 0:
