@@ -136,20 +136,15 @@ def service_config(service: str, path: str | Path | None = None, base_port: int 
     return make_config(None, listen=listen, connect=others, overrides=overrides)
 
 
-# The CAN mesh carries only CAN frames (<= 88 bytes on the wire): Zenoh's low-latency transport
-# writes each straight to the socket from the sender's thread instead of waking a transmit task,
-# which on this VM halves what a frame costs the sender (a paced put 54 -> 30 us) and takes the
-# gyro -> drive round trip's p50 from 0.37 to 0.23 ms (p99 1.4 -> 0.5 ms). It has no fragmentation
-# (messages over 64 KB fail) and no QoS priorities, so the rig's data sessions (frames, logs)
-# keep the default transport. A peer without it (a lab's own config) negotiates the default.
-LOW_LATENCY = ("transport/unicast/lowlatency:true", "transport/unicast/qos/enabled:false")
-
-
 def can_bus_config(service: str, base_port: int = BASE_PORT) -> zenoh.Config:
     """The default loopback CAN-over-Zenoh bus of a service: its own mesh of the CAN members on
-    ``base_port + 20 + index`` (the CAN traffic stays off the rig's data sessions), on Zenoh's
-    low-latency transport (:data:`LOW_LATENCY`)."""
-    return service_config(service, None, base_port + CAN_PORT_OFFSET, CAN_MEMBERS, overrides=LOW_LATENCY)
+    ``base_port + 20 + index`` (the CAN traffic stays off the rig's data sessions).
+
+    Zenoh's low-latency transport (``transport/unicast/lowlatency``) halves what a frame costs
+    the sender here and made the distributed trial ~25 % faster, but in one of about twenty
+    distributed trials with it the rig never started (the bench held at t = 0): not used until
+    that is understood."""
+    return service_config(service, None, base_port + CAN_PORT_OFFSET, CAN_MEMBERS)
 
 
 def client_config(path: str | Path | None = None, base_port: int = BASE_PORT,
