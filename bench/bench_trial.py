@@ -50,11 +50,9 @@ CASES = [("default: 64x64 crops + a whole frame every 1 s", 64, 1.0, True, None)
 
 
 def cases(args) -> None:
-    rows = []
     for label, crop, whole, log, goal in CASES:
         args.crop, args.full_frame_every, args.no_log = crop, whole, not log
         rtf, size = one(args, verbose=False)
-        rows.append((label, rtf, size, goal))
         print(f"  {label:48} {rtf:5.1f}x  {size / 1e6:7.1f} MB" + (f"  (goal >= {goal:g}x)" if goal else ""),
               flush=True)
 

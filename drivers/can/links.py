@@ -58,7 +58,8 @@ class CanPort:
         (an empty list means "accept everything")."""
         if self.queues:
             raise RuntimeError("transmit_only() on a port that reads messages")
-        unused = max(set(range(0x7FF, 0x600, -1)) - self.codec.standard_ids())
+        used = self.codec.standard_ids()
+        unused = next(i for i in range(0x7FF, -1, -1) if i not in used)   # the highest free id
         self.bus.set_filters([{"can_id": unused, "can_mask": 0x7FF, "extended": False}])
 
     def accept_repeats(self, name: str) -> deque:
