@@ -81,7 +81,8 @@ def build(ctx: ServiceContext) -> ServiceHost:
                            announce=(lambda: node.last_frame) if exact else None,
                            horizon=node.delivery_horizon if exact else None,
                            tick_every_ns=TICK_EVERY_NS if exact else None,
-                           start=run.started.is_set if run is not None else None)
+                           start=run.started.is_set if run is not None else None,
+                           covered=target.covered_until if exact else None)
     else:
         clock = WallClock()
     drive = CanInput(port, "MotorCommand", ("drive_x", "drive_y"), wake=servo_gate is not None,

@@ -84,6 +84,28 @@ def test_a_trials_world_begins_at_zero_on_start_and_stops_at_its_end():
     assert run.holds == 2
 
 
+def test_the_bench_holding_at_zero_tells_its_followers_which_setpoints_it_holds():
+    run = rc.RunGate(end_ns=3 * MS)
+    covered = {"t": None}
+    gate = rc.CoverageGate("target", lambda: covered["t"])
+    c = rc.BenchClock(gates=(run, gate), step_ns=1 * MS, start=run.started.is_set, covered=lambda: covered["t"],
+                      idle_tick_ns=50 * MS)
+    run.start()
+    assert c.advance(1000 * MS) is None                     # no setpoints yet: time has not begun
+    tick = m.decode(m.BenchClock, c.after_wake(0, 1000 * MS, stepped=False, early=False).SerializeToString())
+    assert tick.setpoints_known and tick.setpoints_until_ns == -1
+    follower = rc.FollowedClock(max_ahead_ns=0, lookahead_ns=50 * MS, wall=lambda: 1234)
+    rc.tick_handler(follower)("rig/x/bench/clock", tick.SerializeToString())
+    assert follower.setpoints == (-1, 1234) and follower.now() == 50 * MS
+    covered["t"] = 4 * MS
+    assert c.advance(1001 * MS) == 0
+    tick = c.after_wake(0, 1001 * MS, stepped=True, early=False)
+    assert tick.setpoints_until_ns == 4 * MS
+    plain = rc.BenchClock(step_ns=1 * MS)                   # a bench without a target gate says nothing
+    plain.advance(0)
+    assert not plain.after_wake(0, 0, stepped=True, early=False).setpoints_known
+
+
 def test_stepped_bench_clock_advances_whole_periods_from_zero_whatever_the_wake_ups_did():
     c = rc.BenchClock(max_gap_ns=5 * MS, step_ns=1 * MS)
     assert c.advance(1000 * MS + 300_000) == 0                   # starts at 0

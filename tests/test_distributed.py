@@ -189,21 +189,27 @@ def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command
     assert "velocity_cmd_timeout" in faults and "peer_lost:controller" in faults
 
 
+def cli_trial_with(tmp_path: Path, *args: str):
+    """`rig trial --distributed` of a 3 s ideal-camera trial with ``args`` (faults, settings):
+    its config, its log's path and the finished run."""
+    cfg = rig_cfg(free_base_port(), duration_s=3.0, settle_s=0.5, bench={"camera": {"backend": "ideal"}},
+                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
+    config = tmp_path / "rig.toml"
+    config.write_text(to_toml(cfg))
+    out = tmp_path / "trial.mcap"
+    run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--config", str(config), *args,
+                          "--out", str(out), "--quiet", "--log-dir", str(tmp_path / "logs")],
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    return cfg, out, run
+
+
 @pytest.mark.parametrize("service", ["servo", "target"])
 def test_a_killed_servo_or_target_aborts_the_trial_naming_it_and_a_killed_servo_leaves_no_drive_within_20_ms(
         tmp_path, service):
     """`rig trial --distributed --fault kill@1s,service=...`: exit 3, the last line names the
     service, the fault and the time; with the servo gone the motor driver's own watchdog cuts the
     drive it applies (the bench's truth) within 20 ms."""
-    cfg = rig_cfg(free_base_port(), duration_s=3.0, settle_s=0.5, bench={"camera": {"backend": "ideal"}},
-                  waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "0.5"}})
-    config = tmp_path / "rig.toml"
-    config.write_text(to_toml(cfg))
-    out = tmp_path / "kill.mcap"
-    run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--config", str(config),
-                          "--fault", f"kill@1s,service={service}", "--out", str(out), "--quiet",
-                          "--log-dir", str(tmp_path / "logs")], capture_output=True, text=True, timeout=900,
-                         cwd=tmp_path)
+    cfg, out, run = cli_trial_with(tmp_path, "--fault", f"kill@1s,service={service}")
     assert run.returncode == 3, run.stdout + run.stderr
     assert f"rig: trial aborted: {service} lost" in run.stderr and f"during kill@1s,service={service}" in run.stderr
     assert run.stdout.splitlines()[-1].startswith(f"verdict: aborted: {service} lost")
@@ -224,6 +230,22 @@ def test_a_killed_servo_or_target_aborts_the_trial_naming_it_and_a_killed_servo_
         assert not driving[truth.t > cut + 0.0011].any()                # zero from the cut on
         last_frame = concat_blocks(log.messages["servo/motor"]).t[-1]
         assert killed_at <= cut <= last_frame + 0.010 + 0.020 + 0.002    # 10 ms after its last frame
+
+
+def test_a_rig_stuck_with_every_service_alive_ends_the_trial_at_the_hold_limit_naming_what_the_bench_waits_for(
+        tmp_path):
+    """The target stopped (SIGSTOP) for longer than the hold limit and shorter than its Zenoh
+    lease: every token stays, the bench waits for setpoints that never come. The trial does not
+    hang: it ends aborted (exit 3), saying where the rig's time stood and why, in the log too."""
+    _, out, run = cli_trial_with(tmp_path, "--fault", "stop@1s:30s,service=target",
+                                 "--set", "services.hold_limit_s=2")
+    assert run.returncode == 3, run.stdout + run.stderr
+    last = run.stdout.splitlines()[-1]
+    assert last.startswith("verdict: aborted: the rig's time held at t = 1.0"), last
+    assert "with every service alive (the bench waits for the target's setpoints)" in last
+    log = read_messages(out)
+    stop = json.loads([e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1].json)
+    assert stop["verdict"] == "aborted" and "the bench waits for the target's setpoints" in stop["reason"]
 
 
 def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_trial_says_its_log_is_not_whole(

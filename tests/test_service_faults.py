@@ -14,7 +14,7 @@ import pytest
 from rig.core import messages as m
 from rig.core.config import ConfigError
 from rig.core.faultplan import FaultPlanError, parse_fault
-from rig.hosts.distributed import TrialWatch
+from rig.hosts.distributed import TrialWatch, bench_waits_for
 from rig.hosts.service_faults import ServiceFaultPlan
 from rig.nodes.recorder import CONTROL, MCAP, RAW, RecorderNode
 from rig.cli.main import main
@@ -98,6 +98,30 @@ def test_a_lost_servo_is_not_ridden_through_even_when_the_recorder_may_be():
     w = TrialWatch(SERVICES, 0, 4 * S, restartable=frozenset({"recorder"}))
     w.lost("servo", 1 * S)
     assert w.state(1 * S) == "running" and w.state(int(1.5 * S)) == "aborted" and "servo lost" in w.reason
+
+
+def test_a_rig_whose_time_stands_still_past_the_hold_limit_ends_the_trial_and_says_what_the_bench_waits_for():
+    w = TrialWatch(SERVICES, 0, 4 * S, hold_limit_ns=10 * S)
+    reports = [{"run_holds": 0, "target_holds": 40}, {"run_holds": 0, "target_holds": 90}]
+    why = lambda: bench_waits_for(reports)  # noqa: E731
+    for wall in range(0, 10):                      # moving: never held, however slowly
+        w.held(wall * S // 100, wall * S, why)
+    w.held(int(1.5 * S), 20 * S, why)
+    w.held(int(1.5 * S), 29 * S, why)              # standing 9 s: still waited for
+    assert w.state(int(1.5 * S)) == "running"
+    w.held(int(1.5 * S), 30 * S, why)
+    assert w.state(int(1.5 * S)) == "aborted"
+    assert w.reason == ("the rig's time held at t = 1.500 s for 10 s with every service alive "
+                        "(the bench waits for the target's setpoints)")
+
+
+def test_a_world_that_never_begins_ends_the_trial_at_the_hold_limit():
+    w = TrialWatch(SERVICES, 0, 4 * S, hold_limit_ns=5 * S)
+    w.held(None, 0, lambda: bench_waits_for([{"run_holds": 3}, {"run_holds": 7}]))
+    w.held(None, 5 * S, lambda: bench_waits_for([{"run_holds": 3}, {"run_holds": 7}]))
+    assert w.state(None) == "aborted" and w.reason.startswith("the rig's time never began for 5 s")
+    assert "(the bench waits for TRIAL_START)" in w.reason
+    assert bench_waits_for([]) == "no status report from the bench"
 
 
 # ----------------------------------------------------------------------------- the recorder node

@@ -121,3 +121,41 @@ def test_a_transmit_only_port_receives_none_of_the_rigs_frames_and_still_sends()
         assert [round(s["x"], 6) for s, _ in setpoints] == [0.002]   # and it still sends
         with pytest.raises(RuntimeError):
             bench.transmit_only()                              # a port that reads cannot be made deaf
+
+
+def test_setpoints_sent_before_the_bench_listened_go_again_once_its_ticks_say_it_still_lacks_them(request):
+    """Exact lockstep: the bench waits until the setpoints cover its next period. A burst sent
+    before the bench's end of the bus existed (its subscription not yet known to the sender) is
+    lost; the bench's ticks say what it holds, and the target sends the rest again, the same
+    values on the same slots, so the world goes on exactly as if nothing was lost."""
+    import time
+
+    channel = f"target-link-{request.node.name}"
+    said = {"word": None}
+    target = CanPort("virtual", channel)
+    player = SetpointPlayer(target, rate_hz=500, catch_up=True, wanted=lambda: said["word"])
+    player.send(0, block(0, n=100))                        # 20 ms of setpoints
+    play(player, 0, 10)                                    # slots 0..10 ms go out: nobody listens
+    bench = CanPort("virtual", channel)
+    driver = TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS, max_lead_ns=10 * MS)
+    try:
+        driver.poll(0)
+        assert driver.covered_until() is None
+        said["word"] = (-1, time.time_ns())                # a word that may have crossed the frames
+        player.poll(10 * MS)
+        assert player.resent == 0
+        said["word"] = (-1, time.time_ns() + 60 * MS)      # still none, well after they went
+        player.poll(10 * MS)
+        driver.poll(0)
+        assert player.resent == 6 and driver.covered_until() == 10 * MS and driver.received == 6
+        samples = driver.poll(2 * MS)[0]
+        t = samples.t0_ns + np.arange(len(samples.x)) * samples.dt_ns
+        assert np.allclose(samples.x, 1e-3 * t * 1e-9, atol=1e-12)   # the ramp, as sent
+        said["word"] = (10 * MS, time.time_ns() + 120 * MS)   # it has them all now: nothing more
+        player.poll(10 * MS)
+        assert player.resent == 6 and bench.codec.lost_frames("TargetSetpoint") == 0
+        said["word"] = (10 * MS, time.time_ns())           # (heard before the next frames go)
+        play(player, 11, 14, driver)                       # the stream goes on from there
+        assert driver.covered_until() == 14 * MS and player.resent == 6
+    finally:
+        target.close(), bench.close()

@@ -15,7 +15,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import can
 import numpy as np
@@ -321,9 +321,18 @@ class SetpointPlayer(Link):
     one per ``1/rate_hz`` slot of the rig's clock, each ``lead_ns`` before its slot's time (the
     host polls it every tick). The frame's rolling counter is the slot number mod 256, so it
     still steps by one per frame and a driver that buffers can tell each setpoint's time
-    (:class:`TimedSetpoints`); one that plays on arrival sees an ordinary setpoint stream."""
+    (:class:`TimedSetpoints`); one that plays on arrival sees an ordinary setpoint stream.
 
-    def __init__(self, port: CanPort, rate_hz: float, lead_ns: int = 0, catch_up: bool = False) -> None:
+    In exact lockstep the bench waits until the setpoints cover the period it steps over, so a
+    frame lost on the way (sent before the bench's subscription was known to this sender, a
+    dropped link) would hold the world for good. ``wanted()`` gives what the bench says it
+    holds: (the newest setpoint instant, or -1, and the wall time that word came). If it still
+    lacks setpoints already sent ``resend_ns`` after they went, they are sent again, the same
+    values with the same counters, as a sender retransmits unacknowledged frames; the bench takes
+    a repeated slot's newest word, so a retransmission costs time, never exactness."""
+
+    def __init__(self, port: CanPort, rate_hz: float, lead_ns: int = 0, catch_up: bool = False,
+                 wanted: Callable[[], tuple[int, int] | None] | None = None, resend_ns: int = 50_000_000) -> None:
         self.port = port
         self.period_ns = round(1e9 / rate_hz)
         self.lead_ns = lead_ns
@@ -332,6 +341,13 @@ class SetpointPlayer(Link):
         self.catch_up = catch_up
         self.queue: deque[tuple[int, float, float]] = deque()
         self._last_sent: int | None = None   # the newest slot sent (None: none yet)
+        self.wanted = wanted
+        self.resend_ns = resend_ns
+        # the setpoints sent last (slot, x, y): fewer than a counter's 256 slots, so a retransmitted
+        # frame's counter names its slot
+        self._sent: deque[tuple[int, float, float]] = deque(maxlen=128)
+        self._sent_wall = 0                  # when a frame last went (wall clock)
+        self.resent = 0                      # frames sent again
 
     def send(self, now_ns: int, block: Any) -> None:
         if isinstance(block, tuple):       # a single setpoint (e.g. back to zero at the end): next
@@ -357,6 +373,7 @@ class SetpointPlayer(Link):
         # receive FIFO, and with reliable BLOCK publishers that stalls every sender on the bus
         # (a port made transmit_only receives none of the rig's frames: this costs nothing then).
         self.port.pump()
+        self._resend_lacking()
         due = []
         while self.queue and self.queue[0][0] - self.lead_ns <= now_ns:
             due.append(self.queue.popleft())
@@ -366,9 +383,30 @@ class SetpointPlayer(Link):
             counter = (ti // self.period_ns) & 0xFF
             if self._last_sent is not None and counter == (self._last_sent // self.period_ns) & 0xFF:
                 continue   # a pause of exactly k x 256 slots: the receiver would refuse a repeated counter
-            self.port.send("TargetSetpoint", x=x, y=y, counter=counter)
-            self._last_sent = ti
+            self._send(ti, x, y)
         return []
+
+    def _send(self, ti: int, x: float, y: float, again: bool = False) -> None:
+        self.port.send("TargetSetpoint", x=x, y=y, counter=(ti // self.period_ns) & 0xFF)
+        self._sent_wall = time.time_ns()
+        if not again:
+            self._last_sent = ti
+            self._sent.append((ti, x, y))
+
+    def _resend_lacking(self) -> None:
+        """Send again what the bench still lacks ``resend_ns`` after it went (see the class)."""
+        said = self.wanted() if self.wanted is not None else None
+        if said is None or self._last_sent is None:
+            return
+        until, heard_ns = said
+        if until >= self._last_sent or heard_ns - self._sent_wall < self.resend_ns:
+            return
+        lacking = [s for s in self._sent if s[0] > until]
+        for ti, x, y in lacking:
+            self._send(ti, x, y, again=True)
+        self.resent += len(lacking)
+        if lacking:
+            log.info("target setpoints after t = %.3f s not at the bench: %d sent again", until * 1e-9, len(lacking))
 
     def close(self) -> None:
         self.port.close()

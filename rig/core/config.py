@@ -273,6 +273,10 @@ class ServicesConfig:
     # world holds at t = 0 until TRIAL_START, plays the waveform from t = 0 and stops at
     # duration_s, as the in-process trial does.
     mode: str = "rig"
+    # A distributed trial whose rig time stands still this long (wall seconds) while every service
+    # is alive ends aborted, naming what the bench waits for: a liveness bound, never a timing
+    # rule (the world waits for a slow peer as long as this; a lost one is a loss at once).
+    hold_limit_s: float = 120.0
 
     @property
     def exact(self) -> bool:
@@ -589,7 +593,8 @@ def _validate(obj: Any, where: str) -> None:
         if obj.lockstep not in LOCKSTEPS:
             raise ConfigError(f"unknown services.lockstep {obj.lockstep!r} (valid: loop = wait for the servo and "
                               "the controller, servo = for the servo only, off)")
-        _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure")
+        _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure",
+                  "hold_limit_s")
         _positive(obj, where, "target_lead_s", allow_zero=True)
         if obj.target_lead_s is not None and obj.target_lead_s * obj.target_can_rate_hz > 100:
             raise ConfigError(f"{where}target_lead_s ({obj.target_lead_s:g} s) must stay under 100 setpoint slots "

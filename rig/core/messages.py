@@ -191,6 +191,11 @@ _RIG_MESSAGES: dict[str, list[tuple]] = {
         ("epoch", 6, _UINT64, _ONE, None),        # one per bench start: followers reset on a new one
         # No frame not announced yet becomes available before this instant (0: unknown).
         ("horizon_ns", 7, _INT64, _ONE, None),
+        # Exact lockstep: the newest target setpoint instant the bench holds (-1: none yet), when
+        # setpoints_known. A target whose newer setpoints the bench still lacks after a while sends
+        # them again (they were lost on the way: the bench would otherwise wait for them for good).
+        ("setpoints_known", 8, _BOOL, _ONE, None),
+        ("setpoints_until_ns", 9, _INT64, _ONE, None),
     ],
     # One sample of a per-axis signal (true error, angles, prediction, drive), one message per
     # sample at a decimated rate: what Foxglove's Plot panel draws over time (it cannot draw the

@@ -303,12 +303,16 @@ class BenchClock:
     exposed (``announce()``: its seq and the instant it becomes available; ``horizon()``: before
     when no frame not yet announced can become available), and every ``idle_tick_ns`` of wall time
     while holding. Without ``tick_every_ns``: every wake-up (followers extrapolate between ticks).
+    ``covered()``: the newest target setpoint instant held (or None), carried by every tick, so
+    that a target whose setpoints were lost on the way sends them again.
     """
 
     def __init__(self, max_gap_ns: int | None = 5_000_000, gates=(), step_ns: int | None = None, announce=None,
                  horizon=None, tick_every_ns: int | None = None, idle_tick_ns: int = 50_000_000,
-                 source: str = "bench", wall=time.time_ns, epoch: int | None = None, start=None) -> None:
+                 source: str = "bench", wall=time.time_ns, epoch: int | None = None, start=None,
+                 covered=None) -> None:
         self.max_gap_ns = max_gap_ns
+        self.covered = covered
         # start() -> bool: the bench's time begins (at 0) only once it is true (a trial's world
         # begins at TRIAL_START: nothing, not even the first frame, happens before)
         self.start = start
@@ -416,7 +420,8 @@ class BenchClock:
 
                 self._last_tick_wall = wall_ns
                 self._seq += 1
-                return m.BenchClock(header=m.header(0, self._seq - 1, self.source), wall_ns=wall_ns, epoch=self.epoch)
+                return self._with_coverage(
+                    m.BenchClock(header=m.header(0, self._seq - 1, self.source), wall_ns=wall_ns, epoch=self.epoch))
             return None
         frame = self.announce() if self.announce is not None else None
         new_frame = frame is not None and frame[0] != self._announced
@@ -439,6 +444,12 @@ class BenchClock:
             tick.horizon_ns = self.horizon(now_ns)
         self._seq += 1
         self._last_tick_t, self._last_tick_wall = now_ns, wall_ns
+        return self._with_coverage(tick)
+
+    def _with_coverage(self, tick):
+        if self.covered is not None:
+            c = self.covered()
+            tick.setpoints_known, tick.setpoints_until_ns = True, -1 if c is None else c
         return tick
 
 
@@ -471,10 +482,14 @@ class FollowedClock:
         self._history = _PauseHistory()
         self._lock = threading.Lock()
         self.frames_due: dict[int, int] = {}     # frame seq -> the instant it becomes available (announced)
+        # (newest setpoint instant the bench holds or -1, local wall time the tick came), when told
+        self.setpoints: tuple[int, int] | None = None
 
     def on_tick(self, bench_ns: int, paused_ns: int, next_frame: tuple[int, int] | None = None,
-                epoch: int = 0, horizon_ns: int = 0) -> bool:
-        """From the clock subscription (the transport's thread); False: a jump, rejected."""
+                epoch: int = 0, horizon_ns: int = 0, setpoints_until: int | None = None) -> bool:
+        """From the clock subscription (the transport's thread); False: a jump, rejected.
+        ``setpoints_until``: the newest target setpoint instant the bench holds (-1: none), if the
+        tick says."""
         with self._lock:
             if self._epoch is not None and epoch != self._epoch:
                 self.restarts += 1             # a new bench: its own time base
@@ -485,6 +500,8 @@ class FollowedClock:
                 return False
             self._epoch = epoch
             self._tick = (bench_ns, self.wall())
+            if setpoints_until is not None:
+                self.setpoints = (setpoints_until, self._tick[1])
             self.ticks += 1
             self.paused_ns = paused_ns
             if horizon_ns:
@@ -569,7 +586,7 @@ def tick_handler(clock: FollowedClock, on_bad=None, wake: threading.Event | None
             return
         clock.on_tick(tick.header.stamp_ns, tick.paused_ns,
                       (tick.next_frame_seq, tick.next_frame_ns) if tick.next_frame_ns else None,
-                      tick.epoch, tick.horizon_ns)
+                      tick.epoch, tick.horizon_ns, tick.setpoints_until_ns if tick.setpoints_known else None)
         if wake is not None:
             wake.set()
     return on_tick

@@ -35,6 +35,7 @@ from rig.core.topics import (
     EVENTS,
     FAULTS,
     RECORDER_CONTROL,
+    STATUS,
     key,
     liveliness_key,
     service_of_token,
@@ -87,10 +88,15 @@ class TrialWatch:
     A service in ``restartable`` (the recorder, when its process is supervised) is not needed to
     keep the loop safe: its loss is ridden through (listed in ``rode``) while its process is
     restarted, and ends the trial only if it gives up. A fatal fault of any service (a recording
-    that cannot be written, the bench's limit switch, an e-stop) ends the trial at once."""
+    that cannot be written, the bench's limit switch, an e-stop) ends the trial at once.
+
+    A rig whose time stands still for ``hold_limit_ns`` of wall time (:meth:`held`: every
+    service alive, yet something the bench waits for never comes) ends the trial too, rather than
+    hanging the runner with no verdict: a bound for a rig that is stuck, far beyond any pause a
+    busy machine makes (the world waits for a slow peer, not for a dead end)."""
 
     def __init__(self, services: list[str], origin_ns: int, duration_ns: int, grace_ns: int = 500_000_000,
-                 restartable: frozenset[str] = frozenset()) -> None:
+                 restartable: frozenset[str] = frozenset(), hold_limit_ns: int = 120_000_000_000) -> None:
         self.services = set(services)
         self.origin_ns = origin_ns
         self.end_ns = origin_ns + duration_ns
@@ -101,6 +107,8 @@ class TrialWatch:
         self.during: tuple[str, ...] = ()       # the injected faults in effect now (labels)
         self._stop_at: int | None = None
         self._now = False
+        self.hold_limit_ns = hold_limit_ns
+        self._hold: tuple[int | None, int] | None = None    # (the rig's time, wall time it was first seen)
 
     def _at(self, t_ns: int | None) -> str:
         return "" if t_ns is None else f" at t = {(t_ns - self.origin_ns) * 1e-9:.3f} s"
@@ -131,6 +139,19 @@ class TrialWatch:
             self._fault(f"{', '.join(services)} lost (its process exited and was not restarted)", t_ns,
                         immediately="bench" in services)
 
+    def held(self, t_ns: int | None, wall_ns: int, why: Callable[[], str] = lambda: "") -> None:
+        """The rig's time ``t_ns`` (None: not begun) seen at ``wall_ns``: once it has stood still
+        for ``hold_limit_ns`` the trial ends, the reason saying where it stood and ``why()``."""
+        if self._hold is None or self._hold[0] != t_ns:
+            self._hold = (t_ns, wall_ns)
+            return
+        still = wall_ns - self._hold[1]
+        if still >= self.hold_limit_ns:
+            where = "never began" if t_ns is None else f"held{self._at(t_ns)}"
+            detail = why()
+            self._fault(f"the rig's time {where} for {still * 1e-9:.0f} s with every service alive"
+                        + (f" ({detail})" if detail else ""), None, immediately=True)
+
     def state(self, t_ns: int | None) -> str:
         if self.reason is not None:
             if self._now or (t_ns is not None and t_ns >= self._stop_at):
@@ -144,6 +165,32 @@ class TrialWatch:
     def stop_ns(self) -> int:
         """Where the trial stopped (its end, or the grace after a fault)."""
         return self._stop_at if self._stop_at is not None else self.end_ns
+
+
+# What each of the bench's gates waits for (rig.hosts.clock), in an operator's words.
+GATE_WORDS = {"run": "TRIAL_START", "servo": "the servo's answer to a gyro sample",
+              "target": "the target's setpoints"}
+
+
+def bench_waits_for(reports: list[dict]) -> str:
+    """What the bench held on between its last two status reports (their gates' hold counts)."""
+    if not reports:
+        return "no status report from the bench"
+    before, now = (reports[-2] if len(reports) > 1 else {}), reports[-1]
+    grew = [words for gate, words in GATE_WORDS.items() if now.get(f"{gate}_holds", 0) > before.get(f"{gate}_holds", 0)]
+    return f"the bench waits for {' and '.join(grew)}" if grew else "the bench holds on no gate of its own"
+
+
+def _on_status(data: bytes, reports: dict[str, list[dict]]) -> None:
+    """On Zenoh's thread: a service's status report, the last two kept per service."""
+    try:
+        st = m.decode(m.ServiceStatus, data)
+        extra = json.loads(st.json) if st.json else {}
+    except (m.DecodeError, ValueError):
+        return
+    kept = reports.setdefault(st.service, [])
+    kept.append(extra)
+    del kept[:-2]
 
 
 def _reach_recorder(session: zenoh.Session, rig_id: str, sup, bound_s: float = 600.0) -> bool:
@@ -363,6 +410,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         transport.watch(lambda service, alive: None if alive else lost.append(service))
         fatal: list = []
         transport.subscribe(FAULTS.name, lambda _k, data: _on_fault(data, fatal))
+        reports: dict[str, list[dict]] = {}
+        transport.subscribe(STATUS.name, lambda _k, data: _on_status(data, reports))
         if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
             wait_clock(clock, rig_id, timeout=120.0)
         if attach:
@@ -389,7 +438,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         seq = 1
         t_run = time.perf_counter()
         watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9),
-                           restartable=frozenset({"recorder"}) if sup is not None else frozenset())
+                           restartable=frozenset({"recorder"}) if sup is not None else frozenset(),
+                           hold_limit_ns=round(run_cfg.services.hold_limit_s * 1e9))
         next_report = time.monotonic()
         while True:
             t_now = clock.now()
@@ -403,6 +453,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             watch.during = tuple(plan.active.values())
             if sup is not None:
                 watch.failed(sup.poll(), t_now)
+            watch.held(t_now, time.monotonic_ns(), lambda: bench_waits_for(reports.get("bench", [])))
             state = watch.state(t_now)
             if state != "running":
                 break
