@@ -291,7 +291,7 @@ max = -20
 """
 
 
-def test_campaign_junit_has_a_case_per_trial_and_check_with_value_and_limit(tmp_path):
+def test_campaign_junit_has_a_case_per_trial_and_check_with_value_and_limit_and_both_name_the_software(tmp_path):
     src = tmp_path / "ci.toml"
     src.write_text(textwrap.dedent(CAMPAIGN))
     junit = tmp_path / "ci" / "junit.xml"
@@ -314,12 +314,7 @@ def test_campaign_junit_has_a_case_per_trial_and_check_with_value_and_limit(tmp_
     assert ("ci.h-dccc-sine1hz-s1", "trial completes") in by
     sprops = {p.get("name"): p.get("value") for p in suite.find("properties")}
     assert {"version", "git_revision", "python", "host"} <= set(sprops)
-
-
-def test_the_campaign_index_identifies_the_software_and_the_machine(tmp_path):
-    src = tmp_path / "ci.toml"
-    src.write_text(textwrap.dedent(CAMPAIGN))
-    main(["campaign", str(src), "-o", str(tmp_path / "runs"), "--quiet"])
+    # The campaign's index identifies the software and the machine too.
     prov = json.loads((tmp_path / "runs" / "index.json").read_text())["provenance"]
     from rig.core.provenance import git_revision, package_version
 

@@ -120,13 +120,14 @@ def check_names_the_loss(text: str, path, what: str) -> None:
 
 
 def test_the_reader_names_every_loss_and_never_raises(damaged):
-    unnamed = []
+    unnamed, warned = [], 0
     for p, what in damaged:
         log = read_messages(p)          # raising fails the test
+        warned += log.warning is not None
         if log.warning is not None and not (LOSS.search(log.warning) or NOTHING.search(log.warning)):
             unnamed.append((p.name, what, log.warning))
     assert not unnamed, unnamed[:3]
-    assert sum(read_messages(p).warning is not None for p, _ in damaged) > N_LOGS * 0.8
+    assert warned > N_LOGS * 0.8
 
 
 def test_analyze_survives_every_damaged_log(damaged, capsys):

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from rig.cli.common import writable_dir
 from rig.core.config import CONTROLLERS, ConfigError
 from rig.logs.segments import trial_logs
 
@@ -93,20 +94,6 @@ class _TrialsBar:
 
     def close(self) -> None:
         self.bar.close()
-
-
-def writable_dir(path: Path) -> Path:
-    """``path`` as an output folder, made if missing and checked by writing to it: a read-only
-    or otherwise unwritable folder is one line before any work is done."""
-    import tempfile
-
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".rig-write-check-"):
-            pass
-    except OSError as exc:
-        raise ConfigError(f"cannot write to {path}: {exc.strerror}") from None
-    return path
 
 
 def _log_paths(items: list[str]) -> list[Path]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 
 from rig.core.config import ConfigError
@@ -81,3 +82,28 @@ def check_live_options(args: argparse.Namespace) -> None:
         raise ConfigError(f"--live-port must be 0..65535, got {args.live_port}")
     if args.live_crop < 0:
         raise ConfigError(f"--live-crop must be >= 0 (0: frames as published), got {args.live_crop}")
+
+
+def writable_dir(path: Path) -> Path:
+    """``path`` as an output folder, made if missing and checked by writing to it: a read-only
+    or otherwise unwritable folder is one line before any work is done."""
+    import tempfile
+
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".rig-write-check-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"cannot write to {path}: {exc.strerror}") from None
+    return path
+
+
+def writable_file(path: Path, force: bool) -> Path:
+    """``path`` as an output file, checked before any work is done (in one line): not a folder,
+    not there already unless ``force``, in a folder this process can write to (made if missing)."""
+    if path.is_dir():
+        raise ConfigError(f"{path} is a directory (give a file name, e.g. {path / 'trial.mcap'})")
+    if path.exists() and not force:
+        raise ConfigError(f"{path} exists (use --force to overwrite)")
+    writable_dir(path.parent)
+    return path

@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from rig.cli.common import check_live_options, parse_speed, simulated_progress
+from rig.cli.common import check_live_options, parse_speed, simulated_progress, writable_file
 from rig.core.config import (
     CONTROLLERS,
     ConfigError,
@@ -107,14 +107,17 @@ def _fmt(x: float | None, scale: float = 1.0, spec: str = "9.3f") -> str:
 
 
 def cmd_trial(args: argparse.Namespace) -> int:
-    from rig.runners.trial import prepare, run_trial
-
     from rig.core.faultplan import misplaced
 
     cfg = _load_trial_config(args)
     why = misplaced(cfg.faults, args.distributed)
     if why:
         raise ConfigError(f"--{why}" + ("" if args.distributed else ": add --distributed"))
+    # Where the log goes is checked first: a folder it cannot write is one line at once, not
+    # after the trial's design.
+    out = None if args.no_log else writable_file(Path(args.out), args.force)
+    from rig.runners.trial import prepare, run_trial
+
     if args.distributed:
         from rig.hosts.distributed import distributed_defaults
 
@@ -122,9 +125,6 @@ def cmd_trial(args: argparse.Namespace) -> int:
     prep = prepare(cfg)
     for w in prep.warnings:
         print(f"rig: warning: {w}", file=sys.stderr)
-    out = None if args.no_log else Path(args.out)
-    if out is not None and out.exists() and not args.force:
-        raise ConfigError(f"{out} exists (use --force to overwrite)")
     if args.distributed and args.live:
         raise ConfigError("--live serves an in-process trial; for a distributed rig run `rig live` beside it")
     live = _live_view(args, cfg) if args.live else None
