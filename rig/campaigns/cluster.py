@@ -55,8 +55,10 @@ def dashboard_address(text: str | None) -> str | None:
     return f"{host or '127.0.0.1'}:{port}"
 
 
+# Everything a trial imports, the lazy imports too: scipy.signal (the designs' discretisation) and
+# filterpy (the Kalman filter) are imported when first used, ~1 s of CPU in each worker otherwise.
 WARM_MODULES = ("distributed", "rig.campaigns.tasks", "rig.campaigns.worker_setup", "rig.runners.trial",
-                "rig.analysis.analyze", "rig.logs.mcap")
+                "rig.analysis.analyze", "rig.logs.mcap", "scipy.signal", "filterpy.kalman")
 
 
 def _fork_workers_from_a_warm_server() -> None:

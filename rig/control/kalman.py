@@ -15,7 +15,6 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from scipy.linalg import solve_discrete_are
 
 from rig.core.config import KalmanConfig
@@ -59,6 +58,10 @@ class TrajectoryPredictor:
         self.cfg = cfg
         prior, K = steady_state(cfg, frame_period_s)
         self.P0 = (np.eye(3) - K @ H) @ prior  # steady-state posterior: predict() turns it into the prior
+        # Imported here: filterpy's package imports scipy.stats (~0.6 s), which the design maths,
+        # `rig design` and a command's error paths never need.
+        from filterpy.kalman import KalmanFilter
+
         self.kf = KalmanFilter(dim_x=3, dim_z=1)
         self.kf.H = H.copy()
         self.kf.R = np.array([[cfg.meas_std ** 2]])
