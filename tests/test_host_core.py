@@ -93,6 +93,17 @@ def test_a_periodic_node_skips_ahead_after_a_stall_longer_than_its_catch_up_and_
     assert p.overruns == 1
 
 
+def test_a_periodic_node_follows_a_new_time_base_at_once_instead_of_waiting_for_the_old_time():
+    """A restarted bench starts its time again at 0: its followers step on the new grid from
+    there, not from where the old one was (hours ahead, in a standing rig)."""
+    p = Periodic(period_ns=1 * MS)
+    p.due(0, 0, {}, None)
+    assert p.due(3_600_000 * MS, 0, {}, None)[-1] == 3_600_000 * MS   # (an hour of steps, skipped ahead)
+    assert p.due(2 * MS, 0, {}, None) == [] and p.rebased == 1      # the new time base: a grid from there
+    assert p.due(4 * MS, 0, {}, None) == [3 * MS, 4 * MS]
+    assert p.due(4 * MS, 0, {}, None) == [] and p.rebased == 1      # the same time again is no new base
+
+
 def test_a_periodic_node_more_than_its_burst_behind_resynchronises_and_counts_it():
     p = Periodic(period_ns=1 * MS, max_catchup_ns=10**12, max_burst=10)
     p.due(0, 0, {}, None)

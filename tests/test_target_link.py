@@ -159,3 +159,17 @@ def test_setpoints_sent_before_the_bench_listened_go_again_once_its_ticks_say_it
         assert driver.covered_until() == 14 * MS and player.resent == 6
     finally:
         target.close(), bench.close()
+
+
+def test_a_new_time_base_starts_the_setpoint_stream_afresh(link):
+    """A restarted bench starts its time again at 0: the target's stream starts again from the
+    new time, not after the slots of the old one (which the bench would not reach for as long)."""
+    player, driver = link
+    epoch = {"n": 0}
+    player.epoch, player._epoch = (lambda: epoch["n"]), 0
+    player.send(1000 * MS, block(1010 * MS))
+    play(player, 1000, 1018)                    # slots up to 1028 ms sent
+    epoch["n"] = 1                               # the bench restarted: time begins again at 0
+    player.send(0, block(10 * MS))
+    play(player, 0, 4)
+    assert player._last_sent == 14 * MS           # the new stream, from its first slot

@@ -332,7 +332,8 @@ class SetpointPlayer(Link):
     a repeated slot's newest word, so a retransmission costs time, never exactness."""
 
     def __init__(self, port: CanPort, rate_hz: float, lead_ns: int = 0, catch_up: bool = False,
-                 wanted: Callable[[], tuple[int, int] | None] | None = None, resend_ns: int = 50_000_000) -> None:
+                 wanted: Callable[[], tuple[int, int] | None] | None = None, resend_ns: int = 50_000_000,
+                 epoch: Callable[[], int] | None = None) -> None:
         self.port = port
         self.period_ns = round(1e9 / rate_hz)
         self.lead_ns = lead_ns
@@ -348,8 +349,21 @@ class SetpointPlayer(Link):
         self._sent: deque[tuple[int, float, float]] = deque(maxlen=128)
         self._sent_wall = 0                  # when a frame last went (wall clock)
         self.resent = 0                      # frames sent again
+        # epoch() changes when the rig's time base does (a restarted bench starts again at 0): the
+        # stream then starts afresh, not after the slots of the old time base.
+        self.epoch = epoch
+        self._epoch = epoch() if epoch is not None else None
+
+    def _new_time_base(self) -> None:
+        if self.epoch is None or self.epoch() == self._epoch:
+            return
+        self._epoch = self.epoch()
+        self.queue.clear()
+        self._sent.clear()
+        self._last_sent = None
 
     def send(self, now_ns: int, block: Any) -> None:
+        self._new_time_base()
         if isinstance(block, tuple):       # a single setpoint (e.g. back to zero at the end): next
             self.queue.clear()
             t = now_ns // self.period_ns * self.period_ns + self.lead_ns
@@ -373,6 +387,7 @@ class SetpointPlayer(Link):
         # receive FIFO, and with reliable BLOCK publishers that stalls every sender on the bus
         # (a port made transmit_only receives none of the rig's frames: this costs nothing then).
         self.port.pump()
+        self._new_time_base()
         self._resend_lacking()
         due = []
         while self.queue and self.queue[0][0] - self.lead_ns <= now_ns:

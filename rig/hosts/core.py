@@ -44,17 +44,24 @@ class Periodic:
     own time (a 5 kHz physics node on a 1 kHz wake-up steps five times). The first step is the
     first grid instant after the first time seen. A host that was away for longer than
     ``max_catchup_ns`` skips ahead instead of bursting through the gap (counted in
-    ``overruns``); more than ``max_burst`` steps at once resynchronise the grid (counted)."""
+    ``overruns``); more than ``max_burst`` steps at once resynchronise the grid (counted). A time
+    that goes back (the rig's clock never does, but a restarted bench is a new time base) starts
+    the grid again from there (counted in ``rebased``) rather than waiting for the old time."""
 
     period_ns: int
     max_catchup_ns: int = 1_000_000_000
     max_burst: int = 1000
     next_ns: int | None = None      # set it (e.g. 0: a trial's world starts at t = 0) to fix the first step
     overruns: int = 0
+    rebased: int = 0
 
     def due(self, now_ns: int, wall_ns: int, inbox: dict[str, list], barrier: Barrier | None) -> list[int]:
         p = self.period_ns
         if self.next_ns is None:
+            self.next_ns = (now_ns // p + 1) * p
+            return []
+        if now_ns < self.next_ns - p:      # (after any call, next_ns - p <= the time then seen)
+            self.rebased += 1
             self.next_ns = (now_ns // p + 1) * p
             return []
         if now_ns - self.next_ns > self.max_catchup_ns:

@@ -400,6 +400,7 @@ class ServiceHost:
         extra["cpu_s"] = time.process_time()
         extra["undecodable_by_key"] = dict(st.undecodable)
         extra["overruns"] = (self.grid.overruns if self.grid else 0) + getattr(self.core.plan, "overruns", 0)
+        extra["time_rebased"] = getattr(self.core.plan, "rebased", 0)   # a new time base (restarted bench)
         extra["step_errors"] = self.core.step_errors
         if self._bulk is not None:
             extra["bulk_dropped"] = self._bulk.dropped
