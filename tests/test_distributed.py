@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import os
 import signal
 import socket
@@ -243,6 +244,7 @@ def test_a_rig_stuck_with_every_service_alive_ends_the_trial_at_the_hold_limit_n
     last = run.stdout.splitlines()[-1]
     assert last.startswith("verdict: aborted: the rig's time held at t = 1.0"), last
     assert "with every service alive (the bench waits for the target's setpoints)" in last
+    assert re.search(r"dccc, sine, 1\.0\d\d of 3 s on the bench's clock", run.stdout), run.stdout
     log = read_messages(out)
     stop = json.loads([e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1].json)
     assert stop["verdict"] == "aborted" and "the bench waits for the target's setpoints" in stop["reason"]

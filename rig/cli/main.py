@@ -216,7 +216,8 @@ def _distributed_trial(args, prep, out, show) -> int:
     timing = ("in real time" if s.clock == "wall" or s.lockstep == "off"
               else f"on the bench's clock in lockstep ({s.lockstep}) at {res.realtime_factor:.2f}x real time "
                    f"({res.wall_s:.1f} s of wall time with start-up)")
-    print(f"trial (distributed, rig {res.rig_id}): {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s "
+    ran = f"{cfg.duration_s:g} s" if res.completed else f"{res.sim_s:.3f} of {cfg.duration_s:g} s"
+    print(f"trial (distributed, rig {res.rig_id}): {cfg.controller.kind}, {cfg.waveform.name}, {ran} "
           f"{timing}, {res.on_disk} messages on disk, {rec.get('missing', 0)} missing in transit -> {res.out}")
     if res.metrics is not None:
         _print_metrics(res.metrics, cfg.settle_s)
