@@ -140,10 +140,11 @@ def can_bus_config(service: str, base_port: int = BASE_PORT) -> zenoh.Config:
     """The default loopback CAN-over-Zenoh bus of a service: its own mesh of the CAN members on
     ``base_port + 20 + index`` (the CAN traffic stays off the rig's data sessions).
 
-    Zenoh's low-latency transport (``transport/unicast/lowlatency``) halves what a frame costs
-    the sender here and made the distributed trial ~25 % faster, but in one of about twenty
-    distributed trials with it the rig never started (the bench held at t = 0): not used until
-    that is understood."""
+    Zenoh's low-latency transport (``transport/unicast/lowlatency``) halves what a bare frame
+    costs the sender here, but in the rig it changed neither the hop latency nor the trial's
+    speed (measured twice against the default, interleaved), and in one of about twenty trials
+    with it the rig once never started (the bench held at t = 0; lost setpoints are sent again
+    since, and a stuck trial ends with a verdict): the default transport stays."""
     return service_config(service, None, base_port + CAN_PORT_OFFSET, CAN_MEMBERS)
 
 
