@@ -242,9 +242,13 @@ def test_a_rig_stuck_with_every_service_alive_ends_the_trial_at_the_hold_limit_n
                                  "--set", "services.hold_limit_s=2")
     assert run.returncode == 3, run.stdout + run.stderr
     last = run.stdout.splitlines()[-1]
-    assert last.startswith("verdict: aborted: the rig's time held at t = 1.0"), last
+    # Where it held: the target's lead (50 ms) after the rig's time at which the runner, polling
+    # its view of that time, stopped the target (1 s, later on a busy machine).
+    held = re.match(r"verdict: aborted: the rig's time held at t = ([\d.]+) s for [23] s", last)
+    assert held and 1.0 < float(held.group(1)) < 2.0, last
     assert "with every service alive (the bench waits for the target's setpoints)" in last
-    assert re.search(r"dccc, sine, 1\.0\d\d of 3 s on the bench's clock", run.stdout), run.stdout
+    ran = re.search(r"dccc, sine, ([\d.]+) of 3 s on the bench's clock", run.stdout)
+    assert ran and abs(float(ran.group(1)) - float(held.group(1))) < 0.01, run.stdout
     log = read_messages(out)
     stop = json.loads([e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1].json)
     assert stop["verdict"] == "aborted" and "the bench waits for the target's setpoints" in stop["reason"]
