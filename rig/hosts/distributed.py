@@ -167,6 +167,10 @@ class TrialWatch:
         return self._stop_at if self._stop_at is not None else self.end_ns
 
 
+# A trial attached to a standing rig in exact lockstep starts this far (rig time) after it is
+# announced, plus the target's lead (see run_distributed).
+ATTACHED_START_AHEAD_NS = 1_000_000_000
+
 # What each of the bench's gates waits for (rig.hosts.clock), in an operator's words.
 GATE_WORDS = {"run": "TRIAL_START", "servo": "the servo's answer to a gyro sample",
               "target": "the target's setpoints"}
@@ -430,8 +434,16 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         pub = session.declare_publisher(key(rig_id, EVENTS), congestion_control=zenoh.CongestionControl.BLOCK)
         if not exact:
             time.sleep(0.5)   # let every loop run before the target moves
-        # In exact lockstep the world waits at t = 0 for this event (the bench's run gate).
-        origin = 0 if exact else clock.now()
+        # In exact lockstep the world waits at t = 0 for this event (the bench's run gate). A
+        # standing rig in exact lockstep does not wait: its target computes each setpoint its lead
+        # ahead of the bench, so the start is stamped that far ahead and a second more, for the
+        # event to reach it first (the waveform then starts exactly at the stamp, as ad hoc).
+        if exact:
+            origin = 0
+        elif run_cfg.services.exact:
+            origin = clock.now() + ATTACHED_START_AHEAD_NS + run_cfg.services.target_lead_ns
+        else:
+            origin = clock.now()
         _, data = _event(m.EventKind.TRIAL_START, 0, "trial start", {"controller": cfg.controller.kind,
                                                                     "seed": cfg.seed}, origin)
         pub.put(data)
@@ -462,7 +474,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             if during is not None:
                 during(elapsed, sup)
             if progress is not None and time.monotonic() >= next_report:
-                progress(min(elapsed, cfg.duration_s), cfg.duration_s)
+                progress(min(max(elapsed, 0.0), cfg.duration_s), cfg.duration_s)
                 next_report += 1.0
         run_wall = time.perf_counter() - t_run
         verdict = "completed" if watch.reason is None else "aborted"

@@ -58,6 +58,9 @@ class Target:
         t0 = t_ns + self.lead_ns
         t = (t0 - self.origin_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
         x, y = self.waveform.value(t) if self.armed else (0.0, 0.0)
+        if self.armed and t[0] < 0:
+            # A start stamped ahead (a trial attached to a standing rig): still at zero until then.
+            x, y = np.where(t < 0, 0.0, x), np.where(t < 0, 0.0, y)
         msg = m.TargetSetpointBlock(header=m.header(t0, self.seq, self.source), t0_ns=t0, dt_ns=self.sample_ns,
                                     x=np.broadcast_to(np.asarray(x, float), t.shape).tolist(),
                                     y=np.broadcast_to(np.asarray(y, float), t.shape).tolist())
