@@ -44,24 +44,11 @@ from tests.conftest import trial_cfg
 
 
 def free_base_port() -> int:
-    """A base port whose plan (base..base+5 and the CAN bus at base+20..base+25) is free now."""
-    for _ in range(50):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + 30 > 65000:
-            continue
-        ok = True
-        for p in list(range(base, base + 6)) + list(range(base + 20, base + 26)):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free port plan")
+    """A base port whose plan (base..base+5 and the CAN bus at base+20..base+25) is free now,
+    below the kernel's ephemeral ports (the product's own choice for an ad-hoc rig)."""
+    from rig.hosts.session import free_port_plan
+
+    return free_port_plan()
 
 
 def rig_cfg(base_port: int, **over):

@@ -47,22 +47,32 @@ def plan_is_free(base_port: int) -> bool:
     return True
 
 
-def free_port_plan(tries: int = 50) -> int:
-    """A base port whose whole plan is free now (an ad-hoc rig's own ports, beside any other)."""
-    import random
-    import socket
+def _ephemeral_ports() -> tuple[int, int]:
+    """The range the kernel picks outgoing connections' local ports from (Linux's default if
+    it cannot be read)."""
+    try:
+        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999
 
+
+def free_port_plan(tries: int = 200) -> int:
+    """A base port whose whole plan is free now (an ad-hoc rig's own ports, beside any other).
+
+    Drawn below the kernel's ephemeral range: a plan inside it can be free when checked and taken
+    a moment later by the source port of some outgoing connection (every Zenoh session makes
+    several), and a service then fails to listen ("Address already in use")."""
+    import random
+
+    low, _ = _ephemeral_ports()
+    top = low - 40                      # the plan spans base .. base + 25
+    bottom = 10000 if top > 10000 + 1000 else 1024
     for _ in range(tries):
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            base = sock.getsockname()[1]
-        base = min(base, 65000 - 40) if base > 65000 - 40 else base
+        base = random.randrange(bottom, top)
         if plan_is_free(base):
             return base
-        base = random.randrange(20000, 60000)
-        if plan_is_free(base):
-            return base
-    raise ConfigError("no free loopback port plan for an ad-hoc rig (tried 50)")
+    raise ConfigError(f"no free loopback port plan for an ad-hoc rig below port {low} (tried {tries})")
 
 
 def default_config_text() -> str:
