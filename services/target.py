@@ -21,8 +21,8 @@ def build(ctx: ServiceContext) -> ServiceHost:
     clock = follower_clock(ctx.cfg, ctx.name)
     # The bench's ticks say which setpoints it holds: what it still lacks a while after it went
     # is sent again (exact lockstep; the bench would wait for it for good).
-    wanted = (lambda: clock.setpoints) if s.exact and isinstance(clock, FollowedClock) else None
     followed = isinstance(clock, FollowedClock)
+    wanted = (lambda: clock.setpoints) if s.exact and followed else None
     player = SetpointPlayer(port, s.target_can_rate_hz, lead_ns=0 if s.exact else s.target_lead_ns,
                             catch_up=s.exact, wanted=wanted, epoch=(lambda: clock.restarts) if followed else None)
     # It wakes as often as it sends setpoints (on the wall clock), no more; in exact lockstep on the

@@ -47,14 +47,13 @@ def plan_is_free(base_port: int) -> bool:
     return True
 
 
-def _ephemeral_ports() -> tuple[int, int]:
-    """The range the kernel picks outgoing connections' local ports from (Linux's default if
-    it cannot be read)."""
+def _lowest_ephemeral_port() -> int:
+    """The bottom of the range the kernel picks outgoing connections' local ports from (Linux's
+    default if it cannot be read)."""
     try:
-        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
-        return low, high
-    except (OSError, ValueError):
-        return 32768, 60999
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
 
 
 def free_port_plan(tries: int = 200) -> int:
@@ -65,7 +64,7 @@ def free_port_plan(tries: int = 200) -> int:
     several), and a service then fails to listen ("Address already in use")."""
     import random
 
-    low, _ = _ephemeral_ports()
+    low = _lowest_ephemeral_port()
     top = low - 40                      # the plan spans base .. base + 25
     bottom = 10000 if top > 10000 + 1000 else 1024
     for _ in range(tries):
