@@ -2,8 +2,12 @@
 
 A node steps a 1-3 state system thousands of times per simulated second; numpy's per-call
 overhead dominates at that size, so :class:`FloatStepper` steps with plain Python floats.
-The matrices come from scipy's ``cont2discrete``: the analytic ETF and the simulation use
-the very same coefficients, which is what makes them comparable to a fraction of a dB.
+The analytic ETF and the simulation use the very same coefficients, which is what makes them
+comparable to a fraction of a dB. They are computed as ``scipy.signal.cont2discrete`` and
+``tf2ss`` compute them, operation for operation on ``scipy.linalg`` (tests/test_lti.py checks
+them bit for bit against scipy.signal): importing scipy.signal costs ~0.9 s of CPU (it pulls
+scipy.stats, interpolate and optimize), which every service would pay at each start and restart
+for these two conversions.
 """
 
 from __future__ import annotations
@@ -29,18 +33,14 @@ class DiscreteSS:
 
     @staticmethod
     def from_continuous_ss(A, B, C, D, dt: float, method: str = "zoh") -> "DiscreteSS":
-        import scipy.signal as sig  # imported when first needed: it costs seconds at a service's start
-
-        Ad, Bd, Cd, Dd, _ = sig.cont2discrete((np.atleast_2d(A), np.atleast_2d(B), np.atleast_2d(C),
-                                               np.atleast_2d(D)), dt, method=method)
+        Ad, Bd, Cd, Dd = cont2discrete(np.atleast_2d(A), np.atleast_2d(B), np.atleast_2d(C), np.atleast_2d(D),
+                                       dt, method)
         return DiscreteSS(np.asarray(Ad, float), np.asarray(Bd, float).reshape(-1, 1),
                           np.asarray(Cd, float).reshape(1, -1), np.asarray(Dd, float).reshape(1, 1), dt)
 
     @staticmethod
     def from_continuous_tf(num, den, dt: float, method: str = "bilinear") -> "DiscreteSS":
-        import scipy.signal as sig
-
-        A, B, C, D = sig.tf2ss(num, den)
+        A, B, C, D = tf2ss(num, den)
         if A.size == 0:  # a pure gain
             return DiscreteSS(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)),
                               np.atleast_2d(D).astype(float), dt)
@@ -58,6 +58,47 @@ class DiscreteSS:
                 g = g + (self.C @ np.linalg.solve(zi * eye - self.A, self.B))[0, 0]
             out[i] = g
         return out
+
+
+def cont2discrete(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, dt: float,
+                  method: str = "zoh") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``scipy.signal.cont2discrete((a, b, c, d), dt, method)`` for ``zoh`` and ``bilinear``
+    (the generalised bilinear transform at alpha = 1/2), with scipy's own operations in its order."""
+    from scipy import linalg
+
+    if method == "zoh":
+        em_upper = np.hstack((a, b))
+        em_lower = np.hstack((np.zeros((b.shape[1], a.shape[0])), np.zeros((b.shape[1], b.shape[1]))))
+        ms = linalg.expm(dt * np.vstack((em_upper, em_lower)))[:a.shape[0], :]
+        return ms[:, 0:a.shape[1]], ms[:, a.shape[1]:], c, d
+    if method in ("bilinear", "tustin"):
+        alpha = 0.5
+        ima = np.eye(a.shape[0]) - alpha*dt*a
+        ad = linalg.solve(ima, np.eye(a.shape[0]) + (1.0-alpha)*dt*a)
+        bd = linalg.solve(ima, dt*b)
+        cd = linalg.solve(ima.transpose(), c.transpose()).transpose()
+        return ad, bd, cd, d + alpha*np.dot(c, bd)
+    raise ValueError(f"unknown discretisation method {method!r} (zoh, bilinear)")
+
+
+def tf2ss(num, den) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``scipy.signal.tf2ss`` for a proper SISO transfer function: the controller canonical form
+    (num and den highest power first)."""
+    num = np.atleast_1d(np.asarray(num))
+    den = np.trim_zeros(np.atleast_1d(np.asarray(den)), "f")
+    if num.ndim != 1 or den.ndim != 1 or not den.size:
+        raise ValueError(f"not a SISO transfer function: num={num!r}, den={den!r}")
+    if len(num) > len(den):
+        raise ValueError("improper transfer function: num is longer than den")
+    num, den = num / den[0], den / den[0]
+    num = np.hstack((np.zeros(len(den) - len(num), dtype=num.dtype), num))
+    D = np.atleast_2d(num[0])
+    if len(den) == 1:
+        return np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), D
+    A = np.r_[-np.array([den[1:]]), np.eye(len(den) - 2, len(den) - 1)]
+    B = np.eye(len(den) - 1, 1)
+    C = np.array([num[1:]]) - np.outer(num[0], den[1:])
+    return A, B, C, D.reshape((1, 1))
 
 
 def _compile_advance(A: tuple, B: tuple):

@@ -143,19 +143,33 @@ class RateObserver:
     @staticmethod
     @functools.lru_cache(maxsize=16)
     def design(dt: float, bandwidth_hz: float = 20.0) -> "RateObserver":
-        from scipy.signal import place_poles
-
         A, B, _, C_rate = tracking_mirror_ss()
         d = DiscreteSS.from_continuous_ss(A, B, C_rate, np.zeros((1, 1)), dt, "zoh")
         w = 2 * np.pi * bandwidth_hz
         poles = np.exp(-dt * w * np.array([1.0, 1.1, 1.2]))
         # Current estimator: e+ = (A - L C A) e, placed as the dual of (A^T, (C A)^T).
-        L = place_poles(d.A.T, (d.C @ d.A).T, poles).gain_matrix.T
+        L = _ackermann(d.A.T, (d.C @ d.A).T, poles).T
         Ad = tuple(tuple(float(v) for v in row) for row in d.A)
         Bd = tuple(float(v) for v in d.B[:, 0])
         Cd = tuple(float(v) for v in d.C[0])
         Ld = tuple(float(v) for v in L[:, 0])
         return RateObserver(Ad, Bd, Cd, Ld, _compile_observer(Ad, Bd, Cd, Ld))
+
+
+def _ackermann(F: np.ndarray, G: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """The state feedback K (1 x n) that puts the poles of F - G K at ``poles``, for one input.
+
+    With one input the gain is unique: Ackermann's formula gives the gain that
+    ``scipy.signal.place_poles`` finds iteratively (to 1e-9 relative here: tests/test_lti.py),
+    without importing scipy.signal (~0.9 s of CPU at every start of the servo)."""
+    n = F.shape[0]
+    ctrb = np.hstack([np.linalg.matrix_power(F, k) @ G for k in range(n)])
+    p_of_F = np.eye(n)
+    for p in poles:
+        p_of_F = p_of_F @ (F - p * np.eye(n))
+    last = np.zeros((1, n))
+    last[0, -1] = 1.0
+    return last @ np.linalg.solve(ctrb, p_of_F)
 
 
 def _compile_observer(A: tuple, B: tuple, C: tuple, L: tuple) -> Callable[[list, float, float], float]:
