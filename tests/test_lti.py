@@ -97,3 +97,16 @@ def test_building_a_services_node_does_not_import_scipy_signal():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_the_batched_frequency_response_is_the_per_frequency_one_bit_for_bit():
+    from rig.control.models import design_velocity_loop, discretize_plant
+
+    f = np.logspace(-1, np.log10(499.0), 500)
+    for s in (design_velocity_loop(1000.0).controller, discretize_plant(1 / 5000)[0]):
+        z = np.exp(2j * np.pi * f * s.dt)
+        one = [s.D[0, 0] + (s.C @ np.linalg.solve(zi * np.eye(s.n) - s.A, s.B))[0, 0] for zi in z]
+        assert np.array_equal(s.freqresp(f), np.array(one))
+    gain = DiscreteSS(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.array([[2.5]]), 1e-3)
+    assert np.array_equal(gain.freqresp([1.0, 2.0]), np.array([2.5, 2.5], complex))
+    assert gain.freqresp(3.0).shape == (1,)

@@ -47,17 +47,15 @@ class DiscreteSS:
         return DiscreteSS.from_continuous_ss(A, B, C, D, dt, method)
 
     def freqresp(self, f_hz: np.ndarray | float) -> np.ndarray:
-        """Frequency response at ``f_hz`` (Hz) of the discrete system."""
+        """Frequency response at ``f_hz`` (Hz) of the discrete system: D + C (zI - A)^-1 B at
+        z = exp(2 pi j f dt), solved for every frequency in one batched call."""
         f = np.atleast_1d(np.asarray(f_hz, float))
         z = np.exp(2j * np.pi * f * self.dt)
-        out = np.empty(f.shape, complex)
-        eye = np.eye(self.n)
-        for i, zi in enumerate(z):
-            g = self.D[0, 0]
-            if self.n:
-                g = g + (self.C @ np.linalg.solve(zi * eye - self.A, self.B))[0, 0]
-            out[i] = g
-        return out
+        if not self.n:
+            return np.full(f.shape, self.D[0, 0], complex)
+        M = z.reshape(-1, 1, 1) * np.eye(self.n) - self.A
+        x = np.linalg.solve(M, np.broadcast_to(self.B, (z.size,) + self.B.shape))
+        return (self.D[0, 0] + (self.C @ x)[:, 0, 0]).reshape(f.shape)
 
 
 def cont2discrete(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, dt: float,
