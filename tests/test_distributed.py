@@ -525,6 +525,20 @@ def test_two_ad_hoc_trials_at_once_each_get_their_own_rig_and_record_only_their_
     assert abs(a.metrics.axes["x"].etf_db - b.metrics.axes["x"].etf_db) > 3    # 1 Hz vs 2 Hz: each saw its own
 
 
+STANDING = ["recorder", "bench", "servo", "target", "controller"]
+
+
+class RigUp:
+    """``wait_live``'s view of a ``rig up`` process: once it has exited, none of its services will
+    come, and the wait ends at once instead of at its bound."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+
+    def poll(self) -> list[str]:
+        return STANDING if self.proc.poll() is not None else []
+
+
 def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tmp_path):
     from rig.cli.main import main
 
@@ -536,7 +550,7 @@ def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tm
     try:
         session = open_session(client_config(None, base))
         try:
-            wait_live(session, "standing", ["recorder", "bench", "servo", "target", "controller"], 600.0)
+            wait_live(session, "standing", STANDING, 600.0, sup=RigUp(up))
         finally:
             session.close()
         out = tmp_path / "beside.mcap"
@@ -571,7 +585,7 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
     try:
         session = open_session(client_config(None, base))
         try:
-            wait_live(session, "standing", ["recorder", "bench", "servo", "target", "controller"], 600.0)
+            wait_live(session, "standing", STANDING, 600.0, sup=RigUp(up))
         finally:
             session.close()
         assert main(["trial", "--distributed", "--attach", *rig, *trial, "--out", str(tmp_path / "att.mcap")]) == 0

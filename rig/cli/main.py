@@ -202,7 +202,7 @@ def _print_metrics(metrics, settle_s: float) -> None:
 
 def _distributed_trial(args, prep, out, show) -> int:
     from rig.hosts.distributed import run_distributed
-    from rig.runners.verdict import EXIT_ABORTED, EXIT_DATA_LOST
+    from rig.runners.verdict import EXIT_ABORTED, EXIT_DATA_LOST, EXIT_DEVIATED
 
     if out is None:
         raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
@@ -225,6 +225,8 @@ def _distributed_trial(args, prep, out, show) -> int:
         print(f"  injected: {note}")
     for note in res.rode_through:
         print(f"  rode through: {note}")
+    for note in res.deviations:
+        print(f"  not as asked: {note}")
     sys.stdout.flush()
     if not res.completed:
         print(f"rig: trial aborted: {res.reason}", file=sys.stderr)
@@ -237,6 +239,10 @@ def _distributed_trial(args, prep, out, show) -> int:
               file=sys.stderr)
         print(f"verdict: completed, log not whole: {'; '.join(res.rode_through) or res.log_warning}")
         return EXIT_DATA_LOST
+    if res.deviations:
+        print(f"rig: trial completed, but not as asked: {'; '.join(res.deviations)}", file=sys.stderr)
+        print(f"verdict: completed, not as asked: {'; '.join(res.deviations)}")
+        return EXIT_DEVIATED
     print("verdict: completed")
     return 0
 
@@ -310,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     from rig.cli.common import add_live_options
     from rig.core.faultplan import kinds_help
-    from rig.runners.verdict import CUT_ABORT_S, EXIT_ABORTED, EXIT_DATA_LOST
+    from rig.runners.verdict import CUT_ABORT_S, EXIT_ABORTED, EXIT_DATA_LOST, EXIT_DEVIATED
 
     p = sub.add_parser("trial", help="run one virtual trial (in-process, simulated time) and log it to MCAP",
                        formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -326,7 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 f"effect), 2 a user\nmistake (nothing run), {EXIT_ABORTED} aborted (the last line names "
                                 "what, where, when and the\nactive faults), "
                                 f"{EXIT_DATA_LOST} (--distributed) completed but its log is not whole (the\nrecorder "
-                                "restarted: the trial is in segments with a gap, named).")
+                                "restarted: the trial is in segments with a gap, named),\n"
+                                f"{EXIT_DEVIATED} (--distributed) completed but not as asked (a trial attached to a\n"
+                                "standing rig whose start reached the target late).")
     _add_trial_options(p)
     p.add_argument("--out", default="trial.mcap", metavar="FILE", help="MCAP output (default trial.mcap)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")

@@ -14,6 +14,13 @@ from rig.core.node import Out
 from rig.core.topics import FAULTS
 
 
+# Faults that say a trial did not run quite as it was asked, though it went on: a distributed
+# trial's verdict lists them among what it rode through (the others are in the log and its
+# fault table).
+TRIAL_START_LATE = "trial_start_late"     # the target got the start after its stamp
+LISTED_IN_VERDICT = frozenset({TRIAL_START_LATE})
+
+
 class FaultCounter:
     def __init__(self, source: str) -> None:
         self.source = source

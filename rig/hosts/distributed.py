@@ -30,6 +30,7 @@ from drivers import check_names
 from rig.core import messages as m
 from rig.core.config import ConfigError, to_toml
 from rig.core.faultplan import event_json
+from rig.core.faults import LISTED_IN_VERDICT, is_summary
 from rig.core.topics import (
     CLOCK,
     EVENTS,
@@ -67,6 +68,7 @@ class DistributedResult:
     injected: list[str] = dataclasses.field(default_factory=list)       # --fault: what was done, when
     log_warning: str | None = None      # what the log lacks (a gap between segments, a sealed file)
     on_disk: int = 0                    # messages the log's files hold (what the recorder really wrote)
+    deviations: list[str] = dataclasses.field(default_factory=list)     # where it did not run as asked
 
     @property
     def realtime_factor(self) -> float:
@@ -104,6 +106,7 @@ class TrialWatch:
         self.restartable = restartable
         self.reason: str | None = None
         self.rode: list[str] = []
+        self.deviations: list[str] = []        # the services' faults of LISTED_IN_VERDICT (a late start)
         self.during: tuple[str, ...] = ()       # the injected faults in effect now (labels)
         self._stop_at: int | None = None
         self._now = False
@@ -213,14 +216,17 @@ def _reach_recorder(session: zenoh.Session, rig_id: str, sup, bound_s: float = 6
     return False
 
 
-def _on_fault(data: bytes, fatal: list) -> None:
-    """On Zenoh's thread: a service's fault; the fatal ones end the trial."""
+def _on_fault(data: bytes, fatal: list, listed: list | None = None) -> None:
+    """On Zenoh's thread: a service's fault; the fatal ones end the trial, those of
+    :data:`LISTED_IN_VERDICT` go into ``listed`` (the verdict names them)."""
     try:
         f = m.decode(m.Fault, data)
     except m.DecodeError:
         return
     if f.severity == m.Severity.FATAL:
         fatal.append((f.header.source, f.code, f.text))   # when: the rig's time it is seen (stamps differ per service)
+    elif listed is not None and f.code in LISTED_IN_VERDICT and not is_summary(f):
+        listed.append(f"{f.header.source}.{f.code}: {f.text}")
 
 
 _SIGNALS = {"kill": signal.SIGKILL, "restart": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
@@ -413,7 +419,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         lost: list[str] = []
         transport.watch(lambda service, alive: None if alive else lost.append(service))
         fatal: list = []
-        transport.subscribe(FAULTS.name, lambda _k, data: _on_fault(data, fatal))
+        listed: list = []
+        transport.subscribe(FAULTS.name, lambda _k, data: _on_fault(data, fatal, listed))
         reports: dict[str, list[dict]] = {}
         transport.subscribe(STATUS.name, lambda _k, data: _on_status(data, reports))
         if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
@@ -460,6 +467,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             lost.clear()
             while fatal:
                 watch.fatal(*fatal.pop(0), t_now)
+            while listed:
+                watch.deviations.append(listed.pop(0))
             for action in plan.due(((t_now or origin) - origin) * 1e-9, time.monotonic()):
                 seq = _do_fault(action, sup, hosts, pub, seq, t_now or origin, origin, injected)
             watch.during = tuple(plan.active.values())
@@ -490,7 +499,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         _, data = _event(m.EventKind.TRIAL_STOP, seq, "trial stop" if verdict == "completed" else "trial aborted",
                          {"verdict": verdict, "reason": watch.reason or "",
                           # again here: a FAULT_START sent to a recorder that was then killed is lost
-                          "injected": list(injected), "rode_through": list(watch.rode)}, t_stop)
+                          "injected": list(injected), "rode_through": list(watch.rode),
+                          "deviations": list(watch.deviations)}, t_stop)
         pub.put(data)
         if sup is not None:
             # Producers first: on SIGTERM they flush their partial blocks, which the recorder still
@@ -545,7 +555,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     sim_s = float(shifted.t[-1]) if len(shifted.t) else 0.0
     return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s,
                              run_wall, list(watch.rode) if watch is not None else [], injected, log.warning,
-                             log.on_disk)
+                             log.on_disk, list(watch.deviations) if watch is not None else [])
 
 
 def distributed_defaults(cfg, quiet: bool = False):

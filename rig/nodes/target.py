@@ -11,13 +11,19 @@ from __future__ import annotations
 import numpy as np
 
 from rig.core import messages as m
+from rig.core.faults import TRIAL_START_LATE, FaultCounter
 from rig.core.node import Out
 from rig.core.topics import EVENTS, LINK_TARGET, TARGET
 
 
 class Target:
     """``wait_for_start``: idle at zero until a TRIAL_START event, whose stamp is the waveform's
-    t = 0, and back to zero at TRIAL_STOP (the service); otherwise t = 0 is the node's time 0."""
+    t = 0, and back to zero at TRIAL_STOP (the service); otherwise t = 0 is the node's time 0.
+
+    In exact lockstep (``idle_at_zero``) a start is stamped ahead of the target's time, so that the
+    waveform begins exactly at its stamp; a start that arrives after its stamp (the runner's lead
+    was not enough) begins the waveform that far into its course, and says so: a
+    ``trial_start_late`` fault, which the trial's verdict lists."""
 
     name = "target"
 
@@ -39,12 +45,15 @@ class Target:
         # idle_at_zero: while not armed it still streams its setpoints, at zero (a bench in exact
         # lockstep waits for every period's setpoints; the mirror holds still between trials).
         self.idle_at_zero = idle_at_zero
+        self.faults = FaultCounter(source)
+        self._started = False           # a TRIAL_START arrived since the last step
 
     def _events(self, inbox: dict[str, list]) -> list[Out]:
         outs: list[Out] = []
         for ev in inbox.get(EVENTS.name, ()):
             if ev.kind == m.EventKind.TRIAL_START:
                 self.armed, self.origin_ns = True, ev.header.stamp_ns
+                self._started = True
             elif ev.kind == m.EventKind.TRIAL_STOP and self.armed:
                 self.armed = False
                 if not self.idle_at_zero:        # (idle blocks at zero follow anyway)
@@ -56,6 +65,12 @@ class Target:
         if not self.armed and not self.idle_at_zero:
             return outs
         t0 = t_ns + self.lead_ns
+        if self._started:
+            self._started = False
+            if self.idle_at_zero and t0 > self.origin_ns:
+                self.faults.report(outs, t_ns, TRIAL_START_LATE, f"the trial's start (t = {self.origin_ns * 1e-9:.3f} s of "
+                                   f"the rig) came at {t0 * 1e-9:.3f} s: the waveform began "
+                                   f"{(t0 - self.origin_ns) / 1e6:.1f} ms into its course", m.Severity.WARNING)
         t = (t0 - self.origin_ns + np.arange(self.block, dtype=np.int64) * self.sample_ns) * 1e-9
         x, y = self.waveform.value(t) if self.armed else (0.0, 0.0)
         if self.armed and t[0] < 0:
@@ -68,4 +83,4 @@ class Target:
         return outs + [Out(TARGET.name, msg), Out(LINK_TARGET.name, msg)]
 
     def finish(self, t_ns: int) -> list[Out]:
-        return []
+        return self.faults.summary(t_ns)

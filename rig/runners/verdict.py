@@ -25,6 +25,7 @@ CUT_ABORT_S = 2.0        # the drive cut this long without a break: the trial ab
 COMPLETED, ABORTED = "completed", "aborted"
 EXIT_ABORTED = 3         # `rig trial` exit status of an aborted trial
 EXIT_DATA_LOST = 4       # a distributed trial that completed but whose log is not whole (the recorder restarted)
+EXIT_DEVIATED = 5        # a distributed trial that completed, but not quite as asked (a late start: the verdict says)
 
 
 @dataclass
