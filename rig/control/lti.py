@@ -143,6 +143,12 @@ class FloatStepper:
         self._out = _compile_output(C, float(ss.D[0, 0]))
         self.x = [0.0] * ss.n
 
+    @property
+    def compiled(self) -> tuple:
+        """``(advance(x, u) -> new x, output(x, u) -> y)``: the generated functions themselves, for
+        a node that steps several systems every tick without a method call per system."""
+        return self._adv, self._out
+
     def output(self, u: float) -> float:
         """y[n] for input u[n] (does not advance)."""
         return self._out(self.x, u)

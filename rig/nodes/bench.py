@@ -62,6 +62,9 @@ class Bench:
         A, B, C = target_mirror_ss(cfg.target_bandwidth_hz)
         tm = DiscreteSS.from_continuous_ss(A, B, C, np.zeros((1, 1)), dt, "zoh")
         self.target = [FloatStepper(tm) for _ in range(2)]
+        # Every tick steps four systems: their generated functions, called without a method each.
+        self._plant_adv = self.plant[0].compiled[0]
+        self._target_adv, self._target_out = self.target[0].compiled
         self.frame_ns = round(1e9 / cfg.frame_rate_hz)
         self.delay_ns = round(cfg.frame_delay_s * 1e9)
         # bench.frame_delay_steps: (exposure time from which it applies, delay), both ns
@@ -97,9 +100,13 @@ class Bench:
 
     # -- physics ------------------------------------------------------------------------
     def _advance(self, t_ns: int, outs: list[Out]) -> None:
-        for a in range(2):
-            self.plant[a].advance(self.drive[a])
-            self.target[a].advance(self.target_cmd[a])
+        px, py = self.plant
+        tx, ty = self.target
+        adv, tadv = self._plant_adv, self._target_adv
+        px.x = adv(px.x, self.drive[0])
+        py.x = adv(py.x, self.drive[1])
+        tx.x = tadv(tx.x, self.target_cmd[0])
+        ty.x = tadv(ty.x, self.target_cmd[1])
         self._stops(t_ns, outs)
 
     def _stops(self, t_ns: int, outs: list[Out]) -> None:
@@ -124,8 +131,9 @@ class Bench:
     def _angles(self) -> tuple[float, float, float, float, float, float]:
         """(target_x, target_y, mirror_x, mirror_y, rate_x, rate_y) now."""
         px, py = self.plant[0].x, self.plant[1].x
-        return (self.target[0].output(0.0), self.target[1].output(0.0), self._angle(px, 0.0),
-                self._angle(py, 0.0), self._rate(px, 0.0), self._rate(py, 0.0))
+        out, angle, rate = self._target_out, self._angle, self._rate
+        return (out(self.target[0].x, 0.0), out(self.target[1].x, 0.0), angle(px, 0.0), angle(py, 0.0),
+                rate(px, 0.0), rate(py, 0.0))
 
     def _gyro(self, rate: float) -> float:
         cfg = self.cfg

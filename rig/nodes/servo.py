@@ -38,6 +38,7 @@ from rig.core.topics import ESTOP, GYRO, LINK_DRIVE, LINK_GYRO, LINK_MOTOR, MOTO
 
 _GYRO, _VCMD, _DRIVE, _ESTOP, _MOTOR = LINK_GYRO.name, VELOCITY_CMD.name, LINK_DRIVE.name, ESTOP.name, LINK_MOTOR.name
 _LOST = int(m.CommandState.LOST)
+_DRIVING = (int(m.DriveState.DRIVING), "")     # the drive state a healthy loop announced (once)
 NO_COMMAND = "no tracking command"
 RESIDUAL_TAU_S = 0.003       # low-pass on the observer's innovation (gyro noise is not a fault)
 RESIDUAL_CLEAR_S = 0.02      # below half the limit this long: the gyro and the model agree again
@@ -56,6 +57,7 @@ class Servo:
             (_MOTOR,) if motor_status else ())
         self.design: VelocityLoopDesign = design or design_velocity_loop(cfg.rate_hz, cfg.crossover_hz)
         self.cv = [FloatStepper(self.design.controller) for _ in range(2)]
+        self._cv_compiled = self.cv[0].compiled      # C_v's step functions (FloatStepper.step, inlined)
         self.period_ns = round(1e9 / cfg.rate_hz)
         self.timeout_ns = round(cfg.cmd_timeout_frames / frame_rate_hz * 1e9)
         self.ramp_per_tick = self.period_ns * 1e-9 / cfg.ramp_s
@@ -97,7 +99,7 @@ class Servo:
         self.agree_since: int | None = None
         self.check_from_ns = 0                   # the residual is not judged before (re-convergence)
         self.last_drive = (0.0, 0.0)
-        self._announced: tuple[int, str] = (int(m.DriveState.DRIVING), "")
+        self._announced: tuple[int, str] = _DRIVING
         self._state_seq = 0
         block = max(1, round(log.block_s * cfg.rate_hz))
         self.gyro_block = m.BlockBuilder(m.GyroRateBlock, source, self.period_ns, block)
@@ -220,11 +222,13 @@ class Servo:
     def _announce(self, t_ns: int, outs: list[Out], gap: str | None = None) -> None:
         """Publish the drive's state when it changed (``gap``: it was cut, unseen, for this reason)."""
         reason = gap or ("gyro lost" if self.gyro_lost else self.cut) or ""
+        if not reason and self._announced is _DRIVING:
+            return                          # the usual case, every cycle: driving, and said so
         state = (m.DriveState.DRIVING if not reason else
                  m.DriveState.STANDBY if reason == NO_COMMAND else m.DriveState.CUT)
         if (int(state), reason) == self._announced:
             return
-        self._announced = (int(state), reason)
+        self._announced = _DRIVING if not reason else (int(state), reason)
         outs.append(Out(SERVO_STATE.name, m.ServoState(header=m.header(t_ns, self._state_seq, self.source),
                                                        state=int(state), reason=reason)))
         self._state_seq += 1
@@ -258,7 +262,12 @@ class Servo:
             self.angle[1] += ry * dt
         vx = self.vcmd[0] * ramp
         vy = self.vcmd[1] * ramp
-        vx, vy, limited = self._limit(vx, vy)
+        rl, al = cfg.rate_limit, cfg.angle_limit
+        a0, a1 = self.angle
+        if -rl <= vx <= rl and -rl <= vy <= rl and -al < a0 < al and -al < a1 < al:
+            limited = False                     # the usual case: nothing to limit (False for NaN)
+        else:
+            vx, vy, limited = self._limit(vx, vy)
         if limited and not self.limited:
             self.faults.report(outs, t_ns, "motion_limited", f"velocity command limited (rate {cfg.rate_limit:g} rad/s, "
                                f"angle {cfg.angle_limit:g} rad; angle now {self.angle[0]:.4f}, {self.angle[1]:.4f})")
@@ -269,8 +278,14 @@ class Servo:
             if self.cut is None:
                 self.arm_pending = False                # the fault reset went out: drive from the next cycle
         else:
-            dx = cvx.step(vx - rx)
-            dy = cvy.step(vy - ry)
+            adv, out = self._cv_compiled
+            ex, ey = vx - rx, vy - ry
+            x = cvx.x
+            dx = out(x, ex)
+            cvx.x = adv(x, ex)
+            x = cvy.x
+            dy = out(x, ey)
+            cvy.x = adv(x, ey)
         clamped = False
         if dx > lim or dx < -lim:
             dx = lim if dx > 0 else -lim

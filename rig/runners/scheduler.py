@@ -127,6 +127,8 @@ class Scheduler:
         cycle = len(table) if table else 0
         timing = self.step_seconds
         base = self.base_period_ns
+        routes = self._routes
+        route_of = self._route
         while self.t_ns < end_ns:
             t = self.t_ns
             while pending and pending[0][0] <= t:
@@ -147,8 +149,18 @@ class Scheduler:
                     raise NodeError(slot.node.name, t, exc) from exc
                 for lst in slot.lists:
                     lst.clear()
-                if outs:
-                    self._publish(t, outs)
+                # What it published (inline _publish, the hot path): held until its delivery
+                # time, or to the taps and the subscribers' inboxes now.
+                for topic, msg, deliver_ns in outs or ():
+                    if deliver_ns is not None and deliver_ns > t:
+                        self._order += 1
+                        heapq.heappush(pending, (deliver_ns, self._order, topic, msg))
+                        continue
+                    fns, inboxes = routes.get(topic) or route_of(topic)
+                    for fn in fns:
+                        fn(t, topic, msg)
+                    for inbox in inboxes:
+                        inbox.append(msg)
             self.tick = tick + 1
             self.t_ns = self.tick * base
             if progress is not None and progress_every and self.tick % progress_every == 0:
