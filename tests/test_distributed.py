@@ -539,20 +539,38 @@ class RigUp:
         return STANDING if self.proc.poll() is not None else []
 
 
-def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tmp_path):
+@contextmanager
+def standing_rig(tmp_path: Path, base: int, out_dir: Path, *sets: str):
+    """``rig up`` of the rig "standing" (ideal camera, ``sets`` as --set KEY=VALUE, its recorder
+    writing to ``out_dir``), every service live before the body runs; a rig the body left running
+    is taken down (``rig down``, then killed)."""
     from rig.cli.main import main
 
-    base = free_base_port()
-    rec = tmp_path / "standing-recordings"
+    extra = [a for kv in ("bench.camera.backend=ideal", *sets) for a in ("--set", kv)]
     up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", "--rig", "standing", "--set",
-                           f"services.base_port={base}", "--set", "bench.camera.backend=ideal", "--out-dir", str(rec),
-                           "--log-dir", str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                           f"services.base_port={base}", *extra, "--out-dir", str(out_dir), "--log-dir",
+                           str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         session = open_session(client_config(None, base))
         try:
             wait_live(session, "standing", STANDING, 600.0, sup=RigUp(up))
         finally:
             session.close()
+        yield up
+    finally:
+        if up.poll() is None:
+            main(["down", "--rig", "standing", "--log-dir", str(tmp_path / "up"), "--timeout", "60"])
+        if up.poll() is None:
+            up.kill()
+        up.wait()
+
+
+def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tmp_path):
+    from rig.cli.main import main
+
+    base = free_base_port()
+    rec = tmp_path / "standing-recordings"
+    with standing_rig(tmp_path, base, rec) as up:
         out = tmp_path / "beside.mcap"
         rc = main(["trial", "--distributed", "--duration", "1.5", "--camera", "ideal", "--frames", "none", "--quiet",
                    "--out", str(out), "--log-dir", str(tmp_path / "trial")])
@@ -562,10 +580,6 @@ def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tm
         assert not list(rec.glob("*.mcap")), "the standing rig's recorder recorded the ad-hoc trial"
         assert main(["down", "--rig", "standing", "--log-dir", str(tmp_path / "up"), "--timeout", "60"]) == 0
         assert up.wait(60) == 0
-    finally:
-        if up.poll() is None:
-            up.kill()
-            up.wait()
 
 
 def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_trial(tmp_path, capsys):
@@ -577,17 +591,9 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
 
     base = free_base_port()
     rig = ["--rig", "standing", "--set", f"services.base_port={base}"]
-    up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", *rig, "--set", "bench.camera.backend=ideal",
-                           "--set", "controller.kind=sp", "--out-dir", str(tmp_path / "rec"), "--log-dir",
-                           str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     trial = ["--duration", "4", "--freq", "0.5", "--controller", "dccc", "--camera", "ideal", "--frames", "none",
              "--quiet"]
-    try:
-        session = open_session(client_config(None, base))
-        try:
-            wait_live(session, "standing", STANDING, 600.0, sup=RigUp(up))
-        finally:
-            session.close()
+    with standing_rig(tmp_path, base, tmp_path / "rec", "controller.kind=sp"):
         assert main(["trial", "--distributed", "--attach", *rig, *trial, "--out", str(tmp_path / "att.mcap")]) == 0
         attached = Path(capsys.readouterr().out.split("-> ")[1].split()[0])
         assert attached.parent == (tmp_path / "rec").resolve()          # the recorder's folder, said so
@@ -595,11 +601,6 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
                    "--out", str(tmp_path / "refused.mcap")])
         err = capsys.readouterr().err
         assert rc == 2 and "bench.frame_delay_s" in err and "Traceback" not in err
-    finally:
-        main(["down", "--rig", "standing", "--log-dir", str(tmp_path / "up"), "--timeout", "60"])
-        if up.poll() is None:
-            up.kill()
-        up.wait()
     assert main(["trial", "--distributed", *trial, "--out", str(tmp_path / "adhoc.mcap")]) == 0
     a, b = analyze_path(attached), analyze_path(tmp_path / "adhoc.mcap")
     assert a.controller == "dccc" and json.loads(read_messages(attached).metadata["trial"]["config_json"])[
