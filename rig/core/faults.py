@@ -15,8 +15,8 @@ from rig.core.topics import FAULTS
 
 
 # Faults that say a trial did not run quite as it was asked, though it went on: a distributed
-# trial's verdict lists them among what it rode through (the others are in the log and its
-# fault table).
+# trial's verdict names them ("completed, not as asked", exit 5); the others are in the log and
+# its fault table.
 TRIAL_START_LATE = "trial_start_late"     # the target got the start after its stamp
 LISTED_IN_VERDICT = frozenset({TRIAL_START_LATE})
 

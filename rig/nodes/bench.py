@@ -62,7 +62,8 @@ class Bench:
         A, B, C = target_mirror_ss(cfg.target_bandwidth_hz)
         tm = DiscreteSS.from_continuous_ss(A, B, C, np.zeros((1, 1)), dt, "zoh")
         self.target = [FloatStepper(tm) for _ in range(2)]
-        # Every tick steps four systems: their generated functions, called without a method each.
+        # Every tick steps four systems: their generated functions, called without a method each
+        # (both axes are the same system, so one axis' functions serve both).
         self._plant_adv = self.plant[0].compiled[0]
         self._target_adv, self._target_out = self.target[0].compiled
         self.frame_ns = round(1e9 / cfg.frame_rate_hz)
