@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from rig.core import messages as m
 from rig.core.config import BenchConfig, ControllerConfig, LogConfig, ServoConfig
 from rig.core.topics import BORESIGHT, FAULTS, LINK_DRIVE, LINK_GYRO, VELOCITY_CMD
@@ -67,6 +69,18 @@ def test_servo_ramps_to_zero_when_commands_stop_within_the_timeout():
     used_live = [v for t, _, v in drives if t < 100_000_000]
     assert used_live[-1] == 0.01 and used_late and all(v == 0.0 for v in used_late)
     assert servo.faults.counts["velocity_cmd_timeout"] == 1
+
+
+@pytest.mark.parametrize("rate_hz", [1000.0, 5000.0])
+def test_the_timeout_ramp_ends_at_zero_exactly_ramp_s_after_it_began(rate_hz):
+    # Stepped down by subtraction it left ~1e-16 of the command after ramp_s (1 - 15 x 1/15 > 0
+    # in floats): the motor still moved a period late, and the hold began a period late.
+    cfg = bare(rate_hz=rate_hz)
+    servo = Servo(cfg, 50.0, LogConfig(), motor_status=True)
+    used = [v for _, _, v in run_servo(servo, 300_000_000, 100_000_000, 0.01)]
+    ramp = used[max(i for i, v in enumerate(used) if v == 0.01) + 1:]
+    n = round(cfg.ramp_s * rate_hz)
+    assert all(v > 0.0 for v in ramp[:n - 1]) and ramp[n - 1] == 0.0 and set(ramp[n - 1:]) == {0.0}
 
 
 def test_servo_never_passes_a_nan_command_to_the_motor():

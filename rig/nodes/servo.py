@@ -66,6 +66,7 @@ class Servo:
         self.vcmd = [0.0, 0.0]
         self.cmd_ns: int | None = None
         self.ramp = 1.0                  # scale on the command: 1 live, ramps to 0 on timeout
+        self.ramp_ticks = 0              # cycles since the timeout began
         self.rate = (0.0, 0.0)
         self.faults = FaultCounter(source)
         self.timed_out = False
@@ -237,8 +238,12 @@ class Servo:
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
+                self.ramp_ticks = 0
                 self.faults.report(outs, t_ns, "velocity_cmd_timeout", "no fresh velocity command: ramping to zero")
-            self.ramp = max(0.0, self.ramp - self.ramp_per_tick)
+            # From the tick count, not by subtracting a step each tick: that leaves ~1e-16 of the
+            # command after ramp_s (1 - 15 x 1/15 > 0) and the ramp ended a period late.
+            self.ramp_ticks += 1
+            self.ramp = max(0.0, 1.0 - self.ramp_ticks * self.ramp_per_tick)
             if self.ramp == 0.0 and self.hold_from_ns is None:
                 self.hold_from_ns = t_ns
         if self.hold_from_ns is not None and not self.command_cut and t_ns - self.hold_from_ns >= self.hold_ns:
