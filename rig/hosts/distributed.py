@@ -106,7 +106,6 @@ class TrialWatch:
         self.restartable = restartable
         self.reason: str | None = None
         self.rode: list[str] = []
-        self.deviations: list[str] = []        # the services' faults of LISTED_IN_VERDICT (a late start)
         self.during: tuple[str, ...] = ()       # the injected faults in effect now (labels)
         self._stop_at: int | None = None
         self._now = False
@@ -216,7 +215,7 @@ def _reach_recorder(session: zenoh.Session, rig_id: str, sup, bound_s: float = 6
     return False
 
 
-def _on_fault(data: bytes, fatal: list, listed: list | None = None) -> None:
+def _on_fault(data: bytes, fatal: list, listed: list) -> None:
     """On Zenoh's thread: a service's fault; the fatal ones end the trial, those of
     :data:`LISTED_IN_VERDICT` go into ``listed`` (the verdict names them)."""
     try:
@@ -225,7 +224,7 @@ def _on_fault(data: bytes, fatal: list, listed: list | None = None) -> None:
         return
     if f.severity == m.Severity.FATAL:
         fatal.append((f.header.source, f.code, f.text))   # when: the rig's time it is seen (stamps differ per service)
-    elif listed is not None and f.code in LISTED_IN_VERDICT and not is_summary(f):
+    elif f.code in LISTED_IN_VERDICT and not is_summary(f):
         listed.append(f"{f.header.source}.{f.code}: {f.text}")
 
 
@@ -395,6 +394,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     clock = None
     pub = None
     watch: TrialWatch | None = None
+    deviations: list[str] = []      # the services' faults of LISTED_IN_VERDICT (a late start), from Zenoh's thread
     summary: dict = {}
     origin = 0
     run_wall = 0.0
@@ -419,8 +419,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         lost: list[str] = []
         transport.watch(lambda service, alive: None if alive else lost.append(service))
         fatal: list = []
-        listed: list = []
-        transport.subscribe(FAULTS.name, lambda _k, data: _on_fault(data, fatal, listed))
+        transport.subscribe(FAULTS.name, lambda _k, data: _on_fault(data, fatal, deviations))
         reports: dict[str, list[dict]] = {}
         transport.subscribe(STATUS.name, lambda _k, data: _on_status(data, reports))
         if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
@@ -467,8 +466,6 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             lost.clear()
             while fatal:
                 watch.fatal(*fatal.pop(0), t_now)
-            while listed:
-                watch.deviations.append(listed.pop(0))
             for action in plan.due(((t_now or origin) - origin) * 1e-9, time.monotonic()):
                 seq = _do_fault(action, sup, hosts, pub, seq, t_now or origin, origin, injected)
             watch.during = tuple(plan.active.values())
@@ -500,7 +497,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
                          {"verdict": verdict, "reason": watch.reason or "",
                           # again here: a FAULT_START sent to a recorder that was then killed is lost
                           "injected": list(injected), "rode_through": list(watch.rode),
-                          "deviations": list(watch.deviations)}, t_stop)
+                          "deviations": list(deviations)}, t_stop)
         pub.put(data)
         if sup is not None:
             # Producers first: on SIGTERM they flush their partial blocks, which the recorder still
@@ -555,7 +552,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
     sim_s = float(shifted.t[-1]) if len(shifted.t) else 0.0
     return DistributedResult(metrics, out, summary, wall, shifted, origin, verdict, reason or "", rig_id, sim_s,
                              run_wall, list(watch.rode) if watch is not None else [], injected, log.warning,
-                             log.on_disk, list(watch.deviations) if watch is not None else [])
+                             log.on_disk, list(deviations))
 
 
 def distributed_defaults(cfg, quiet: bool = False):

@@ -99,6 +99,8 @@ class Scheduler:
             inbox.append(msg)
 
     def _publish(self, t_ns: int, outs: Iterable[Out]) -> None:
+        """Hold what names a later delivery, deliver the rest now (run_until's inner loop does the
+        same inline, its hot path: a change here is a change there)."""
         for out in outs:
             if out.deliver_ns is not None and out.deliver_ns > t_ns:
                 self._order += 1
