@@ -173,3 +173,48 @@ def test_a_new_time_base_starts_the_setpoint_stream_afresh(link):
     player.send(0, block(10 * MS))
     play(player, 0, 4)
     assert player._last_sent == 14 * MS           # the new stream, from its first slot
+
+
+def _reference_samples(driver: TimedSetpoints, now_ns: int):
+    """What the driver handed out before it kept its played values: np.interp over the window."""
+    start = now_ns - driver.horizon_ns
+    t0 = start // driver.dt_ns * driver.dt_ns
+    ts = t0 + np.arange(2 * driver.horizon_ns // driver.dt_ns + 1, dtype=np.int64) * driver.dt_ns
+    tk = np.fromiter(driver.t, np.int64, len(driver.t))
+    return (t0, np.interp(ts, tk, np.fromiter(driver.x, float)).tolist(),
+            np.interp(ts, tk, np.fromiter(driver.y, float)).tolist())
+
+
+def test_the_interpolated_setpoints_are_bit_for_bit_np_interp_through_pauses_late_frames_and_restarts(request):
+    """The driver keeps the values it already played (an instant no later than the newest
+    setpoint keeps its value) and interpolates only new instants: every poll still hands the
+    bench exactly what np.interp over the whole window gives, whatever the stream does."""
+    from drivers.can.links import interp_at
+
+    rng = np.random.default_rng(7)
+    with ports(request.node.name) as (target, bench):
+        driver = TimedSetpoints(bench, rate_hz=500, physics_dt_ns=200_000, horizon_ns=2 * MS, max_lead_ns=10 * MS)
+        now, slot, polls = 0, 0, 0
+        for step in range(1500):
+            event = rng.random()
+            if event < 0.02:
+                slot += int(rng.integers(3, 12))          # a pause in the stream
+            elif event < 0.03:
+                slot = max(0, slot - int(rng.integers(1, 5)))   # a restarted stream re-sends slots
+            for _ in range(int(rng.integers(0, 3))):       # 0-2 frames per ms, ~ the 500 Hz stream
+                x, y = rng.normal(0.0, 1e-3, 2)
+                target.send("TargetSetpoint", x=float(x), y=float(y), counter=slot & 0xFF)
+                slot += 1
+            now += MS if rng.random() < 0.9 else int(rng.integers(2, 5)) * MS   # late wake-ups too
+            now = max(now, (slot - 20) * 2 * MS)           # frames at most 40 ms ahead of the bench
+            got = driver.poll(now)
+            if not got:
+                continue
+            t0, xs, ys = _reference_samples(driver, now)
+            assert (got[0].t0_ns, got[0].x, got[0].y) == (t0, xs, ys), f"poll at {now} ns differs"
+            polls += 1
+        assert polls > 1000 and driver.late > 0
+        # On its own, on knots that are not evenly spaced, and exactly on a knot.
+        tk, xk, yk = [0, 3, 10, 11], [0.1, -0.2, 0.7, 1e-300], [1.0, 1.0, 1.0, 2.0]
+        for t in range(-2, 14):
+            assert interp_at(t, tk, xk, yk) == (np.interp(t, tk, xk), np.interp(t, tk, yk))

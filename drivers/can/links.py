@@ -9,6 +9,7 @@ id, wrong length, out of range) is rejected and counted by the codec, never pass
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import threading
@@ -427,6 +428,35 @@ class SetpointPlayer(Link):
         self.port.close()
 
 
+def interp_at(t: int, tk, xk, yk) -> tuple[float, float]:
+    """Both axes of the setpoints ``(tk, xk, yk)`` (instants ascending) at instant ``t``, bit for
+    bit what ``np.interp(t, tk, xk)`` and ``np.interp(t, tk, yk)`` give: the same double
+    operations in the same order as numpy's ``arr_interp`` (held before the first and after the
+    last instant; the value itself on an instant; else slope * (t - t_j) + v_j, with numpy's
+    fallbacks for a non-finite result). One call costs a bisection, where np.interp on a short
+    window costs its array conversions."""
+    if t <= tk[0]:
+        return xk[0], yk[0]
+    if t >= tk[-1]:
+        return xk[-1], yk[-1]
+    j = bisect.bisect_right(tk, t) - 1
+    if tk[j] == t:
+        return xk[j], yk[j]
+    x = float(t)
+    x0, x1 = float(tk[j]), float(tk[j + 1])
+    return _lerp(x, x0, x1, xk[j], xk[j + 1]), _lerp(x, x0, x1, yk[j], yk[j + 1])
+
+
+def _lerp(x: float, x0: float, x1: float, f0: float, f1: float) -> float:
+    slope = (f1 - f0) / (x1 - x0)
+    r = slope * (x - x0) + f0
+    if r != r:                                 # numpy: on NaN try from the other end
+        r = slope * (x - x1) + f1
+        if r != r and f0 == f1:
+            r = f0
+    return r
+
+
 @dataclass
 class SetpointSamples:
     """Setpoints at the bench's physics rate, played sample by sample (TargetSetpointBlock's shape)."""
@@ -459,6 +489,8 @@ class TimedSetpoints(Link):
         self.y: deque[float] = deque()
         self.received = 0
         self.late = 0
+        self._played: deque[tuple[float, float]] = deque()   # see _samples
+        self._played_t0 = 0
 
     def covered_until(self) -> int | None:
         """The newest setpoint's instant (the bench's lockstep waits until it covers a period)."""
@@ -478,6 +510,7 @@ class TimedSetpoints(Link):
                 self.late += 1
             while self.t and self.t[-1] >= t:      # a restarted stream: the newest word counts
                 self.t.pop(), self.x.pop(), self.y.pop()
+                self._played.clear()
             if self.t and t - self.t[-1] > 2 * self.period_ns:
                 # After a pause in the stream the mirror holds until the new one begins (it does
                 # not creep towards it over the pause).
@@ -490,10 +523,39 @@ class TimedSetpoints(Link):
         while len(self.t) > 1 and self.t[1] <= start:
             self.t.popleft(), self.x.popleft(), self.y.popleft()
         t0 = start // self.dt_ns * self.dt_ns
-        ts = t0 + np.arange(2 * self.horizon_ns // self.dt_ns + 1, dtype=np.int64) * self.dt_ns
-        tk = np.fromiter(self.t, np.int64, len(self.t))
-        return [SetpointSamples(int(t0), self.dt_ns, np.interp(ts, tk, np.fromiter(self.x, float, len(self.x))).tolist(),
-                                np.interp(ts, tk, np.fromiter(self.y, float, len(self.y))).tolist())]
+        n = 2 * self.horizon_ns // self.dt_ns + 1
+        xs, ys = self._samples(t0, n)
+        return [SetpointSamples(int(t0), self.dt_ns, xs, ys)]
+
+    def _samples(self, t0: int, n: int) -> tuple[list[float], list[float]]:
+        """The setpoints at ``t0 + k dt`` (k < n), linearly interpolated between the buffered
+        ones and held beyond them, exactly as ``np.interp`` gives them (:func:`interp_at`).
+
+        Consecutive polls share most of their instants, and an instant no later than the newest
+        setpoint keeps its value while setpoints only come after it: those values are kept
+        (``_played``, instants from ``_played_t0`` on) and only the new instants computed, so a
+        poll costs a few interpolations, not ``n``. A restarted stream (setpoints replaced)
+        forgets them."""
+        dt, played = self.dt_ns, self._played
+        if not played or self._played_t0 > t0 or self._played_t0 + len(played) * dt < t0:
+            played.clear()
+            self._played_t0 = t0
+        while self._played_t0 < t0:
+            played.popleft()
+            self._played_t0 += dt
+        tk, xk, yk = self.t, self.x, self.y
+        newest = tk[-1]
+        ts = self._played_t0 + len(played) * dt
+        end = t0 + n * dt
+        while ts < end and ts <= newest:
+            played.append(interp_at(ts, tk, xk, yk))
+            ts += dt
+        xs = [p[0] for p in played]
+        ys = [p[1] for p in played]
+        if len(xs) < n:                       # beyond the newest setpoint: held (not kept)
+            xs += [xk[-1]] * (n - len(xs))
+            ys += [yk[-1]] * (n - len(ys))
+        return xs, ys
 
     def close(self) -> None:
         self.port.close()

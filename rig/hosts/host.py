@@ -210,8 +210,13 @@ class HostStats:
     undecodable: Counter = field(default_factory=Counter)
 
     @staticmethod
-    def percentile(q: deque, p: float) -> float:
-        return float(np.percentile(np.fromiter(q, float), p)) if q else 0.0
+    def p50_p99(q: deque) -> tuple[float, float]:
+        """The median and 99th percentile of ``q`` (0, 0 when empty), from one copy of it: a status
+        reads a dozen 5000-sample windows, and each copy costs the loop's thread time."""
+        if not q:
+            return 0.0, 0.0
+        p50, p99 = np.percentile(np.fromiter(q, float, len(q)), (50, 99))
+        return float(p50), float(p99)
 
 
 @dataclass
@@ -389,14 +394,13 @@ class ServiceHost:
         if self.core.too_early:
             extra["inputs_too_early"] = self.core.too_early
         if st.clock_latency_us:   # on the rig's clock (the same as the wall's on real hardware)
-            extra["latency_clock_p50_us"] = st.percentile(st.clock_latency_us, 50)
-            extra["latency_clock_p99_us"] = st.percentile(st.clock_latency_us, 99)
+            extra["latency_clock_p50_us"], extra["latency_clock_p99_us"] = st.p50_p99(st.clock_latency_us)
         hops = dict(getattr(self.transport, "hops", {}))
         for topic, link in self.links.items():
             lat = link.latencies()
             if lat:
                 hops[topic] = lat
-        extra["hops_us"] = {t: [st.percentile(q, 50), st.percentile(q, 99)] for t, q in hops.items() if q}
+        extra["hops_us"] = {t: list(st.p50_p99(q)) for t, q in hops.items() if q}
         extra["cpu_s"] = time.process_time()
         extra["undecodable_by_key"] = dict(st.undecodable)
         extra["overruns"] = (self.grid.overruns if self.grid else 0) + getattr(self.core.plan, "overruns", 0)
@@ -404,11 +408,11 @@ class ServiceHost:
         extra["step_errors"] = self.core.step_errors
         if self._bulk is not None:
             extra["bulk_dropped"] = self._bulk.dropped
+        jitter, latency = st.p50_p99(st.lateness_us), st.p50_p99(st.latency_us)
         msg = m.ServiceStatus(
             header=m.header(self._node_now or wall, self._status_seq, self.service), service=self.service,
             rate_hz=st.ticks / up if up > 0 else 0.0,
-            jitter_p50_us=st.percentile(st.lateness_us, 50), jitter_p99_us=st.percentile(st.lateness_us, 99),
-            latency_p50_us=st.percentile(st.latency_us, 50), latency_p99_us=st.percentile(st.latency_us, 99),
+            jitter_p50_us=jitter[0], jitter_p99_us=jitter[1], latency_p50_us=latency[0], latency_p99_us=latency[1],
             on_time=st.on_time / st.ticks if st.ticks else 0.0, received=st.received, sent=st.sent,
             undecodable=sum(st.undecodable.values()), rejected=int(extra.get("rejected", 0)), uptime_s=up,
             state=state, json=json.dumps(extra, sort_keys=True, default=str))
@@ -463,12 +467,16 @@ class ServiceHost:
                     res = self.core.update(now, wall, self.clock.present())
                     self.write(now, res.outs)
                     stepped = res.stepped
+                if stepped:
+                    # The links' sends first (the bench's gyro frame: the round trip every servo
+                    # period waits for), the clock tick after them: a sample never needs this
+                    # wake-up's tick (its CAN counter gives its instant, from a recent one).
+                    for link in self.links.values():
+                        link.after_steps(now)
                 tick = self.clock.after_wake(self._node_now, wall, stepped, early)
                 if tick is not None:
                     self.transport.put(CLOCK.name, tick.SerializeToString())
                 if stepped:
-                    for link in self.links.values():
-                        link.after_steps(now)
                     self.stats.ticks += 1
                     if (self.probes.on_time is None or self.probes.on_time()) and \
                             grid.lateness_ns(wall) < self.tick_ns // 2:

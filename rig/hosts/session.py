@@ -145,16 +145,25 @@ def service_config(service: str, path: str | Path | None = None, base_port: int 
     return make_config(None, listen=listen, connect=others, overrides=overrides)
 
 
+# Zenoh's low-latency transport (the frame written on the caller's thread, no batching), which
+# requires QoS off: for the CAN bus sessions only (see can_bus_config).
+CAN_LOW_LATENCY = ("transport/unicast/lowlatency:true", "transport/unicast/qos/enabled:false")
+
+
 def can_bus_config(service: str, base_port: int = BASE_PORT) -> zenoh.Config:
     """The default loopback CAN-over-Zenoh bus of a service: its own mesh of the CAN members on
-    ``base_port + 20 + index`` (the CAN traffic stays off the rig's data sessions).
+    ``base_port + 20 + index`` (the CAN traffic stays off the rig's data sessions), on Zenoh's
+    low-latency transport.
 
-    Zenoh's low-latency transport (``transport/unicast/lowlatency``) halves what a bare frame
-    costs the sender here, but in the rig it changed neither the hop latency nor the trial's
-    speed (measured twice against the default, interleaved), and in one of about twenty trials
-    with it the rig once never started (the bench held at t = 0; lost setpoints are sent again
-    since, and a stuck trial ends with a verdict): the default transport stays."""
-    return service_config(service, None, base_port + CAN_PORT_OFFSET, CAN_MEMBERS)
+    Why low latency: the gyro -> drive exchange is the one round trip of every servo period, and
+    with the default transport each frame's put wakes Zenoh's transmit thread, which on two busy
+    cores takes the sender's CPU before the frame leaves. The low-latency transport writes the
+    frame to the socket on the sender's own thread. Measured with ``bench/bench_distributed.py``
+    (10 s, two pairs interleaved): 0.90x and 0.87x real time against 0.77x and 0.75x, hops p50
+    0.22-0.25 ms against 0.25-0.29 ms. What it gives up, Zenoh's priorities (it needs QoS off),
+    means nothing here: every frame on this bus is control traffic, in its sender's order. Every
+    member of the bus uses this config, so both ends of each link agree on the transport."""
+    return service_config(service, None, base_port + CAN_PORT_OFFSET, CAN_MEMBERS, overrides=CAN_LOW_LATENCY)
 
 
 def client_config(path: str | Path | None = None, base_port: int = BASE_PORT,
