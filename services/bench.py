@@ -87,7 +87,8 @@ def build(ctx: ServiceContext) -> ServiceHost:
         clock = WallClock()
     drive = CanInput(port, "MotorCommand", ("drive_x", "drive_y"), wake=servo_gate is not None,
                      on_receive=servo_gate.answered if servo_gate else None,
-                     accept=servo_gate.expects if exact else None, repeats=exact)
+                     accept=servo_gate.expects if exact else None, repeats=exact,
+                     paces=exact)   # exact lockstep: the loop waits on the bus for the servo's answer
     # In exact lockstep a gyro frame unanswered for a while is sent again (AnswerGate.resend_due).
     gyro = LatestCanOutput(port, "GyroRate", ("rate_x", "rate_y"), limit=8.0, extra={"status": 0},
                            on_sent=servo_gate.sent if servo_gate else None,

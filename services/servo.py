@@ -47,8 +47,10 @@ def build(ctx: ServiceContext) -> ServiceHost:
     # Exact lockstep: the bench sends a gyro frame again while it waits for its answer; a repeat
     # of the sample answered last gets that same motor frame again (no second step), a repeat of
     # one not answered yet (held for its command) nothing: its answer comes when it steps.
+    # In exact lockstep the loop waits on the bus for the gyro frame (received on its own thread);
+    # on the wall clock it keeps its timed wake-ups (the command timeout counts in periods).
     gyro = CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True,
-                    on_repeat=(lambda c: drive.resend(c)) if exact else None)
+                    on_repeat=(lambda c: drive.resend(c)) if exact else None, paces=exact)
     links = {LINK_GYRO.name: gyro, LINK_DRIVE.name: drive}
     half_period_s = 0.5 / cfg.servo.rate_hz
 

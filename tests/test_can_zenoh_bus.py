@@ -472,3 +472,71 @@ def test_a_listener_gets_every_frame_in_order_on_zenohs_thread_and_recv_then_ref
     assert [int.from_bytes(m.data, "little") for m in got] == list(range(1000)) and b.lost == 0
     with pytest.raises(can.CanOperationError, match="listener"):
         b.recv(timeout=0)
+
+
+def _frame(arb: int, i: int = 0) -> can.Message:
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=bytes([i & 0xFF, 1, 2]))
+
+
+def _wait_for(wake, got: list, n: int, bound_s: float = 20.0) -> None:
+    deadline = time.monotonic() + bound_s
+    while len(got) < n and time.monotonic() < deadline:
+        wake.wait(0.5)
+        wake.clear()
+
+
+def test_a_fifo_wake_hands_its_frames_to_the_waiting_thread_once_each_in_order(pair) -> None:
+    """The frame a loop waits for comes through the FIFO to the thread that waits (no callback on
+    Zenoh's thread): each one exactly once, in order, counted like any other; other ids stay with
+    the listener."""
+    a, b = pair
+    a.set_filters([{"can_id": 0x123, "can_mask": 0x7FF}, {"can_id": 0x124, "can_mask": 0x7FF}])
+    got, threads, heard = [], set(), []
+    wake = a.fifo_wake(0x123, lambda msg: (got.append(msg.data[0]), threads.add(threading.get_ident())))
+    a.set_listener(lambda msg: (heard.append(msg.arbitration_id), wake.set()))
+    assert wake is not None
+    time.sleep(0.3)                                      # the new subscription reaches b
+    for i in range(100):
+        b.send(_frame(0x123, i))
+    b.send(_frame(0x124))
+    _wait_for(wake, got, 100)
+    deadline = time.monotonic() + 10
+    while not heard and time.monotonic() < deadline:
+        time.sleep(0.01)
+    wake.wait(0.05)                                      # nothing more comes: no frame twice
+    assert got == list(range(100)) and threads == {threading.get_ident()}
+    assert heard == [0x124] and a.received == 101 and a.lost == 0
+
+
+def test_a_fifo_wake_waits_like_an_event_set_ends_it_and_a_timeout_ends_it_no_sooner(pair) -> None:
+    a, _ = pair
+    a.set_filters([{"can_id": 0x123, "can_mask": 0x7FF}])
+    wake = a.fifo_wake(0x123, lambda msg: None)
+    assert not wake.is_set()
+    t0 = time.monotonic()
+    assert wake.wait(0.05) is True                       # a timeout: not before it is due
+    assert time.monotonic() - t0 >= 0.05
+    threading.Timer(0.1, wake.set).start()               # set() from another thread ends a wait
+    t0 = time.monotonic()
+    wake.wait(30.0)
+    assert wake.is_set() and time.monotonic() - t0 < 30.0
+    t0 = time.monotonic()
+    wake.wait(30.0)                                      # while set: at once
+    assert time.monotonic() - t0 < 5.0
+    wake.clear()
+    assert not wake.is_set()
+
+
+def test_no_fifo_wake_where_the_frames_would_also_come_the_other_way(pair) -> None:
+    """Filters wider than exact ids subscribe to the whole channel: a FIFO for one id would get
+    its frames twice, so there is none (the loop keeps its Event); nor on a bus without FIFOs."""
+    from drivers.can.links import CanInput, CanPort
+
+    a, _ = pair
+    a.set_filters([{"can_id": 0x100, "can_mask": 0x700}])
+    assert a.fifo_wake(0x123, lambda msg: None) is None
+    port = CanPort("virtual", f"nofifo{free_port()}")
+    try:
+        assert CanInput(port, "GyroRate", ("rate_x", "rate_y"), wake=True, paces=True).waker() is None
+    finally:
+        port.close()

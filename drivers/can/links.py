@@ -96,6 +96,16 @@ class CanPort:
                 return
             self._dispatch(msg)
 
+    def fifo_wake(self, name: str):
+        """A wait for the host's loop that receives message ``name`` on the waiting thread
+        itself (:meth:`drivers.can.zenoh_bus.ZenohCanBus.fifo_wake`), or None where the bus
+        cannot: the loop then waits on its Event and the frames come through the reader."""
+        make = getattr(self.bus, "fifo_wake", None)
+        if make is None:
+            return None
+        self.want(name)
+        return make(self.codec.frame_id(name), self._dispatch)
+
     def start_reader(self, wake: threading.Event) -> None:
         """Receive on a thread and wake the host at each frame (a sensor-triggered service).
         A bus that can hand frames over on its own receive thread (ZenohCanBus.set_listener)
@@ -185,8 +195,11 @@ class CanInput(Link):
     """A link topic fed by one CAN message: each frame becomes an (x, y) :class:`Sample`."""
 
     def __init__(self, port: CanPort, name: str, fields: tuple[str, str], wake: bool = False,
-                 on_receive=None, accept=None, on_repeat=None, repeats: bool = False) -> None:
+                 on_receive=None, accept=None, on_repeat=None, repeats: bool = False, paces: bool = False) -> None:
         self.port, self.name, self.fields = port, name, fields
+        # paces: this frame is what the host's loop waits for each cycle (the lockstep's round
+        # trip): the loop waits on the bus for it where the bus can (waker()).
+        self.paces = paces
         # Retransmissions (repeats or on_repeat): a frame repeating the previous counter is the
         # sender asking again, not a new sample; on_repeat(counter) answers it again (the servo
         # re-sends the motor frame of a gyro sample it already answered). Counted in `repeated`.
@@ -209,6 +222,9 @@ class CanInput(Link):
     def wake_on(self, event: threading.Event) -> None:
         if self.wake:
             self.port.start_reader(event)
+
+    def waker(self):
+        return self.port.fifo_wake(self.name) if self.paces and self.wake else None
 
     def latencies(self):
         return self._latency_us

@@ -54,6 +54,12 @@ class Link:
     def wake_on(self, event: Any) -> None:
         """``event.set()`` when input arrives (a threading.Event of the host)."""
 
+    def waker(self) -> Any | None:
+        """What the host's loop should wait on instead of its own ``threading.Event``, if this
+        link's input paces it and its backend can hand that input to the waiting thread directly
+        (an object with Event's ``set``/``is_set``/``clear``/``wait``); None: the Event."""
+        return None
+
     def after_steps(self, now_ns: int) -> None:
         """The node's steps of this wake-up are done."""
 
