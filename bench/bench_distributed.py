@@ -13,8 +13,9 @@ prints from the services' last status and the recorded MCAP:
 * per hop, the latency from publication to receipt (p50/p99; Zenoh's sample timestamps, the CAN
   frames' send stamps): gyro bench -> servo, drive servo -> bench, setpoints target -> bench,
   frames bench -> camera, boresight camera -> controller, commands controller -> servo;
-* where the wall time goes: each service's CPU, and how long the bench's clock held for the
-  servo's answers, for the target's setpoints, and through its own process's stalls;
+* where the wall time goes: each service's CPU, the machine's (how much the VM's host stole),
+  and how long the bench's clock held for the servo's answers, for the target's setpoints,
+  and through its own process's stalls;
 * messages lost, and RMS / ETF against the in-process trial of the same configuration.
 """
 
@@ -37,6 +38,15 @@ HOPS = [("gyro, bench -> servo", "servo", "link/gyro"), ("drive, servo -> bench"
         ("commands, controller -> servo", "servo", "controller/velocity_cmd")]
 
 
+def _cpu_times() -> list[int] | None:
+    """The machine's CPU time by kind (/proc/stat, Linux), or None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=10.0)
@@ -54,7 +64,9 @@ def main() -> None:
     cfg = distributed_defaults(cfg, quiet=True)
     prep = prepare(cfg)
     with tempfile.TemporaryDirectory() as tmp:
+        before = _cpu_times()
         res = run_distributed(prep, Path(tmp) / "bench.mcap", log_dir=Path(tmp) / "logs")
+        machine = _cpu_times()
         log = read_messages(res.out)
     last = {}
     for st in log.messages.get("rig/status", []):
@@ -73,6 +85,12 @@ def main() -> None:
     print("CPU per service during the run [s] (process time; the run had "
           f"{wall:.1f} s of wall time on 2 cores): "
           + ", ".join(f"{k} {v[1].get('cpu_s', 0):.1f}" for k, v in sorted(last.items())))
+    if before is not None and machine is not None:
+        d = [b - a for a, b in zip(before, machine)]
+        total = sum(d) or 1
+        # user nice system idle iowait irq softirq steal: steal is CPU the VM's host took away
+        print(f"the machine over the whole run: {100 * (d[0] + d[1]) / total:.0f} % user, {100 * d[2] / total:.0f} % "
+              f"system, {100 * d[3] / total:.0f} % idle, {100 * d[7] / total:.0f} % stolen by the VM's host")
     bench = last.get("bench", (None, {}))[1]
     if "servo_hold_ms" in bench:
         print(f"bench clock held {bench['servo_hold_ms'] / 1e3:.1f} s for the servo's answers, "
