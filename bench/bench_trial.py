@@ -59,17 +59,37 @@ def cases(args) -> None:
 
 def one(args, verbose: bool) -> tuple[float, int]:
 
-    render_s = [0.0]
-    original = vcam.SyntheticCamera.render
+    # Rendering is planned in the bench's step (the random draws, the spot patch) and the pixels
+    # made when the camera node first reads them (rig.vision.render.SyntheticCamera.plan): both
+    # are timed, and taken out of the bench's and the camera node's steps.
+    planned_s, pixels_s = [0.0], [0.0]
 
-    def timed_render(self, *a, **k):
-        t0 = time.perf_counter()
-        try:
-            return original(self, *a, **k)
-        finally:
-            render_s[0] += time.perf_counter() - t0
+    def timed(plan):
+        def timed_plan(self, *a, **k):
+            t0 = time.perf_counter()
+            try:
+                make = plan(self, *a, **k)
+            finally:
+                planned_s[0] += time.perf_counter() - t0
 
-    vcam.SyntheticCamera.render = timed_render
+            def timed_make():
+                t1 = time.perf_counter()
+                try:
+                    return make()
+                finally:
+                    pixels_s[0] += time.perf_counter() - t1
+            return timed_make
+        return timed_plan
+
+    originals = vcam.SyntheticCamera.plan, vcam.SyntheticCamera.plan_blank
+    vcam.SyntheticCamera.plan, vcam.SyntheticCamera.plan_blank = (timed(f) for f in originals)
+    try:
+        return _run_one(args, verbose, planned_s, pixels_s)
+    finally:
+        vcam.SyntheticCamera.plan, vcam.SyntheticCamera.plan_blank = originals
+
+
+def _run_one(args, verbose: bool, planned_s, pixels_s) -> tuple[float, int]:
     cfg = load_config(cli={"duration_s": args.duration, "bench": {"camera": {"backend": args.camera}},
                            "log": {"compression": args.compression, "frames": args.frames,
                                    "frame_crop": args.crop, "full_frame_s": args.full_frame_every}},
@@ -84,9 +104,9 @@ def one(args, verbose: bool) -> tuple[float, int]:
     t = res.timing
     steps = {k[5:]: v for k, v in t.items() if k.startswith("step:")}
     rows = [
-        ("physics (bench, less rendering)", steps.get("bench", 0.0) - render_s[0]),
-        ("rendering (synthetic frames)", render_s[0]),
-        ("centroiding (camera node)", steps.get("camera", 0.0)),
+        ("physics (bench, less rendering)", steps.get("bench", 0.0) - planned_s[0]),
+        ("rendering (synthetic frames)", planned_s[0] + pixels_s[0]),
+        ("centroiding (camera node)", steps.get("camera", 0.0) - pixels_s[0]),
         ("control (controller + servo + target)",
          steps.get("controller", 0.0) + steps.get("servo", 0.0) + steps.get("target", 0.0)),
         ("encoding (protobuf)", t.get("encode", 0.0)),

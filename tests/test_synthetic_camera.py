@@ -196,3 +196,30 @@ def test_render_rejects_non_finite_position_and_negative_peak():
 def test_camera_requires_a_numpy_generator():
     with pytest.raises(TypeError):
         SyntheticCamera(SyntheticCameraConfig(), 42)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("shot_noise", [False, True])
+def test_a_planned_frame_draws_at_once_and_renders_later_the_frame_render_gives(shot_noise):
+    """plan() consumes the random stream as render() does, at the call; its pixels, made later
+    (after other draws, as the bench's frame publisher does), are render()'s frame bit for bit."""
+    now, later = make_camera(3, shot_noise=shot_noise), make_camera(3, shot_noise=shot_noise)
+    expected = [now.render(101.3, 77.9), now.render_blank(), now.render(-40.0, 10.0)]
+    after = now._rng.standard_normal(4)
+    plans = [later.plan(101.3, 77.9), later.plan_blank(), later.plan(-40.0, 10.0)]
+    assert np.array_equal(later._rng.standard_normal(4), after)    # the same draws, already made
+    for plan, frame in zip(reversed(plans), reversed(expected)):   # rendered in another order, late
+        assert np.array_equal(plan(), frame)
+    assert later.frames_rendered == now.frames_rendered == 3
+
+
+def test_a_raw_frame_renders_its_pixels_once_when_first_read():
+    from rig.core.frames import RawFrame
+
+    calls = []
+    frame = RawFrame(5, 1, 100, render=lambda: calls.append(1) or np.zeros((2, 3), np.uint8), available_ns=9)
+    assert calls == []
+    assert frame.image.shape == (2, 3) and frame.image is frame.image and calls == [1]
+    with pytest.raises(ValueError):
+        RawFrame(5, 1, 100)
+    with pytest.raises(ValueError):
+        RawFrame(5, 1, 100, np.zeros((2, 3), np.uint8), render=lambda: None)

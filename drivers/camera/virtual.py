@@ -68,7 +68,8 @@ class VirtualCamera(Link):
 
 class FramePublisher(Link):
     """Bench side of the virtual camera: publishes each RawFrame as a full CameraFrame, through
-    ``put(data)`` (the host's background publisher, so a slow camera never stalls the physics)."""
+    ``put(make)`` (the host's background publisher, so a slow camera never stalls the physics):
+    ``make()`` renders and encodes the frame on that publisher's thread."""
 
     def __init__(self, put, source: str = "bench.camera", timed: bool = False) -> None:
         self.put = put
@@ -78,10 +79,14 @@ class FramePublisher(Link):
         self.timed = timed
 
     def send(self, now_ns: int, raw: RawFrame) -> None:
+        # Rendered (if not yet) and encoded on the publisher's thread, not the bench's loop.
+        self.put(lambda: self._encode(raw))
+
+    def _encode(self, raw: RawFrame) -> bytes:
         h, w = raw.image.shape
         msg = m.CameraFrame(frame_id="ccd", width=w, height=h, encoding="mono8", step=w, data=raw.image.tobytes(),
                             sensor_width=w, sensor_height=h, exposure_ns=raw.exposure_ns,
                             available_ns=raw.available_ns if self.timed else 0)
         msg.timestamp.FromNanoseconds(raw.stamp_ns)
         msg.header.stamp_ns, msg.header.seq, msg.header.source = raw.stamp_ns, raw.seq, self.source
-        self.put(msg.SerializeToString())
+        return msg.SerializeToString()

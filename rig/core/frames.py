@@ -3,18 +3,37 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 
-@dataclass(frozen=True, slots=True)
 class RawFrame:
-    stamp_ns: int        # mid-exposure (the driver's best estimate)
-    seq: int
-    exposure_ns: int
-    image: np.ndarray    # (H, W) uint8
-    available_ns: int = 0   # when the frame is available to the camera node (0: when it arrives)
+    """One camera frame as a driver hands it to the camera node.
+
+    ``image`` is the (H, W) uint8 pixels; a frame may instead be given ``render``, a function that
+    makes them, called once when ``image`` is first read (the virtual bench's frames: the random
+    draws are made at exposure, the pixel copying left to whoever needs the pixels, e.g. the
+    bench service's frame publisher thread, off the control loop)."""
+
+    __slots__ = ("stamp_ns", "seq", "exposure_ns", "available_ns", "_image", "_render")
+
+    def __init__(self, stamp_ns: int, seq: int, exposure_ns: int, image: np.ndarray | None = None,
+                 available_ns: int = 0, *, render: Callable[[], np.ndarray] | None = None) -> None:
+        if (image is None) == (render is None):
+            raise ValueError("a RawFrame needs its image or a function that renders it (one of them)")
+        self.stamp_ns = stamp_ns          # mid-exposure (the driver's best estimate)
+        self.seq = seq
+        self.exposure_ns = exposure_ns
+        self.available_ns = available_ns  # when the frame is available to the camera node (0: when it arrives)
+        self._image = image
+        self._render = render
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            self._image, self._render = self._render(), None
+        return self._image
 
 
 def crop_origin(width: int, height: int, cx: float, cy: float, size: int) -> tuple[int, int]:

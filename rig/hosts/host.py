@@ -326,8 +326,9 @@ class ServiceHost:
             wake.set()
         return on_payload
 
-    def bulk(self, topic: str, data: bytes) -> None:
-        """Publish bulk data (frames) from a background thread (never stalls the tick)."""
+    def bulk(self, topic: str, data: bytes | Callable[[], bytes]) -> None:
+        """Publish bulk data (frames) from a background thread (never stalls the tick); ``data``
+        may be a function that makes the payload there (a frame rendered and encoded off the loop)."""
         if self._bulk is None:
             self._bulk = BackgroundPublisher(self.transport.put)
         self._bulk.put(topic, data)
@@ -524,7 +525,8 @@ class ServiceHost:
 
 class BackgroundPublisher:
     """Puts bulk payloads (frames) from its own thread, so that a slow subscriber (the recorder
-    compressing frames) back-pressures this thread and never the control tick. The queue is
+    compressing frames) back-pressures this thread and never the control tick; a payload given as
+    a function is made on that thread too. The queue is
     bounded: under sustained overload the oldest frame is dropped and counted (the recorder
     sees the gap in the sequence numbers)."""
 
@@ -536,7 +538,7 @@ class BackgroundPublisher:
         self._thread = threading.Thread(target=self._run, name="bulk-publisher", daemon=True)
         self._thread.start()
 
-    def put(self, topic: str, data: bytes) -> None:
+    def put(self, topic: str, data: bytes | Callable[[], bytes]) -> None:
         while True:
             try:
                 self._q.put_nowait((topic, data))
@@ -555,7 +557,7 @@ class BackgroundPublisher:
                 return
             topic, data = item
             try:
-                self._put(topic, data)
+                self._put(topic, data() if callable(data) else data)
             except Exception as exc:  # noqa: BLE001 - a failed put is logged, the thread carries on
                 log.warning("bulk put on %s failed: %s", topic, exc)
 

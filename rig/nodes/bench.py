@@ -224,12 +224,15 @@ class Bench:
                                        cx=cx, cy=cy, status=int(m.SpotStatus.OK), frame_seq=seq, available_ns=deliver)
             outs.append(Out(BORESIGHT.name, msg, deliver))
         else:
+            # The frame's random draws now, its pixels when first read (the camera node in-process,
+            # the frame publisher's thread in the bench service: off the gyro/drive round trip).
             if self.occluded:
-                image = self.camera.render_blank()
+                render = self.camera.plan_blank()
             else:
                 cx, cy = self.optics.to_px(ex, ey)
-                image = self.camera.render(cx, cy)
-            outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, image, available), deliver))
+                render = self.camera.plan(cx, cy)
+            outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, available_ns=available,
+                                                      render=render), deliver))
 
     def delivery_horizon(self, t_ns: int) -> int:
         """No frame not yet exposed at ``t_ns`` becomes available before this instant: the next

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -104,8 +105,16 @@ class SyntheticCamera:
 
     def render(self, cx: float, cy: float, peak: float | None = None) -> np.ndarray:
         """Full frame, shape (height, width), uint8, with the spot at (cx, cy)."""
+        return self.plan(cx, cy, peak)()
+
+    def plan(self, cx: float, cy: float, peak: float | None = None) -> Callable[[], np.ndarray]:
+        """:meth:`render`, with the pixels left for later: every random draw of the frame (the
+        noise-bank pick, the shot noise) and the spot patch are made now, so the random stream
+        is consumed exactly as by :meth:`render`; the returned function copies the background
+        and pastes the patch (the bulk of the work, ~0.5 ms for 640x480) whenever it is called,
+        giving the same frame. The virtual bench renders a frame off its control loop this way."""
         cfg = self.config
-        return self._render_window(cx, cy, 0, 0, cfg.width, cfg.height, self._peak(peak))
+        return self._plan_window(cx, cy, 0, 0, cfg.width, cfg.height, self._peak(peak))
 
     def render_roi(
         self, cx: float, cy: float, x0: int, y0: int, w: int, h: int, peak: float | None = None
@@ -127,9 +136,13 @@ class SyntheticCamera:
 
     def render_blank(self) -> np.ndarray:
         """Full frame of background and noise only."""
+        return self.plan_blank()()
+
+    def plan_blank(self) -> Callable[[], np.ndarray]:
+        """:meth:`render_blank` with the pixels left for later (see :meth:`plan`)."""
         cfg = self.config
-        out, _, _, _ = self._background(0, 0, cfg.width, cfg.height)
-        return out
+        k, oy, ox = self._pick()
+        return lambda: self._copy_background(k, oy, ox, 0, 0, cfg.width, cfg.height)
 
     # ------------------------------------------------------------ internals
 
@@ -146,28 +159,34 @@ class SyntheticCamera:
         np.clip(out, 0, self.config.saturation, out=out)
         return out.astype(np.uint8)
 
-    def _background(self, x0: int, y0: int, w: int, h: int) -> tuple[np.ndarray, int, int, int]:
-        """Copy of a window of a randomly chosen, randomly offset bank frame.
-
-        Returns (frame, bank index, row offset, column offset) so that the caller
-        can fetch the matching float values for the spot patch.
-        """
+    def _pick(self) -> tuple[int, int, int]:
+        """The bank frame and offset of the next frame: (bank index, row offset, column offset)."""
         # One draw per frame keeps the rng consumption (hence determinism) simple.
         pick = int(self._rng.integers(0, self.config.noise_bank_frames * _BANK_PAD * _BANK_PAD))
         k, rest = divmod(pick, _BANK_PAD * _BANK_PAD)
         oy, ox = divmod(rest, _BANK_PAD)
-        out = self._bank_u8[k, oy + y0 : oy + y0 + h, ox + x0 : ox + x0 + w].copy()  # C-contiguous
         self.frames_rendered += 1
-        return out, k, oy, ox
+        return k, oy, ox
+
+    def _copy_background(self, k: int, oy: int, ox: int, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        """Copy of a window of bank frame ``k`` at offset (oy, ox)."""
+        return self._bank_u8[k, oy + y0 : oy + y0 + h, ox + x0 : ox + x0 + w].copy()  # C-contiguous
 
     def _render_window(self, cx: float, cy: float, x0: int, y0: int, w: int, h: int, peak: float) -> np.ndarray:
+        return self._plan_window(cx, cy, x0, y0, w, h, peak)()
+
+    def _plan_window(self, cx: float, cy: float, x0: int, y0: int, w: int, h: int,
+                     peak: float) -> Callable[[], np.ndarray]:
         cx = float(cx)
         cy = float(cy)
         if not (math.isfinite(cx) and math.isfinite(cy)):
             raise ValueError(f"spot position must be finite, got ({cx}, {cy})")
-        out, k, oy, ox = self._background(x0, y0, w, h)
+        k, oy, ox = self._pick()
+
+        def background() -> np.ndarray:
+            return self._copy_background(k, oy, ox, x0, y0, w, h)
         if peak <= 0:
-            return out
+            return background
         # Patch in full-frame pixel indices, intersected with the window; a spot
         # partly or fully off the window just gets clipped or skipped.
         half = self._half
@@ -176,7 +195,7 @@ class SyntheticCamera:
         py0 = max(int(math.floor(cy)) - half, y0)
         py1 = min(int(math.floor(cy)) + half + 2, y0 + h)
         if px0 >= px1 or py0 >= py1:
-            return out
+            return background
         # Separable Gaussian: two 1-D exponentials and an outer product.
         gx = np.exp(-((np.arange(px0, px1, dtype=np.float64) - cx) ** 2) * self._inv_two_var)
         gy = np.exp(-((np.arange(py0, py1, dtype=np.float64) - cy) ** 2) * self._inv_two_var)
@@ -184,6 +203,10 @@ class SyntheticCamera:
         if self.config.shot_noise:
             gain = self.config.gain_e_per_dn
             spot = self._rng.poisson(spot * gain) / gain
-        patch = self._bank_f[k, oy + py0 : oy + py1, ox + px0 : ox + px1] + spot
-        out[py0 - y0 : py1 - y0, px0 - x0 : px1 - x0] = self._quantise(patch)
-        return out
+        patch = self._quantise(self._bank_f[k, oy + py0 : oy + py1, ox + px0 : ox + px1] + spot)
+
+        def frame() -> np.ndarray:
+            out = background()
+            out[py0 - y0 : py1 - y0, px0 - x0 : px1 - x0] = patch
+            return out
+        return frame
