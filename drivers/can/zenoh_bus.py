@@ -48,7 +48,9 @@ flags: bit0 extended id, bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 
 Receiving: ``recv(timeout)`` reads the bus's queue (no thread of its own; an idle bus costs no
 CPU). :meth:`ZenohCanBus.set_listener` (a sensor-triggered service) hands each frame to a
 callback on Zenoh's own receive thread instead: no queue, and the caller's thread is woken by the
-callback, one thread handoff sooner.
+callback, one thread handoff sooner. :meth:`ZenohCanBus.fifo_wake` (a loop paced by one id: the
+lockstep's gyro/drive round trip) hands that id's frames to the waiting thread itself, through a
+Zenoh FIFO channel, without Python on Zenoh's thread at all (:class:`FifoWake`).
 """
 
 from __future__ import annotations
