@@ -526,9 +526,8 @@ class ServiceHost:
 class BackgroundPublisher:
     """Puts bulk payloads (frames) from its own thread, so that a slow subscriber (the recorder
     compressing frames) back-pressures this thread and never the control tick; a payload given as
-    a function is made on that thread too. The queue is
-    bounded: under sustained overload the oldest frame is dropped and counted (the recorder
-    sees the gap in the sequence numbers)."""
+    a function is made on that thread too. The queue is bounded: under sustained overload the
+    oldest frame is dropped and counted (the recorder sees the gap in the sequence numbers)."""
 
     def __init__(self, put: Callable[[str, bytes], None], size: int = 128) -> None:
         # 128 frames = 2.5 s at 50 Hz (~40 MB of 640x480): rides out the recorder's stalls on a busy VM.
