@@ -26,6 +26,8 @@ import json
 import tempfile
 from pathlib import Path
 
+import psutil   # installed with dask's distributed
+
 from rig.core.config import LOCKSTEPS, load_config
 from rig.hosts.distributed import distributed_defaults, run_distributed
 from rig.logs.mcap import read_messages
@@ -36,15 +38,6 @@ HOPS = [("gyro, bench -> servo", "servo", "link/gyro"), ("drive, servo -> bench"
         ("setpoints, target -> bench", "bench", "link/target"), ("frames, bench -> camera", "camera", "link/frame"),
         ("boresight, camera -> controller", "controller", "camera/boresight"),
         ("commands, controller -> servo", "servo", "controller/velocity_cmd")]
-
-
-def _cpu_times() -> list[int] | None:
-    """The machine's CPU time by kind (/proc/stat, Linux), or None elsewhere."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(v) for v in f.readline().split()[1:9]]
-    except (OSError, ValueError):
-        return None
 
 
 def main() -> None:
@@ -64,9 +57,9 @@ def main() -> None:
     cfg = distributed_defaults(cfg, quiet=True)
     prep = prepare(cfg)
     with tempfile.TemporaryDirectory() as tmp:
-        before = _cpu_times()
+        before = psutil.cpu_times()
         res = run_distributed(prep, Path(tmp) / "bench.mcap", log_dir=Path(tmp) / "logs")
-        machine = _cpu_times()
+        machine = psutil.cpu_times()
         log = read_messages(res.out)
     last = {}
     for st in log.messages.get("rig/status", []):
@@ -85,12 +78,13 @@ def main() -> None:
     print("CPU per service during the run [s] (process time; the run had "
           f"{wall:.1f} s of wall time on 2 cores): "
           + ", ".join(f"{k} {v[1].get('cpu_s', 0):.1f}" for k, v in sorted(last.items())))
-    if before is not None and machine is not None:
-        d = [b - a for a, b in zip(before, machine)]
-        total = sum(d) or 1
-        # user nice system idle iowait irq softirq steal: steal is CPU the VM's host took away
-        print(f"the machine over the whole run: {100 * (d[0] + d[1]) / total:.0f} % user, {100 * d[2] / total:.0f} % "
-              f"system, {100 * d[3] / total:.0f} % idle, {100 * d[7] / total:.0f} % stolen by the VM's host")
+    # (guest time is counted in user time already)
+    d = {k: getattr(machine, k) - getattr(before, k) for k in machine._fields if not k.startswith("guest")}
+    share = {k: 100 * v / (sum(d.values()) or 1) for k, v in d.items()}
+    # steal (Linux): CPU time the VM's host took away from this machine
+    print(f"the machine over the whole run: {share['user'] + share.get('nice', 0):.0f} % user, "
+          f"{share['system']:.0f} % system, {share['idle']:.0f} % idle, "
+          f"{share.get('steal', 0):.0f} % stolen by the VM's host")
     bench = last.get("bench", (None, {}))[1]
     if "servo_hold_ms" in bench:
         print(f"bench clock held {bench['servo_hold_ms'] / 1e3:.1f} s for the servo's answers, "

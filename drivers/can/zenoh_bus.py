@@ -363,7 +363,7 @@ class ZenohCanBus(can.BusABC):
         self._exact_filters = bool(exact)
         keys = sorted(set(exact)) if exact else [f"{self.key}/*"]
         # An id a FifoWake receives is not subscribed twice (it would be delivered twice).
-        keys = [k for k in keys if k not in getattr(self, "_fifo_keys", ())]
+        keys = [k for k in keys if k not in self._fifo_keys]
         on_sample = _sample_handler(weakref.ref(self))
         with self._sub_lock:
             old = self._subs
@@ -504,8 +504,8 @@ class ZenohCanBus(can.BusABC):
         return wake
 
     def _deliver(self, payload: bytes, dispatch: Callable[[can.Message], None]) -> None:
-        """A frame that came through a FifoWake: parsed and counted like any other, on the
-        waiting thread."""
+        """A frame to ``dispatch`` (the listener on Zenoh's thread, or a FifoWake's on the waiting
+        thread), parsed, filtered and counted."""
         msg = self._parse(payload)
         if msg is not None and self._matches_filters(msg):
             self.received += 1
@@ -537,10 +537,7 @@ class ZenohCanBus(can.BusABC):
                     continue
             return
         try:
-            msg = self._parse(payload)
-            if msg is not None and self._matches_filters(msg):
-                self.received += 1
-                listener(msg)
+            self._deliver(payload, listener)
         except Exception:  # noqa: BLE001 - Zenoh's thread must never see an exception
             log.exception("listener of %s failed", self.channel_info)
 
