@@ -210,14 +210,24 @@ def test_a_killed_servo_or_target_aborts_the_trial_naming_it_and_a_killed_servo_
     if service == "servo":
         # The motor driver's own watchdog: no valid drive frame for 10 ms -> coils off. The servo's
         # last frames are those it sent before the SIGKILL reached it (the runner decides on the
-        # rig's time it has seen, a few ms behind the bench's); its log loses the partial 20 ms block.
+        # rig's time it has seen, a few ms behind the bench's). The bench's truth shows the last
+        # new drive it applied: the drive changes at every cycle of a tracking servo, then holds;
+        # a repeat of the last frame (answering a gyro frame the bench sent again) may come a
+        # cycle or two later with the same value, hence 20 ms, not 10 ms and a tick. (The servo's
+        # log is no reference: SIGKILL loses its partial 20 ms block and whatever Zenoh still held
+        # to send, a block or two on a busy machine.)
         driving = (truth["drive_x"] != 0.0) | (truth["drive_y"] != 0.0)
         assert driving[truth.t < killed_at].any()
         cut = min(f.header.stamp_ns * 1e-9 for f in log.messages["rig/faults"]
                   if f.header.source == "bench" and f.code == "drive_watchdog" and f.severity == m.Severity.ERROR)
         assert not driving[truth.t > cut + 0.0011].any()                # zero from the cut on
-        last_frame = concat_blocks(log.messages["servo/motor"]).t[-1]
-        assert killed_at <= cut <= last_frame + 0.010 + 0.020 + 0.002    # 10 ms after its last frame
+        before = truth.t < cut
+        changed = np.flatnonzero(np.diff(truth["drive_x"][before]) != 0.0)
+        last_applied = truth.t[before][changed[-1] + 1]
+        logged = concat_blocks(log.messages["servo/motor"]).t[-1]
+        seen = f"killed at {killed_at}, last drive frame applied at {last_applied}, cut at {cut}, last logged {logged}"
+        assert killed_at <= cut <= last_applied + 0.020, seen           # within 20 ms of its last frame
+        assert logged <= last_applied + 0.0011, seen
 
 
 def test_a_rig_stuck_with_every_service_alive_ends_the_trial_at_the_hold_limit_naming_what_the_bench_waits_for(
