@@ -180,6 +180,9 @@ def test_a_campaign_on_a_separate_scheduler_and_two_workers_matches_a_local_run(
 
 
 def test_ctrl_c_stops_the_campaign_closes_the_cluster_and_removes_partial_logs(tmp_path):
+    # Trials long enough (6 x 60 s on 2 workers: a minute at the least) that the campaign is still
+    # running when the Ctrl-C comes, however long a busy machine keeps this test from sending it:
+    # with 8 s trials a loaded CI run once saw the whole campaign finish first (exit 0).
     src = tmp_path / "long.toml"
     src.write_text(textwrap.dedent("""
         [base]
@@ -189,7 +192,7 @@ def test_ctrl_c_stops_the_campaign_closes_the_cluster_and_removes_partial_logs(t
         [[group]]
         name = "long"
         controllers = ["dccc"]
-        waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, axes = "x", duration_s = 8}]
+        waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, axes = "x", duration_s = 60}]
         seeds = [1, 2, 3, 4, 5, 6]
         """))
     out = tmp_path / "out"
@@ -201,8 +204,8 @@ def test_ctrl_c_stops_the_campaign_closes_the_cluster_and_removes_partial_logs(t
         workers = [p for p in session_pids(proc.pid) if p != proc.pid]
         assert workers, "the local cluster's worker processes"
         os.killpg(proc.pid, signal.SIGINT)           # what Ctrl-C in a terminal does
-        _, err = proc.communicate(timeout=180)
-        assert proc.returncode == 130, err
+        out_text, err = proc.communicate(timeout=180)
+        assert proc.returncode == 130, err + out_text
         assert "rig: interrupted" in err and "Traceback" not in err, err
         assert wait_until(lambda: not session_pids(proc.pid), 60), "worker processes outlived the campaign"
         assert not list(out.glob("*.part"))
