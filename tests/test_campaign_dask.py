@@ -180,9 +180,6 @@ def test_a_campaign_on_a_separate_scheduler_and_two_workers_matches_a_local_run(
 
 
 def test_ctrl_c_stops_the_campaign_closes_the_cluster_and_removes_partial_logs(tmp_path):
-    # Trials long enough (6 x 60 s on 2 workers: a minute at the least) that the campaign is still
-    # running when the Ctrl-C comes, however long a busy machine keeps this test from sending it:
-    # with 8 s trials a loaded CI run once saw the whole campaign finish first (exit 0).
     src = tmp_path / "long.toml"
     src.write_text(textwrap.dedent("""
         [base]
@@ -192,12 +189,16 @@ def test_ctrl_c_stops_the_campaign_closes_the_cluster_and_removes_partial_logs(t
         [[group]]
         name = "long"
         controllers = ["dccc"]
-        waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, axes = "x", duration_s = 60}]
+        waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, axes = "x", duration_s = 8}]
         seeds = [1, 2, 3, 4, 5, 6]
         """))
     out = tmp_path / "out"
+    # As from a terminal: SIGINT at its default, so Python turns it into KeyboardInterrupt. A test
+    # run started in the background of a script (`./.ci/run &`) has SIGINT ignored, and a process
+    # inherits that: the campaign would then rightly ignore the Ctrl-C, as a background job does.
     proc = subprocess.Popen([*RIG, "campaign", str(src), "-o", str(out), "--workers", "2", "--dashboard", "off"],
-                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert wait_until(lambda: glob.glob(str(out / "*.mcap.part")) or proc.poll() is not None, 300)
         assert proc.poll() is None, proc.communicate()
