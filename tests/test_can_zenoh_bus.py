@@ -525,6 +525,11 @@ def test_a_fifo_wake_waits_like_an_event_set_ends_it_and_a_timeout_ends_it_no_so
     assert time.monotonic() - t0 < 5.0
     wake.clear()
     assert not wake.is_set()
+    # The alarm sleeps towards the 30 s deadline of the wait set() ended: a shorter timeout now is
+    # kept all the same (the alarm is told of the earlier deadline), and not before it is due.
+    t0 = time.monotonic()
+    wake.wait(0.2)
+    assert 0.2 <= time.monotonic() - t0 < 20.0
 
 
 def test_no_fifo_wake_where_the_frames_would_also_come_the_other_way(pair) -> None:

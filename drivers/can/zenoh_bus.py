@@ -482,8 +482,7 @@ class ZenohCanBus(can.BusABC):
             is_rx=True,
         )
 
-    def fifo_wake(self, arbitration_id: int, dispatch: Callable[[can.Message], None],
-                  alarm_s: float = 0.005) -> FifoWake | None:
+    def fifo_wake(self, arbitration_id: int, dispatch: Callable[[can.Message], None]) -> FifoWake | None:
         """Receive ``arbitration_id`` through a Zenoh FIFO channel that the caller's own thread
         waits on (:class:`FifoWake`), instead of a callback on Zenoh's receive thread; None when
         the bus's filters are not exact ids (the id would also arrive the other way).
@@ -499,7 +498,7 @@ class ZenohCanBus(can.BusABC):
         with self._sub_lock:
             self._fifo_keys.add(key)
         self._apply_filters(self.filters)
-        wake = FifoWake(self, key, dispatch, alarm_s)
+        wake = FifoWake(self, key, dispatch)
         self._wakes.append(wake)
         return wake
 
@@ -601,6 +600,9 @@ class ZenohCanBus(can.BusABC):
         return out
 
 
+ALARM_SLACK_S = 0.001      # FifoWake: how late a timeout may end a wait (the alarm is not told of less)
+
+
 class FifoWake:
     """What a service loop waits on when one CAN id paces it (:meth:`ZenohCanBus.fifo_wake`):
     a ``threading.Event`` look-alike (``set``, ``is_set``, ``clear``, ``wait``) whose ``wait``
@@ -614,25 +616,30 @@ class FifoWake:
       lands in the same channel and ends the wait. Only the first ``set()`` after a ``clear()``
       puts one, so the channel never fills with them.
     * Zenoh's channel has no receive with a timeout, so a timeout is kept by an alarm thread that
-      looks every ``alarm_s`` (5 ms) and does what ``set()`` does once the deadline has passed: a
-      wait lasts at most its timeout plus ``alarm_s`` (the host's idle wake-ups, 50 ms apart in
-      exact lockstep, are that much later; nothing waits on them for correctness).
-    * A signal's Python handler runs once the wait ends (at the latest at the next alarm).
+      sleeps until the deadline and then does what ``set()`` does. A wait tells it only a deadline
+      earlier than the one it sleeps towards (by more than ``ALARM_SLACK_S``, so a timeout ends a
+      wait up to 1 ms late): a loop whose waits share one deadline (the host's idle wake-ups, 50 ms
+      apart in exact lockstep) wakes it about twice per deadline, where it used to look every
+      5 ms and take the GIL from the loop to do so. An alarm that fires as a wait ends by itself
+      ends the next wait at once: a spurious wake-up, which the host's loop takes (it looks at
+      the clock after every wait).
+    * A signal's Python handler runs once the wait ends (at the latest at its timeout).
     """
 
-    def __init__(self, bus: ZenohCanBus, key: str, dispatch: Callable[[can.Message], None], alarm_s: float) -> None:
+    def __init__(self, bus: ZenohCanBus, key: str, dispatch: Callable[[can.Message], None]) -> None:
         self._bus = bus
         self._dispatch = dispatch
         self._flag = False
-        self._deadline: float | None = None
-        self._closed = threading.Event()
+        self._deadline: float | None = None     # of the wait in progress (monotonic s)
+        self._alarm_at: float | None = None     # what the alarm thread sleeps towards (None: no deadline)
+        self._alarm_cv = threading.Condition()
+        self._closed = False
         # Frames wait here while the loop works; a full channel holds Zenoh's thread (back-pressure).
         self._sub = bus._session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024),
                                                     allowed_origin=zenoh.Locality.ANY)
         self._poke = bus._session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL,
                                                     congestion_control=zenoh.CongestionControl.BLOCK,
                                                     reliability=zenoh.Reliability.RELIABLE)
-        self._alarm_s = alarm_s
         self._alarm = threading.Thread(target=self._watch, name="can-fifo-alarm", daemon=True)
         self._alarm.start()
 
@@ -649,8 +656,15 @@ class FifoWake:
 
     def wait(self, timeout: float | None = None) -> bool:
         sub = self._sub
-        if not self._flag and not self._closed.is_set():
-            self._deadline = None if timeout is None else time.monotonic() + timeout
+        if not self._flag and not self._closed:
+            if timeout is None:
+                self._deadline = None
+            else:
+                deadline = time.monotonic() + timeout
+                with self._alarm_cv:               # (the alarm sleeps, or is about to, towards _alarm_at)
+                    self._deadline = deadline
+                    if self._alarm_at is None or deadline < self._alarm_at - ALARM_SLACK_S:
+                        self._alarm_cv.notify()    # an earlier deadline: it sleeps towards this one
             try:
                 self._take(sub.recv())
             except zenoh.ZError:
@@ -676,12 +690,19 @@ class FifoWake:
             pass                           # closing
 
     def _watch(self) -> None:
-        while not self._closed.wait(self._alarm_s):
-            deadline = self._deadline
-            if deadline is not None and time.monotonic() >= deadline:
-                self._deadline = None
-                self._wake()
+        with self._alarm_cv:
+            while not self._closed:
+                deadline = self._deadline
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    self._deadline = None
+                    self._wake()
+                    deadline = None
+                self._alarm_at = deadline
+                self._alarm_cv.wait(None if deadline is None else deadline - now)
 
     def close(self) -> None:
-        self._closed.set()
+        with self._alarm_cv:
+            self._closed = True
+            self._alarm_cv.notify()
         self._wake()
