@@ -280,8 +280,7 @@ class ServiceHost:
         # A link whose input paces the loop may give it something better to wait on than the
         # Event (the round trip's CAN frame, received on this thread): before anything holds the Event.
         for link in self.links.values():
-            waker = getattr(link, "waker", None)
-            w = waker() if waker is not None else None
+            w = link.waker()
             if w is not None:
                 self.wake = w
                 break

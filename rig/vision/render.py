@@ -132,7 +132,7 @@ class SyntheticCamera:
             raise ValueError(
                 f"ROI (x0={x0}, y0={y0}, w={w}, h={h}) is empty or off the {cfg.width}x{cfg.height} sensor"
             )
-        return self._render_window(cx, cy, int(x0), int(y0), int(w), int(h), self._peak(peak))
+        return self._plan_window(cx, cy, int(x0), int(y0), int(w), int(h), self._peak(peak))()
 
     def render_blank(self) -> np.ndarray:
         """Full frame of background and noise only."""
@@ -171,9 +171,6 @@ class SyntheticCamera:
     def _copy_background(self, k: int, oy: int, ox: int, x0: int, y0: int, w: int, h: int) -> np.ndarray:
         """Copy of a window of bank frame ``k`` at offset (oy, ox)."""
         return self._bank_u8[k, oy + y0 : oy + y0 + h, ox + x0 : ox + x0 + w].copy()  # C-contiguous
-
-    def _render_window(self, cx: float, cy: float, x0: int, y0: int, w: int, h: int, peak: float) -> np.ndarray:
-        return self._plan_window(cx, cy, x0, y0, w, h, peak)()
 
     def _plan_window(self, cx: float, cy: float, x0: int, y0: int, w: int, h: int,
                      peak: float) -> Callable[[], np.ndarray]:
