@@ -16,6 +16,7 @@ import shutil
 
 import pytest
 
+import rig.runners.trial as trial_runner
 from rig.cli.main import main
 from rig.logs.mcap import McapRecorder, read_messages
 from rig.runners.trial import prepare, run_trial
@@ -36,13 +37,20 @@ def base_cfg(**over):
                      waveform={"name": "sine", "params": {"amplitude": "1mrad", "freq": "2"}}, **over)
 
 
+# The logs' log times start at the trial's wall-clock start, which changes every compressed
+# chunk's bytes: pinned, so that the fuzz damages the same bytes on every machine and every run.
+WALL_START_NS = 1_797_831_505_960_731_254
+
+
 @pytest.fixture(scope="module")
 def originals(tmp_path_factory):
     d = tmp_path_factory.mktemp("orig")
     out = []
-    for name, cfg in (("dccc", base_cfg()), ("sp", base_cfg(controller={"kind": "sp"}))):
-        run_trial(prepare(cfg), d / f"{name}.mcap")
-        out.append((d / f"{name}.mcap").read_bytes())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trial_runner.time, "time_ns", lambda: WALL_START_NS)
+        for name, cfg in (("dccc", base_cfg()), ("sp", base_cfg(controller={"kind": "sp"}))):
+            run_trial(prepare(cfg), d / f"{name}.mcap")
+            out.append((d / f"{name}.mcap").read_bytes())
     return out
 
 
@@ -233,3 +241,63 @@ def test_a_log_whose_writes_fail_is_sealed_readable_and_says_where_it_ends(tmp_p
     assert [e.header.seq for e in log.messages["servo/estop"]] == list(range(n))
     assert "File too large" in log.warning and re.search(r"at least \d+ messages after log time [\d.]+ s were not "
                                                          r"written", log.warning), log.warning
+
+
+def records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, end) of every top-level record of an intact MCAP, in file order."""
+    import struct
+
+    out, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        op, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        out.append((pos, op, pos + 9 + length))
+        pos += 9 + length
+    return out
+
+
+def test_a_damaged_metadata_record_costs_no_messages_and_the_lost_chunk_after_it_keeps_its_span(originals, tmp_path):
+    """The fuzz's case d106 on one machine: a bit flip inside the trial's metadata record (its
+    framing intact) and the first chunk damaged too. The metadata record is named, with no
+    message lost; the chunk's loss is counted and has its span."""
+    from mcap.opcode import Opcode
+
+    data = bytearray(originals[0])
+    recs = records(bytes(data))
+    md = [r for r in recs if r[1] == Opcode.METADATA and r[2] - r[0] > 1000][0]    # the trial's config
+    chunk = [r for r in recs if r[1] == Opcode.CHUNK][0]
+    data[md[0] + 9 + 3] ^= 0x40          # its name's length, now past its end: the record does not parse
+    data[chunk[2] - 100] ^= 0x01         # compressed bytes: the chunk's CRC fails
+    p = tmp_path / "d.mcap"
+    p.write_bytes(bytes(data))
+    log = read_messages(p)
+    parts = log.warning.split("; ")
+    assert any(f"damaged metadata record at bytes {md[0]}-{md[2]}" in x and "no messages lost" in x for x in parts), parts
+    lost = [x for x in parts if re.search(r"\d+ messages? lost", x)]
+    assert lost and all(SPAN.search(x) for x in lost), parts
+    assert "trial" not in log.metadata
+
+
+def test_a_lost_chunk_whose_index_is_damaged_is_counted_from_the_statistics(originals, tmp_path):
+    """A chunk lost and one of its message indexes damaged: the indexes that survive undercount
+    it, and the file's statistics give the rest to that chunk (not to an uncounted remainder)."""
+    import io
+
+    from mcap.opcode import Opcode
+    from mcap.reader import make_reader
+
+    data = bytearray(originals[0])
+    recs = records(bytes(data))
+    i = [k for k, r in enumerate(recs) if r[1] == Opcode.CHUNK][1]
+    chunk, index = recs[i], recs[i + 1]
+    assert index[1] == Opcode.MESSAGE_INDEX
+    data[chunk[2] - 100] ^= 0x01
+    data[index[0] + 9 + 2:index[0] + 9 + 6] = b"\xff\xff\xff\x7f"   # its records' length: past its end
+    p = tmp_path / "d.mcap"
+    p.write_bytes(bytes(data))
+    log = read_messages(p)
+    parts = log.warning.split("; ")
+    assert any("damaged message index record" in x for x in parts), parts
+    counted = sum(int(n) for n in re.findall(r"(\d+) messages? lost", log.warning))
+    total = make_reader(io.BytesIO(originals[0])).get_summary().statistics.message_count
+    assert counted + log.on_disk == total, (counted, log.on_disk, total, parts)
+    assert not any("beyond those read" in x for x in parts), parts

@@ -418,12 +418,18 @@ def _account(report: ScanReport) -> None:
     stats = report.statistics
     if stats is None:
         return
-    unknown = [loss for loss in report.losses if loss.messages is None]
+    unknown = [loss for loss in report.losses if loss.messages is None or loss.index_damaged]
     left = stats.message_count - report.read_messages - sum(loss.messages or 0 for loss in report.losses)
     if len(unknown) == 1 and left >= 0:
-        unknown[0].messages = left
+        unknown[0].messages = (unknown[0].messages or 0) + left
     elif unknown and left >= 0:
         unknown[-1].what += f" (together with the other unreadable bytes: {left} messages, per the file's statistics)"
+    elif left > 0 and report.losses:
+        # Every loss counted, yet the statistics count more: they were in the damaged stretches.
+        starts = [loss.start_ns for loss in report.losses if loss.start_ns is not None]
+        ends = [loss.end_ns for loss in report.losses if loss.end_ns is not None]
+        report.losses.append(Loss("messages the file's statistics count beyond those read and those named lost",
+                                  left, min(starts) if starts else None, max(ends) if ends else None))
 
 
 def _describe(loss: Loss, out: LogContents) -> str:

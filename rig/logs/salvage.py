@@ -34,6 +34,9 @@ _KNOWN = frozenset(int(op) for op in Opcode)
 MAX_RECORD = 1 << 30
 # Records that can restart the walk after damage, checked strictly (a chunk only with its CRC).
 _RESYNC = (Opcode.CHUNK, Opcode.MESSAGE_INDEX, Opcode.METADATA, Opcode.DATA_END, Opcode.FOOTER)
+# Records that hold no messages: one of them damaged in itself costs none (a lost schema or
+# channel costs its messages, which are counted where they are read: orphans in log_records).
+_NO_MESSAGES = frozenset(int(op) for op in Opcode if op not in (Opcode.CHUNK, Opcode.MESSAGE))
 
 
 @dataclass
@@ -46,6 +49,7 @@ class Loss:
     end_ns: int | None = None
     indexed: bool = False           # count and span from the lost chunk's own message indexes
     from_header: bool = False       # the span is the lost chunk's header's (replaced by its indexes)
+    index_damaged: bool = False     # one of those indexes was itself unreadable: the count is short
 
 
 @dataclass
@@ -303,11 +307,17 @@ def _walk(buf: _Bytes, report: ScanReport) -> Iterator[tuple[str, object]]:
             pos = end
             continue
         nxt = _resync(buf, pos + 1)
+        if fr is not None and nxt == fr[1] and fr[0] in _NO_MESSAGES:
+            # The damage is confined to one record that holds no messages: name it, lose nothing.
+            report.losses.append(_damaged_record(fr[0], pos, nxt))
+            if fr[0] == Opcode.MESSAGE_INDEX and after_lost and lost is not None:
+                lost.index_damaged = True
+            pos = nxt
+            continue
         what = (f"file ends inside a record at byte {pos} of {n} (truncated, or its writer stopped)"
                 if nxt >= n else f"bytes {pos}-{nxt} unreadable")
         before = [x for x in (report.last_ns, report.losses[-1].end_ns if report.losses else None) if x is not None]
-        lost = Loss(what, start_ns=max(before) if before else None)
-        report.losses.append(lost)
+        lost = _add_loss(report, Loss(what, start_ns=max(before) if before else None))
         if nxt >= n:
             _torn_chunk_start(buf, pos, lost)
         after_lost = True
@@ -367,10 +377,30 @@ def _lose(report: ScanReport, what: str, chunk: Chunk, previous_ns: int | None) 
     # The header's times are trusted only when they make sense beside what was read before.
     span_ok = chunk.message_start_time <= chunk.message_end_time and (
         previous_ns is None or chunk.message_start_time >= previous_ns - 60_000_000_000)
-    loss = Loss(what, start_ns=chunk.message_start_time if span_ok else previous_ns,
-                end_ns=chunk.message_end_time if span_ok else None, from_header=span_ok)
+    return _add_loss(report, Loss(what, start_ns=chunk.message_start_time if span_ok else previous_ns,
+                                  end_ns=chunk.message_end_time if span_ok else None, from_header=span_ok))
+
+
+def _add_loss(report: ScanReport, loss: Loss) -> Loss:
+    """Record ``loss``; an earlier loss whose end is unknown ended before this one began (the
+    writer puts chunks in log-time order), as it would before the next intact chunk."""
+    if loss.start_ns is not None:
+        for earlier in report.losses:
+            if earlier.end_ns is None and earlier.messages != 0 and (
+                    earlier.start_ns is None or earlier.start_ns <= loss.start_ns):
+                earlier.end_ns = loss.start_ns
     report.losses.append(loss)
     return loss
+
+
+def _damaged_record(op: int, pos: int, end: int) -> Loss:
+    name = Opcode(op).name.lower().replace("_", " ")
+    what = f"a damaged {name} record at bytes {pos}-{end}"
+    if op == Opcode.METADATA:
+        what += " (the trial's metadata may be incomplete)"
+    elif op == Opcode.MESSAGE_INDEX:
+        what += " (an index only)"
+    return Loss(what, 0)
 
 
 def _count(loss: Loss, idx: MessageIndex) -> None:
