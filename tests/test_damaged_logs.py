@@ -301,3 +301,30 @@ def test_a_lost_chunk_whose_index_is_damaged_is_counted_from_the_statistics(orig
     total = make_reader(io.BytesIO(originals[0])).get_summary().statistics.message_count
     assert counted + log.on_disk == total, (counted, log.on_disk, total, parts)
     assert not any("beyond those read" in x for x in parts), parts
+
+
+def test_a_loss_whose_own_records_give_no_end_ends_where_the_next_loss_begins(originals, tmp_path):
+    """A chunk lost with nothing of its own to date it by (its header's times impossible, its
+    message indexes wiped), then the next chunk lost too: the first loss ends where the second,
+    whose header is intact, begins (as it would end at the next intact chunk)."""
+    import struct
+
+    from mcap.opcode import Opcode
+
+    data = bytearray(originals[0])
+    recs = records(bytes(data))
+    chunks = [k for k, r in enumerate(recs) if r[1] == Opcode.CHUNK]
+    first, second = recs[chunks[1]], recs[chunks[2]]
+    struct.pack_into("<Q", data, first[0] + 9, 2 ** 64 - 1)      # message_start_time after its end
+    data[first[2] - 100] ^= 0x01                                  # and its CRC fails
+    indexes_end = recs[chunks[1] + 1:chunks[2]][-1][2]
+    data[first[2]:indexes_end] = bytes(indexes_end - first[2])     # its message indexes wiped
+    data[second[2] - 100] ^= 0x01
+    second_start = struct.unpack_from("<Q", data, second[0] + 9)[0]
+    p = tmp_path / "d.mcap"
+    p.write_bytes(bytes(data))
+    log = read_messages(p)
+    origin = log.origin_ns + log.log_time_offset_ns
+    parts = log.warning.split("; ")
+    lost_first = [x for x in parts if f"chunk at byte {first[0]}" in x]
+    assert lost_first and f"-{(second_start - origin) * 1e-9:.3f} s" in lost_first[0], parts

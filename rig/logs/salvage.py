@@ -273,14 +273,14 @@ def _walk(buf: _Bytes, report: ScanReport) -> Iterator[tuple[str, object]]:
                         after_lost = True
                     else:
                         first = _first_time(records)
-                        if lost is not None and lost.end_ns is None and first is not None:
-                            lost.end_ns = first      # the damage ended before this chunk began
+                        if first is not None:
+                            _end_open_losses(report, first)
                         yield from _chunk_records(records, report)
                         after_lost = False
                 elif op == Opcode.MESSAGE_INDEX:
                     idx = _message_index(body)
                     if after_lost and lost is not None:
-                        _count(lost, idx)
+                        _count(report, lost, idx)
                 elif op == Opcode.METADATA:
                     md = Metadata.read(_stream(body))
                     if md.name == "log_end":
@@ -317,7 +317,8 @@ def _walk(buf: _Bytes, report: ScanReport) -> Iterator[tuple[str, object]]:
         what = (f"file ends inside a record at byte {pos} of {n} (truncated, or its writer stopped)"
                 if nxt >= n else f"bytes {pos}-{nxt} unreadable")
         before = [x for x in (report.last_ns, report.losses[-1].end_ns if report.losses else None) if x is not None]
-        lost = _add_loss(report, Loss(what, start_ns=max(before) if before else None))
+        lost = Loss(what, start_ns=max(before) if before else None)
+        report.losses.append(lost)
         if nxt >= n:
             _torn_chunk_start(buf, pos, lost)
         after_lost = True
@@ -377,20 +378,21 @@ def _lose(report: ScanReport, what: str, chunk: Chunk, previous_ns: int | None) 
     # The header's times are trusted only when they make sense beside what was read before.
     span_ok = chunk.message_start_time <= chunk.message_end_time and (
         previous_ns is None or chunk.message_start_time >= previous_ns - 60_000_000_000)
-    return _add_loss(report, Loss(what, start_ns=chunk.message_start_time if span_ok else previous_ns,
-                                  end_ns=chunk.message_end_time if span_ok else None, from_header=span_ok))
-
-
-def _add_loss(report: ScanReport, loss: Loss) -> Loss:
-    """Record ``loss``; an earlier loss whose end is unknown ended before this one began (the
-    writer puts chunks in log-time order), as it would before the next intact chunk."""
-    if loss.start_ns is not None:
-        for earlier in report.losses:
-            if earlier.end_ns is None and earlier.messages != 0 and (
-                    earlier.start_ns is None or earlier.start_ns <= loss.start_ns):
-                earlier.end_ns = loss.start_ns
+    if span_ok:
+        _end_open_losses(report, chunk.message_start_time)
+    loss = Loss(what, start_ns=chunk.message_start_time if span_ok else previous_ns,
+                end_ns=chunk.message_end_time if span_ok else None, from_header=span_ok)
     report.losses.append(loss)
     return loss
+
+
+def _end_open_losses(report: ScanReport, t_ns: int) -> None:
+    """A later chunk's messages begin at ``t_ns`` (read, or from its own header or index): the
+    earlier losses whose end nothing of their own gave ended there (the writer puts chunks in
+    log-time order, so their messages came before)."""
+    for loss in report.losses:
+        if loss.end_ns is None and loss.messages != 0 and (loss.start_ns is None or loss.start_ns <= t_ns):
+            loss.end_ns = t_ns
 
 
 def _damaged_record(op: int, pos: int, end: int) -> Loss:
@@ -403,11 +405,13 @@ def _damaged_record(op: int, pos: int, end: int) -> Loss:
     return Loss(what, 0)
 
 
-def _count(loss: Loss, idx: MessageIndex) -> None:
+def _count(report: ScanReport, loss: Loss, idx: MessageIndex) -> None:
     """A message index of a lost chunk: how many messages it held, and when (better than the
     chunk header's guess, which it replaces)."""
     times = [t for t, _ in idx.records]
     if not loss.indexed:
+        if not loss.from_header:      # the first date this stretch gives of its own
+            _end_open_losses(report, min(times))
         loss.indexed, loss.messages = True, 0
         if loss.from_header or loss.start_ns is None:
             loss.start_ns, loss.end_ns = min(times), max(times)
