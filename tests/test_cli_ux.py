@@ -192,6 +192,12 @@ def test_info_of_a_missing_file_is_exit_2(tmp_path):
     assert r.returncode == 2 and "no such file" in one_error_line(r.stderr).lower()
 
 
+@pytest.mark.parametrize("argv", [["info"], ["resim", "--open-loop"]])
+def test_a_directory_given_as_a_trial_log_is_named_a_directory_in_one_line(tmp_path, argv):
+    r = rig(*argv, str(tmp_path))
+    assert r.returncode == 2 and "is a directory, not a trial log" in one_error_line(r.stderr)
+
+
 # ----------------------------------------------------------------------------- rig schema
 
 def _our_fields() -> dict[str, list[tuple[str, int, str]]]:

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from rig.cli.common import writable_dir
+from rig.cli.common import existing_log, writable_dir
 from rig.core.config import CONTROLLERS, ConfigError
 from rig.logs.segments import trial_logs
 
@@ -164,9 +164,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_resim(args: argparse.Namespace) -> int:
     from rig.runners import resim
 
-    src = Path(args.file)
-    if not src.is_file():
-        raise ConfigError(f"no such file: {src}")
+    src = existing_log(args.file)
     if args.open_loop:
         rep = resim.open_loop(src, args.set or [])
         print(resim.format_open_loop(rep))

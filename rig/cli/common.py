@@ -98,6 +98,16 @@ def writable_dir(path: Path) -> Path:
     return path
 
 
+def existing_log(path: str | Path) -> Path:
+    """``path`` as a trial log to read, checked in one line: there, and a file."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{p} is a directory, not a trial log (give an .mcap file)")
+    if not p.is_file():
+        raise ConfigError(f"no such file: {p}")
+    return p
+
+
 def writable_file(path: Path, force: bool) -> Path:
     """``path`` as an output file, checked before any work is done (in one line): not a folder,
     not there already unless ``force``, in a folder this process can write to (made if missing)."""

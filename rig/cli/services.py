@@ -334,8 +334,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     speed = parse_speed(args.speed)
-    if not Path(args.file).is_file():
-        raise ConfigError(f"no such file: {args.file}")
     topics = set(args.topics.split(",")) if args.topics else None
     session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
     try:

@@ -18,12 +18,11 @@ from rig.core.config import ConfigError
 
 def cmd_info(args: argparse.Namespace) -> int:
     from rig.analysis.info import format_info, log_info
+    from rig.cli.common import existing_log
 
     status = 0
     for i, item in enumerate(args.files):
-        p = Path(item)
-        if not p.is_file():
-            raise ConfigError(f"no such file: {p}")
+        p = existing_log(item)
         info = log_info(p)
         if info.warning and info.channels:
             print(f"rig: warning: {info.warning}", file=sys.stderr)
