@@ -190,6 +190,11 @@ def test_a_missing_campaign_file_names_the_built_in_ones(tmp_path, capsys):
     assert code == 2 and "paper" in err
 
 
+def test_a_directory_given_as_the_campaign_file_is_named_a_directory(tmp_path, capsys):
+    code, _, err = run([tmp_path], capsys)
+    assert code == 2 and "is a directory: give a campaign file" in err and "paper" in err
+
+
 @pytest.mark.zenoh
 def test_a_distributed_campaign_runs_on_the_live_services_and_resumes(tmp_path, capsys):
     from tests.test_distributed import free_base_port

@@ -95,6 +95,14 @@ def test_report_of_a_missing_directory_is_a_one_line_error(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("rig: error:")
 
 
+def test_report_of_a_file_says_it_reads_a_directory(tmp_path, capsys):
+    log = tmp_path / "trial.mcap"
+    log.write_bytes(b"")
+    assert main(["report", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rig: error:") and "is a file: rig report reads a campaign's directory" in err
+
+
 # ----------------------------------------------------------------------------- layout, numbers, phase
 
 LAYOUT_JS = """<script>window.addEventListener('load', () => {

@@ -297,6 +297,9 @@ def resolve_source(name_or_path: str) -> Path:
     builtin = BUILTIN_DIR / f"{name_or_path}.toml"
     if not p.suffix and builtin.is_file():
         return builtin
+    if p.is_dir():
+        raise ConfigError(f"{p} is a directory: give a campaign file (TOML) or the name of a built-in campaign "
+                          f"({', '.join(builtin_campaigns())})")
     raise ConfigError(f"campaign file not found: {name_or_path} (built-in campaigns: {', '.join(builtin_campaigns())})")
 
 

@@ -142,6 +142,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from rig.analysis.report import build_report
 
     src = Path(args.dir)
+    if src.is_file():
+        raise ConfigError(f"{src} is a file: rig report reads a campaign's directory (rig analyze reads one log)")
     if not src.is_dir():
         raise ConfigError(f"no such directory: {src}")
     if not any(src.glob("*.mcap")) and not (src / "index.json").is_file():
