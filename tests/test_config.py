@@ -31,6 +31,7 @@ def test_config_objects_are_frozen():
     ({"nonsense": 1}, "unknown key"),
     ({"duration_s": 1.0, "settle_s": 2.0}, "settle_s"),
     ({"controller": {"cp": float("nan")}}, "finite"),
+    ({"services": {"base_port": 65511}}, "base_port must be at most 65510"),
 ])
 def test_bad_values_raise_one_clear_config_error(over, needle):
     with pytest.raises(ConfigError, match=needle):
@@ -48,3 +49,11 @@ def test_missing_or_broken_file_is_a_config_error(tmp_path):
 
 def test_controller_aliases_are_accepted():
     assert load_config(cli={"controller": {"kind": "sp+tp"}}, environ={}).controller.kind == "sp_tp"
+
+
+def test_the_port_plan_stays_inside_the_span_the_config_checks():
+    from rig.core.config import PORT_PLAN_SPAN
+    from rig.hosts.session import port_plan
+
+    base = 65536 - PORT_PLAN_SPAN                # the highest base_port the config accepts
+    assert base <= min(port_plan(base)) and max(port_plan(base)) <= 65535

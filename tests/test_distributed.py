@@ -618,3 +618,19 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
     for ax in ("x", "y"):
         ea, eb = a.axes[ax].points[0].db, b.axes[ax].points[0].db
         assert abs(ea - eb) < 0.1, f"{ax}: attached {ea:.3f} vs ad hoc {eb:.3f} dB"
+
+
+def test_an_attached_trial_with_no_rig_up_says_what_to_check_in_one_line(tmp_path, capsys, monkeypatch):
+    """--attach to a rig that is not running: a one-line error after the wait that names the
+    rig and how to start it (the wait shortened here: it is a bound, not what is under test)."""
+    import rig.hosts.distributed as distributed
+    from rig.cli.main import main
+
+    monkeypatch.setattr(distributed, "ATTACH_WAIT_S", 1.0)
+    base = free_base_port()
+    rc = main(["trial", "--distributed", "--attach", "--rig", "absent", "--set", f"services.base_port={base}",
+               "--duration", "1", "--quiet", "--out", str(tmp_path / "t.mcap")])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc == 2 and err.startswith("rig: error: services not live after 1 s")
+    assert "attaching to rig 'absent': is it up? `rig up` starts it" in err
+    assert not (tmp_path / "t.mcap").exists()

@@ -233,6 +233,7 @@ class LogConfig:
 
 LOCKSTEPS = ("loop", "servo", "off")
 DEFAULT_BASE_PORT = 7447                 # Zenoh's own default port: the first service of the plan
+PORT_PLAN_SPAN = 26     # the rig's ports lie in base_port .. base_port + 25 (rig.hosts.session.port_plan)
 
 
 @dataclass(frozen=True)
@@ -596,6 +597,9 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "target_can_rate_hz", "host_tick_hz", "base_port", "camera_fps", "camera_exposure",
                   "hold_limit_s")
         _positive(obj, where, "target_lead_s", allow_zero=True)
+        if obj.base_port + PORT_PLAN_SPAN - 1 > 65535:
+            raise ConfigError(f"{where}base_port must be at most {65536 - PORT_PLAN_SPAN} (the rig's ports are "
+                              f"base_port .. base_port + {PORT_PLAN_SPAN - 1}), got {obj.base_port}")
         if obj.target_lead_s is not None and obj.target_lead_s * obj.target_can_rate_hz > 100:
             raise ConfigError(f"{where}target_lead_s ({obj.target_lead_s:g} s) must stay under 100 setpoint slots "
                               f"(the slot counter wraps at 256): at most {100 / obj.target_can_rate_hz:g} s")

@@ -248,9 +248,14 @@ def _do_fault(action: Action, sup, hosts, pub, seq: int, t_ns: int, origin: int,
     return seq + 1
 
 
-def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float, sup=None) -> None:
+ATTACH_WAIT_S = 30.0    # a running rig's services answer within seconds: this long is a rig that is not up
+
+
+def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: float, sup=None,
+              hint: str = "") -> None:
     """Until every one of ``names`` has its liveliness token; a service whose process gave up
-    (``sup``) or the timeout (a bound for a machine that cannot start them at all) is an error."""
+    (``sup``) or the timeout (a bound for a machine that cannot start them at all) is an error
+    (``hint``: what to check, added to it)."""
     deadline = time.monotonic() + timeout
     missing = set(names)
     while time.monotonic() < deadline:
@@ -265,7 +270,7 @@ def wait_live(session: zenoh.Session, rig_id: str, names: list[str], timeout: fl
         if not missing:
             return
         time.sleep(0.2)
-    raise ConfigError(f"services not live after {timeout:g} s: {', '.join(sorted(missing))}")
+    raise ConfigError(f"services not live after {timeout:g} s: {', '.join(sorted(missing))}{hint}")
 
 
 def wait_clock(clock, rig_id: str, timeout: float) -> None:
@@ -415,7 +420,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         clock.attach(transport, None, None)
         # Services started here are waited for as long as their processes run (a loaded machine
         # starts six interpreters slowly); running ones we attach to answer within seconds.
-        wait_live(session, rig_id, names, timeout=600.0 if sup is not None else 30.0, sup=sup)
+        wait_live(session, rig_id, names, timeout=600.0 if sup is not None else ATTACH_WAIT_S, sup=sup,
+                  hint="" if sup is not None else f" (attaching to rig '{rig_id}': is it up? `rig up` starts it, "
+                                                  f"`rig status --rig {rig_id}` lists what is live)")
         lost: list[str] = []
         transport.watch(lambda service, alive: None if alive else lost.append(service))
         fatal: list = []
