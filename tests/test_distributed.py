@@ -634,3 +634,33 @@ def test_an_attached_trial_with_no_rig_up_says_what_to_check_in_one_line(tmp_pat
     assert rc == 2 and err.startswith("rig: error: services not live after 1 s")
     assert "attaching to rig 'absent': is it up? `rig up` starts it" in err
     assert not (tmp_path / "t.mcap").exists()
+
+
+def test_rig_up_refuses_in_one_line_a_rig_already_up_here_or_ports_another_holds(tmp_path, capsys):
+    """Before anything starts: the same rig up already (its pid file names a live process), or
+    the port plan taken (here one port held by a listening socket). Its services would fail one
+    by one otherwise, each with Zenoh's own multi-line error."""
+    from rig.cli.main import main
+
+    logs = tmp_path / "up"
+    logs.mkdir()
+    (logs / "held.pid").write_text(f"{os.getpid()}\n")          # a live process: this one
+    assert main(["up", "--rig", "held", "--log-dir", str(logs)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"rig: error: rig 'held' is up here already (`rig up`, pid {os.getpid()}; `rig down --rig held` " \
+                  "stops it)"
+    assert (logs / "held.pid").read_text() == f"{os.getpid()}\n"  # (not another rig's to remove)
+    base = free_base_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", base + 3))
+        s.listen()
+        assert main(["up", "--rig", "other", "--log-dir", str(logs), "--set", f"services.base_port={base}"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.startswith(f"rig: error: the rig's loopback ports {base}..{base + 25} are in use")
+        # A service started on its own (systemd) on a port another holds: one line too.
+        r = subprocess.run([sys.executable, "-m", "rig.cli", "serve", "camera", "--set",
+                            f"services.base_port={base}"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+        f"rig: error: cannot listen on tcp/127.0.0.1:{base + 3}: address already in use (another rig, or another "
+        "program, holds it: `rig status` lists a rig's services)"), r.stderr
+    assert not (logs / "other.pid").exists()

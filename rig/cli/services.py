@@ -68,6 +68,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     cfg = _rig_cfg(args, quiet=False)
     rig_id = args.rig or cfg.rig_id
+    pidfile = _pidfile(args, rig_id)
+    _refuse_a_second_rig(pidfile, rig_id, cfg.services.base_port, args.zenoh_config)
     config = _materialise(cfg, args)
     names = _services_for(cfg, args.services)
     sup = Supervisor(names, config, rig_id, args.zenoh_config, Path(args.out_dir) if args.out_dir else None,
@@ -79,7 +81,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, terminate)
     if args.live:
         check_live_options(args)
-    pidfile = _pidfile(args, rig_id)
     try:
         pidfile.parent.mkdir(parents=True, exist_ok=True)
         pidfile.write_text(f"{os.getpid()}\n")
@@ -103,7 +104,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         if viewer is not None:
             _stop_live(viewer)
         codes = sup.stop()
-        pidfile.unlink(missing_ok=True)
+        if _pid_in(pidfile) == os.getpid():      # (never another rig's)
+            pidfile.unlink(missing_ok=True)
         bad = {k: v for k, v in codes.items() if v not in (0, -15)}
         if bad:
             print(f"rig up: exit codes {bad}", file=sys.stderr)
@@ -293,11 +295,10 @@ def cmd_down(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     pidfile = _pidfile(args, rig_id)
-    try:
-        pid = int(pidfile.read_text().strip())
-    except (OSError, ValueError):
+    pid = _pid_in(pidfile)
+    if pid is None:
         raise ConfigError(f"no `rig up` of rig {rig_id!r} known here ({pidfile} missing or unreadable); a rig "
-                          "under systemd stops with `systemctl stop pts-rig.target`") from None
+                          "under systemd stops with `systemctl stop pts-rig.target`")
     try:
         os.kill(pid, signal.SIGTERM)
     except ProcessLookupError:
@@ -324,6 +325,28 @@ def _running(pid: int) -> bool:
 
 def _pidfile(args, rig_id: str) -> Path:
     return Path(getattr(args, "log_dir", None) or ".rig") / f"{rig_id}.pid"
+
+
+def _pid_in(pidfile: Path) -> int | None:
+    try:
+        return int(pidfile.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def _refuse_a_second_rig(pidfile: Path, rig_id: str, base_port: int, zenoh_config: str | None) -> None:
+    """One line, before anything starts: this rig is up here already, or (the default loopback
+    mesh) another rig or program holds its ports. Its services would fail one by one otherwise."""
+    from rig.core.config import PORT_PLAN_SPAN
+    from rig.hosts.session import plan_is_free
+
+    pid = _pid_in(pidfile)
+    if pid is not None and _running(pid):
+        raise ConfigError(f"rig {rig_id!r} is up here already (`rig up`, pid {pid}; `rig down --rig {rig_id}` "
+                          "stops it)")
+    if zenoh_config is None and not plan_is_free(base_port):
+        raise ConfigError(f"the rig's loopback ports {base_port}..{base_port + PORT_PLAN_SPAN - 1} are in use (another rig is up "
+                          f"on them, or another program): give this one --set services.base_port=PORT")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

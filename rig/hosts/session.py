@@ -195,4 +195,16 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise ConfigError(f"cannot open a Zenoh session: {exc} (set RUST_LOG=warn for Zenoh's own log)") from None
+        raise ConfigError(_session_error(str(exc))) from None
+
+
+def _session_error(text: str) -> str:
+    """Zenoh's reason in one line (its messages quote the Rust sources they came from)."""
+    import re
+
+    busy = re.search(r"listener bound to (\S+?):? \[.*Address already in use", text)
+    if busy:
+        return (f"cannot listen on {busy.group(1)}: address already in use (another rig, or another program, "
+                "holds it: `rig status` lists a rig's services)")
+    text = re.sub(r" at /\S+\.rs:\d+\.?", "", text)
+    return f"cannot open a Zenoh session: {text} (set RUST_LOG=warn for Zenoh's own log)"
