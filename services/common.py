@@ -79,11 +79,13 @@ def trial_world(ctx: ServiceContext) -> bool:
 
 def peers(ctx: ServiceContext) -> Peers:
     """The rig's other services as this one sees them: in a trial's world every service of the
-    trial is expected (waited for before it has announced itself); a standing rig runs without
-    what it does not have."""
+    trial is expected (waited for before it has announced itself), and one that goes once the
+    trial has reached its end is no fault; a standing rig runs without what it does not have."""
     from rig.nodes.graph import services_for
 
-    return Peers(expected=tuple(services_for(ctx.cfg)) if trial_world(ctx) else ())
+    if trial_world(ctx):
+        return Peers(expected=tuple(services_for(ctx.cfg)), trial_end_ns=round(ctx.cfg.duration_s * 1e9))
+    return Peers()
 
 
 def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Link] | None = None, *, clock=None,

@@ -220,3 +220,10 @@ def test_a_servo_that_joins_a_running_rig_does_not_wait_for_commands_sent_before
     b.on_input("controller/velocity_cmd", _cmd(5030 * MS))   # the controller runs 30 ms ahead
     assert b.may_step(5001 * MS, 1) and b.may_step(5029 * MS, 2)
     assert not b.may_step(5031 * MS, 3)                 # from its first command on, every one is awaited
+
+
+def test_a_peer_lost_before_the_trial_ends_is_a_fault_and_one_lost_at_its_end_is_the_rig_stopping():
+    trial = rc.Peers(expected=("servo",), trial_end_ns=5000 * MS)
+    assert trial.loss_matters(4999 * MS) and not trial.loss_matters(5000 * MS)
+    standing = rc.Peers()                       # a standing rig: no trial's end, every loss counts
+    assert standing.loss_matters(10 ** 15)

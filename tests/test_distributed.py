@@ -148,6 +148,8 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(exact_ru
     assert first.recorder["missing"] == 0
     stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
     assert json.loads(stop.json)["verdict"] == "completed"
+    # The services stopped together at the end: none of them logged the others' going as a fault.
+    assert not [f.code for f in log.messages.get("rig/faults", [])], [f.code for f in log.messages["rig/faults"]]
     meta = log.metadata["distributed"]
     assert meta["lockstep"] == "loop" and meta["rig_id"] == first.rig_id
 

@@ -85,10 +85,12 @@ class Peers:
     trial: one that has not announced itself yet is still coming) and no otherwise (a standing rig
     runs without a service it does not have)."""
 
-    def __init__(self, on_lost: Callable[[str], None] | None = None, expected: tuple[str, ...] = ()) -> None:
+    def __init__(self, on_lost: Callable[[str], None] | None = None, expected: tuple[str, ...] = (),
+                 trial_end_ns: int | None = None) -> None:
         self._alive: set[str] = set()
         self.seen: set[str] = set()
         self.expected = frozenset(expected)
+        self.trial_end_ns = trial_end_ns      # services started for one trial: when it ends
         self.lost: Counter[str] = Counter()
         self.on_lost = on_lost
         self._lock = threading.Lock()
@@ -113,6 +115,12 @@ class Peers:
 
     def alive(self, service: str) -> bool:
         return service in self._alive
+
+    def loss_matters(self, now_ns: int) -> bool:
+        """Whether a peer lost at ``now_ns`` (the rig's time) is a fault: not once the trial its
+        services were started for has reached its end (they are stopped together then, and the
+        order in which they go is not the trial's doing)."""
+        return self.trial_end_ns is None or now_ns < self.trial_end_ns
 
     def status(self) -> dict:
         return {"peers_alive": sorted(self._alive), "peers_lost": dict(self.lost)}

@@ -309,6 +309,11 @@ class ServiceHost:
     def _report_lost(self, now: int) -> None:
         while self._lost:
             service = self._lost.popleft()
+            if self.stop_event.is_set() or not self.peers.loss_matters(now):
+                # The rig is being stopped (the trial's end, or this service's own stop): its
+                # peers going is the stop itself, not a fault.
+                log.info("%s: %s stopped (the rig is stopping)", self.service, service)
+                continue
             log.error("%s: lost %s (its liveliness token is gone)", self.service, service)
             out = self.faults.record(now, f"peer_lost:{service}", f"{service} lost (liveliness token gone)",
                                      m.Severity.ERROR)
