@@ -271,7 +271,8 @@ def test_a_damaged_metadata_record_costs_no_messages_and_the_lost_chunk_after_it
     p.write_bytes(bytes(data))
     log = read_messages(p)
     parts = log.warning.split("; ")
-    assert any(f"damaged metadata record at bytes {md[0]}-{md[2]}" in x and "no messages lost" in x for x in parts), parts
+    named = f"damaged metadata record at bytes {md[0]}-{md[2]}"
+    assert any(named in x and "no messages lost" in x for x in parts), parts
     lost = [x for x in parts if re.search(r"\d+ messages? lost", x)]
     assert lost and all(SPAN.search(x) for x in lost), parts
     assert "trial" not in log.metadata

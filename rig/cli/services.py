@@ -345,8 +345,9 @@ def _refuse_a_second_rig(pidfile: Path, rig_id: str, base_port: int, zenoh_confi
         raise ConfigError(f"rig {rig_id!r} is up here already (`rig up`, pid {pid}; `rig down --rig {rig_id}` "
                           "stops it)")
     if zenoh_config is None and not plan_is_free(base_port):
-        raise ConfigError(f"the rig's loopback ports {base_port}..{base_port + PORT_PLAN_SPAN - 1} are in use (another rig is up "
-                          f"on them, or another program): give this one --set services.base_port=PORT")
+        last = base_port + PORT_PLAN_SPAN - 1
+        raise ConfigError(f"the rig's loopback ports {base_port}..{last} are in use (another rig is up on them, or "
+                          "another program): give this one --set services.base_port=PORT")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
