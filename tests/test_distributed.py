@@ -169,10 +169,17 @@ def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command
     vcmd = np.hypot(motor["vcmd_x"], motor["vcmd_y"])
     t = motor.t - res.origin_ns * 1e-9
     assert np.abs(vcmd[t < killed["t"]]).max() > 0
-    last_cmd = concat_blocks(log.messages["controller/telemetry"]).t[-1] - res.origin_ns * 1e-9
+    # When the commands stopped, from the servo's own timeout (the controller's log cannot say:
+    # its commands travel up to two frames ahead, and the kill loses its last telemetry block).
+    timeouts = [f for f in log.messages["rig/faults"] if f.code == "velocity_cmd_timeout"
+                and not f.text.endswith("in total")]
+    assert len(timeouts) == 1, [(f.code, f.text) for f in log.messages["rig/faults"]]   # (not the summary)
+    began = timeouts[0].header.stamp_ns * 1e-9 - res.origin_ns * 1e-9
+    last_logged = concat_blocks(log.messages["controller/telemetry"]).t[-1] - res.origin_ns * 1e-9
     timeout_s = cfg.servo.cmd_timeout_frames / cfg.bench.frame_rate_hz
-    after = t > last_cmd + timeout_s + cfg.servo.ramp_s + 0.002
-    assert after.any() and np.all(vcmd[after] == 0.0)
+    assert last_logged + timeout_s <= began <= killed["t"] + timeout_s + 0.1, (last_logged, began, killed)
+    after = t > began + cfg.servo.ramp_s + 0.002
+    assert after.any() and np.all(vcmd[after] == 0.0), vcmd[after][:5]
     stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
     assert json.loads(stop.json)["verdict"] == "aborted" and "controller" in json.loads(stop.json)["reason"]
     faults = {f.code for f in log.messages.get("rig/faults", [])}
