@@ -297,10 +297,11 @@ def resolve_source(name_or_path: str) -> Path:
     builtin = BUILTIN_DIR / f"{name_or_path}.toml"
     if not p.suffix and builtin.is_file():
         return builtin
+    names = ", ".join(builtin_campaigns())
     if p.is_dir():
         raise ConfigError(f"{p} is a directory: give a campaign file (TOML) or the name of a built-in campaign "
-                          f"({', '.join(builtin_campaigns())})")
-    raise ConfigError(f"campaign file not found: {name_or_path} (built-in campaigns: {', '.join(builtin_campaigns())})")
+                          f"({names})")
+    raise ConfigError(f"campaign file not found: {name_or_path} (built-in campaigns: {names})")
 
 
 def load_campaign(name_or_path: str, distributed: bool = False) -> Campaign:

@@ -65,7 +65,7 @@ def free_port_plan(tries: int = 200) -> int:
     import random
 
     low = _lowest_ephemeral_port()
-    top = low - 40                      # the plan spans base .. base + 25
+    top = low - 40                      # the plan lies in base .. base + PORT_PLAN_SPAN - 1 (rig.core.config)
     bottom = 10000 if top > 10000 + 1000 else 1024
     for _ in range(tries):
         base = random.randrange(bottom, top)
