@@ -34,6 +34,8 @@ def main() -> None:
     ap.add_argument("--full-frame-every", type=float, default=1.0, metavar="S",
                     help="with crops, a whole frame every S s (0: never)")
     ap.add_argument("--no-log", action="store_true", help="run without writing an MCAP")
+    ap.add_argument("--no-fuse", action="store_true",
+                    help="step the bench and the servo one by one, not as one fused loop (to compare)")
     ap.add_argument("--cases", action="store_true", help="run the acceptance cases and print their table")
     args = ap.parse_args()
     if args.cases:
@@ -42,16 +44,18 @@ def main() -> None:
     one(args, verbose=True)
 
 
-# (label, crop, whole frame every S, log, goal): issue 13's acceptance cases
-CASES = [("default: 64x64 crops + a whole frame every 1 s", 64, 1.0, True, None),
-         ("64x64 crops, every frame", 64, 0.0, True, 30.0),
-         ("every frame whole", 0, 0.0, True, 12.0),
-         ("logging off", 64, 1.0, False, 45.0)]
+# (label, crop, whole frame every S, log, fused, goal): issue 13's acceptance cases, and one to
+# compare the fused velocity loop with
+CASES = [("default: 64x64 crops + a whole frame every 1 s", 64, 1.0, True, True, None),
+         ("64x64 crops, every frame", 64, 0.0, True, True, 30.0),
+         ("every frame whole", 0, 0.0, True, True, 12.0),
+         ("logging off", 64, 1.0, False, True, 45.0),
+         ("logging off, bench and servo stepped one by one", 64, 1.0, False, False, None)]
 
 
 def cases(args) -> None:
-    for label, crop, whole, log, goal in CASES:
-        args.crop, args.full_frame_every, args.no_log = crop, whole, not log
+    for label, crop, whole, log, fused, goal in CASES:
+        args.crop, args.full_frame_every, args.no_log, args.no_fuse = crop, whole, not log, not fused
         rtf, size = one(args, verbose=False)
         print(f"  {label:48} {rtf:5.1f}x  {size / 1e6:7.1f} MB" + (f"  (goal >= {goal:g}x)" if goal else ""),
               flush=True)
@@ -97,7 +101,7 @@ def _run_one(args, verbose: bool, planned_s, pixels_s) -> tuple[float, int]:
     prep = prepare(cfg)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
-        res = run_trial(prep, None if args.no_log else out, profile=verbose)
+        res = run_trial(prep, None if args.no_log else out, profile=verbose, fuse=not args.no_fuse)
         size = 0 if args.no_log else out.stat().st_size
     if not verbose:
         return res.realtime_factor, size

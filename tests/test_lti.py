@@ -110,3 +110,24 @@ def test_the_batched_frequency_response_is_the_per_frequency_one_bit_for_bit():
     gain = DiscreteSS(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.array([[2.5]]), 1e-3)
     assert np.array_equal(gain.freqresp([1.0, 2.0]), np.array([2.5, 2.5], complex))
     assert gain.freqresp(3.0).shape == (1,)
+
+
+def test_a_compiled_tick_steps_and_reads_several_systems_as_their_own_functions_do_bit_for_bit():
+    from rig.control.lti import FloatStepper, _compile_output, compile_tick
+
+    rng = np.random.default_rng(3)
+    systems = []
+    for name, (A, B, C, D) in list(_rig_systems())[:4]:
+        ss = DiscreteSS.from_continuous_ss(A, B, C, D, 2e-4, "zoh")
+        systems.append((FloatStepper(ss), tuple(float(v) for v in ss.C[0])))
+    steppers = [s for s, _ in systems]
+    tick = compile_tick(steppers, [(k, C) for k, (_, C) in enumerate(systems)])
+    xs = [list(rng.normal(size=len(s.x))) for s in steppers]
+    own = [list(x) for x in xs]
+    for _ in range(200):
+        us = list(rng.normal(size=len(steppers)))
+        out = tick(*xs, *us)
+        xs = list(out[:len(steppers)])
+        own = [s.compiled[0](x, u) for s, x, u in zip(steppers, own, us)]
+        assert xs == own
+        assert list(out[len(steppers):]) == [_compile_output(C, 0.0)(x, 0.0) for (_, C), x in zip(systems, own)]

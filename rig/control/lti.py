@@ -99,46 +99,72 @@ def tf2ss(num, den) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return A, B, C, D.reshape((1, 1))
 
 
+def _advance_expr(A: tuple, B: tuple, x: str = "x", u: str = "u") -> str:
+    """The new state of x[k+1] = A x[k] + B u[k] as a list display, the coefficients unrolled."""
+    terms = []
+    for i in range(len(A)):
+        parts = [f"{A[i][j]!r}*{x}[{j}]" for j in range(len(A)) if A[i][j] != 0.0]
+        if B[i] != 0.0:
+            parts.append(f"{B[i]!r}*{u}")
+        terms.append(" + ".join(parts) or "0.0")
+    return f"[{', '.join(terms)}]"
+
+
+def _output_expr(C: tuple, D: float, x: str = "x", u: str = "u") -> str:
+    parts = [f"{c!r}*{x}[{j}]" for j, c in enumerate(C) if c != 0.0]
+    if D != 0.0:
+        parts.append(f"{D!r}*{u}")
+    return " + ".join(parts) or "0.0"
+
+
+def _generated(src: str, name: str):
+    ns: dict = {}
+    exec(compile(src, "<FloatStepper>", "exec"), ns)  # noqa: S102 - generated from float literals only
+    return ns[name]
+
+
 def _compile_advance(A: tuple, B: tuple):
     """Generate ``advance(x, u) -> new x`` with the coefficients unrolled (no loops, no sums).
 
     For the 1-3 state systems stepped every physics tick this is ~4x faster than generic loops,
     and exact: the same floating-point operations in a fixed order.
     """
-    n = len(A)
-    if n == 0:
+    if len(A) == 0:
         return lambda x, u: x
-    terms = []
-    for i in range(n):
-        parts = [f"{A[i][j]!r}*x[{j}]" for j in range(n) if A[i][j] != 0.0]
-        if B[i] != 0.0:
-            parts.append(f"{B[i]!r}*u")
-        terms.append(" + ".join(parts) or "0.0")
-    src = f"def advance(x, u):\n    return [{', '.join(terms)}]\n"
-    ns: dict = {}
-    exec(compile(src, "<FloatStepper>", "exec"), ns)  # noqa: S102 - generated from float literals only
-    return ns["advance"]
+    return _generated(f"def advance(x, u):\n    return {_advance_expr(A, B)}\n", "advance")
 
 
 def _compile_output(C: tuple, D: float):
-    parts = [f"{c!r}*x[{j}]" for j, c in enumerate(C) if c != 0.0]
-    if D != 0.0:
-        parts.append(f"{D!r}*u")
-    src = f"def output(x, u):\n    return {' + '.join(parts) or '0.0'}\n"
-    ns: dict = {}
-    exec(compile(src, "<FloatStepper>", "exec"), ns)  # noqa: S102
-    return ns["output"]
+    return _generated(f"def output(x, u):\n    return {_output_expr(C, D)}\n", "output")
+
+
+def compile_tick(systems: list["FloatStepper"], outputs: list[tuple[int, tuple]]):
+    """One generated function for a tick of several systems: ``tick(x0, .., u0, ..) -> (new x0,
+    .., y0, ..)`` advances system k's state ``xk`` by its input ``uk`` and evaluates each output
+    ``(k, C)`` (C x, no feedthrough) on system k's new state. The floating-point operations are
+    exactly those of the systems' own ``advance`` and of :func:`_compile_output` with the same C,
+    in the same order: only the calls between them are saved (the bench's physics tick)."""
+    n = len(systems)
+    xs, us = [f"x{k}" for k in range(n)], [f"u{k}" for k in range(n)]
+    lines = [f"def tick({', '.join(xs + us)}):"]
+    for k, s in enumerate(systems):
+        A, B = s.coefficients
+        lines.append(f"    {xs[k]} = {_advance_expr(A, B, xs[k], us[k]) if A else xs[k]}")
+    ys = [_output_expr(C, 0.0, xs[k]) for k, C in outputs]
+    lines.append(f"    return ({', '.join(xs + ys)},)")
+    return _generated("\n".join(lines) + "\n", "tick")
 
 
 class FloatStepper:
     """Steps a :class:`DiscreteSS` with plain floats (fast for tiny systems)."""
 
-    __slots__ = ("_adv", "_out", "x")
+    __slots__ = ("_adv", "_out", "x", "coefficients")
 
     def __init__(self, ss: DiscreteSS) -> None:
         A = tuple(tuple(float(v) for v in row) for row in ss.A)
         B = tuple(float(v) for v in ss.B[:, 0]) if ss.n else ()
         C = tuple(float(v) for v in ss.C[0]) if ss.n else ()
+        self.coefficients = (A, B)             # (as floats: what the generated functions hold)
         self._adv = _compile_advance(A, B)
         self._out = _compile_output(C, float(ss.D[0, 0]))
         self.x = [0.0] * ss.n

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from rig.control.lti import DiscreteSS, FloatStepper, _compile_output
+from rig.control.lti import DiscreteSS, FloatStepper, _compile_output, compile_tick
 from rig.control.models import discretize_plant, target_mirror_ss
 from rig.core import messages as m
 from rig.core.config import MIRROR_STOP_RAD, BenchConfig, LogConfig
@@ -39,7 +39,7 @@ from rig.core.topics import (
     LINK_TARGET,
     TRUTH,
 )
-from rig.nodes.motor import MotorDriver
+from rig.nodes.motor import STATUS_PERIOD_NS, MotorDriver, MotorState
 from rig.vision.optics import Optics
 from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
@@ -62,10 +62,14 @@ class Bench:
         A, B, C = target_mirror_ss(cfg.target_bandwidth_hz)
         tm = DiscreteSS.from_continuous_ss(A, B, C, np.zeros((1, 1)), dt, "zoh")
         self.target = [FloatStepper(tm) for _ in range(2)]
-        # Every tick steps four systems: their generated functions, called without a method each
-        # (both axes are the same system, so one axis' functions serve both).
-        self._plant_adv = self.plant[0].compiled[0]
-        self._target_adv, self._target_out = self.target[0].compiled
+        # Every tick steps four systems and reads six outputs: one generated function does it all
+        # (the same arithmetic as the systems' own functions, without the calls between them).
+        angle_c, rate_c = (tuple(float(v) for v in c) for c in (plant.C[0], c_rate[0]))
+        target_c = tuple(float(v) for v in tm.C[0])
+        assert not tm.D.any() and not plant.D.any()     # (the outputs have no feedthrough)
+        self._tick = compile_tick(self.plant + self.target, [(2, target_c), (3, target_c), (0, angle_c), (1, angle_c),
+                                                             (0, rate_c), (1, rate_c)])
+        self._target_out = self.target[0].compiled[1]
         self.frame_ns = round(1e9 / cfg.frame_rate_hz)
         self.delay_ns = round(cfg.frame_delay_s * 1e9)
         # bench.frame_delay_steps: (exposure time from which it applies, delay), both ns
@@ -100,23 +104,25 @@ class Bench:
         self.truth = m.BlockBuilder(m.BenchTruthBlock, source, self.period_ns, block)
 
     # -- physics ------------------------------------------------------------------------
-    def _advance(self, t_ns: int, outs: list[Out]) -> None:
+    def _advance(self, t_ns: int, outs: list[Out]) -> tuple[float, float, float, float, float, float]:
+        """One physics tick (the drive and the target setpoint held over it), then the mechanical
+        stops: the angles after it, as :meth:`_angles`."""
         px, py = self.plant
         tx, ty = self.target
-        adv, tadv = self._plant_adv, self._target_adv
-        px.x = adv(px.x, self.drive[0])
-        py.x = adv(py.x, self.drive[1])
-        tx.x = tadv(tx.x, self.target_cmd[0])
-        ty.x = tadv(ty.x, self.target_cmd[1])
-        self._stops(t_ns, outs)
+        cx, cy = self.target_cmd
+        dx, dy = self.drive
+        px.x, py.x, tx.x, ty.x, target_x, target_y, yx, yy, wx, wy = self._tick(px.x, py.x, tx.x, ty.x, dx, dy, cx, cy)
+        stop = MIRROR_STOP_RAD
+        if self._at_stop or not (-stop <= px.x[1] <= stop and -stop <= py.x[1] <= stop):
+            self._stops(t_ns, outs)
+            return self._angles()
+        return target_x, target_y, yx, yy, wx, wy
 
     def _stops(self, t_ns: int, outs: list[Out]) -> None:
         """The mechanical stops: the mirror's angle (state 1 of eq. 26's [lag, angle, rate]) goes no
         further; its rate outwards is lost in the stop (inelastic)."""
         px, py = self.plant
         stop = MIRROR_STOP_RAD
-        if -stop <= px.x[1] <= stop and -stop <= py.x[1] <= stop and not self._at_stop:
-            return                                    # the usual case: nowhere near
         hit = False
         for plant in (px, py):
             x = plant.x
@@ -151,8 +157,7 @@ class Bench:
         # target setpoint of t - dt is held over the same tick, and the new one read afterwards.
         outs: list[Out] = []
         self.drive = self.motor.applied(t_ns, inbox[_DRIVE], outs)
-        if self._started:
-            self._advance(t_ns, outs)
+        angles = self._advance(t_ns, outs) if self._started else self._angles()
         self._started = True
         for sp in inbox[_TARGET]:
             if isinstance(sp, tuple):      # a single setpoint (a CAN frame): held until the next one
@@ -173,7 +178,7 @@ class Bench:
                 self._setpoints_stale = True
                 self.faults.report(outs, t_ns, "target_setpoints_stale", "target-mirror buffer ran dry: "
                                    "holding the last setpoint")
-        tx, ty, yx, yy, wx, wy = self._angles()
+        tx, ty, yx, yy, wx, wy = angles
         self.motor.check_angle(t_ns, yx, yy, outs)
         if self._noisy_gyro:
             outs.append(Out(_GYRO, (self._gyro(wx), self._gyro(wy))))
@@ -186,6 +191,51 @@ class Bench:
             outs.append(Out(TRUTH.name, block))
         self._expose(t_ns, tx - yx, ty - yy, outs)
         return outs
+
+    def quiet(self, t_ns: int, drive) -> bool:
+        """Is the tick at ``t_ns`` the usual one, given this one drive frame and no target-mirror
+        input: the motor driver follows it within its limit and has no state to send, the mirror is
+        off its stops and the setpoint buffer holds this tick's sample. :meth:`quiet_step` may then
+        stand in for :meth:`step`."""
+        motor = self.motor
+        if (not self._started or self._at_stop or self._setpoints_stale or motor.state is not MotorState.FOLLOWING
+                or motor._status_ns is None or t_ns - motor._status_ns >= STATUS_PERIOD_NS
+                or type(drive) is not tuple or len(drive) != 2):
+            return False
+        lim = motor.limit
+        dx, dy = drive
+        if not (-lim <= dx <= lim and -lim <= dy <= lim):       # (False for NaN)
+            return False
+        sp = self._setpoints
+        return sp is None or 0 <= (t_ns - sp[0]) // sp[1] < len(sp[2])
+
+    def quiet_step(self, t_ns: int, drive: tuple[float, float], outs: list[Out]) -> tuple[float, float]:
+        """The usual tick (:meth:`quiet` said so): what :meth:`step` does with the inbox
+        ``{link/drive: [drive], link/target: []}``, the gyro sample returned instead of published
+        (the in-process scheduler's fused span, rig.runners.scheduler). Anything else it publishes
+        (a block, a frame, a fault) goes to ``outs``, in step's order."""
+        motor = self.motor
+        motor.last_valid_ns = t_ns                 # MotorDriver.applied, its usual case
+        motor.command = drive
+        motor.limited = False
+        self.drive = drive
+        target_x, target_y, yx, yy, wx, wy = self._advance(t_ns, outs)
+        sp = self._setpoints
+        if sp is not None:
+            t0, dts, xs, ys = sp
+            i = (t_ns - t0) // dts
+            self.target_cmd = (xs[i], ys[i])
+        s = motor.safe_angle
+        if yx >= s or yx <= -s or yy >= s or yy <= -s:
+            motor.check_angle(t_ns, yx, yy, outs)
+        gyro = (self._gyro(wx), self._gyro(wy)) if self._noisy_gyro else (wx, wy)
+        block = self.truth.add(t_ns, target_x, target_y, yx, yy, *drive)
+        if block is not None:
+            outs.append(Out(TRUTH.name, block))
+        phase = t_ns % self.frame_ns
+        if phase == 0 or phase > self.frame_ns - self.exposure_ticks * self.period_ns:
+            self._expose(t_ns, target_x - yx, target_y - yy, outs)
+        return gyro
 
     def _expose(self, t_ns: int, ex: float, ey: float, outs: list[Out]) -> None:
         phase = t_ns % self.frame_ns

@@ -151,6 +151,9 @@ OPERATOR_TOPICS = (ESTOP, EVENTS)   # what operators and trial runners put on a 
 # sender at the same instant): the target's block is in the mirror driver's buffer when the bench
 # plays it, the frame delivered at t is centroided at t, the command of t closes C_v at t.
 STEP_ORDER = ("target", "bench", "camera", "controller", "servo")
+# The velocity loop closes every physics tick between these two (gyro one way, drive the other):
+# in-process the scheduler runs them fused where nothing else is due (rig.runners.scheduler.fuse).
+FUSED_LOOP = ("bench", "servo", LINK_GYRO.name, LINK_DRIVE.name)
 # Started producers-last (the recorder hears the first messages, the bench's clock runs before its
 # followers look for it); stopped producers-first (the servo commands its motors safe before the
 # bench stops, the recorder finishes its file last).

@@ -100,6 +100,7 @@ class Servo:
         self.agree_since: int | None = None
         self.check_from_ns = 0                   # the residual is not judged before (re-convergence)
         self.last_drive = (0.0, 0.0)
+        self._v = (0.0, 0.0)               # the cycle's velocity command, as limited
         self._announced: tuple[int, str] = _DRIVING
         self._state_seq = 0
         block = max(1, round(log.block_s * cfg.rate_hz))
@@ -220,6 +221,29 @@ class Servo:
         self._announce(t_ns, outs)
         return outs
 
+    def quiet(self, t_ns: int) -> bool:
+        """Is the cycle at ``t_ns`` the usual one, given one gyro sample and nothing else (no
+        command, e-stop or driver state arrived): :meth:`quiet_step` may stand in for :meth:`step`."""
+        return (self.cut is None and self.first_ns is not None and self.last_cycle_ns is not None
+                and t_ns - self.last_cycle_ns <= self.gyro_timeout_ns and self._announced is _DRIVING
+                and not (self.gyro_lost or self.estopped or self.arm_pending or self.command_cut or self.motor_state
+                         or self.implausible) and self.hold_from_ns is None
+                and (self.cmd_ns is None or t_ns - self.cmd_ns <= self.timeout_ns))
+
+    def quiet_step(self, t_ns: int, rate: tuple[float, float], outs: list[Out]) -> tuple[float, float]:
+        """The usual cycle (:meth:`quiet` said so): what :meth:`step` does with the inbox
+        ``{link/gyro: [rate]}``, the drive returned instead of published (the in-process scheduler's
+        fused span, rig.runners.scheduler). Anything else it publishes (a fault, a block) goes to
+        ``outs``, in step's order."""
+        self.last_gyro_ns = t_ns
+        self.rate = rate
+        drive = self._control(t_ns, outs)
+        self._record(t_ns, outs)
+        self.last_cycle_ns = t_ns
+        if self.cut is not None:             # cut in this cycle (the gyro disagreed): say so
+            self._announce(t_ns, outs)
+        return drive
+
     def _announce(self, t_ns: int, outs: list[Out], gap: str | None = None) -> None:
         """Publish the drive's state when it changed (``gap``: it was cut, unseen, for this reason)."""
         reason = gap or ("gyro lost" if self.gyro_lost else self.cut) or ""
@@ -235,6 +259,11 @@ class Servo:
         self._state_seq += 1
 
     def _cycle(self, t_ns: int, outs: list[Out]) -> None:
+        outs.append(Out(_DRIVE, self._control(t_ns, outs)))
+        self._record(t_ns, outs)
+
+    def _control(self, t_ns: int, outs: list[Out]) -> tuple[float, float]:
+        """One cycle of the velocity loop on ``self.rate``: the drive (the faults it raises to ``outs``)."""
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
@@ -249,8 +278,17 @@ class Servo:
         if self.hold_from_ns is not None and not self.command_cut and t_ns - self.hold_from_ns >= self.hold_ns:
             self.command_cut = True
         rx, ry = self.rate
-        if self.observer is not None:
-            self._check_rate(t_ns, rx, ry, outs)
+        observer = self.observer
+        if observer is not None:
+            # Does the gyro say what the drive sent should have done? (the observer's innovation,
+            # low-passed: gyro noise is no fault)
+            step, res, alpha = observer.step, self.residual, self.residual_alpha
+            dx, dy = self.last_drive
+            r0 = res[0] = res[0] + alpha * (step(self.obs_x[0], dx, rx) - res[0])
+            r1 = res[1] = res[1] + alpha * (step(self.obs_x[1], dy, ry) - res[1])
+            lim = self.residual_limit
+            if self.implausible or not (-lim <= r0 <= lim and -lim <= r1 <= lim):
+                self._judge_rate(t_ns, r0, r1, outs)
         if self.cut is not None or self.estopped or self.motor_state or self.command_cut or self.implausible:
             self._update_cut(t_ns, outs)
         cfg = self.cfg
@@ -301,24 +339,25 @@ class Servo:
         if clamped and not self.clamped:
             self.faults.report(outs, t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
         self.clamped = clamped
-        outs.append(Out(_DRIVE, (dx, dy)))
-        self.last_drive = (dx, dy)
+        self.last_drive = drive = (dx, dy)
+        self._v = (vx, vy)
+        return drive
+
+    def _record(self, t_ns: int, outs: list[Out]) -> None:
+        """The cycle's gyro rate and motor command into their blocks (published when full)."""
+        rx, ry = self.rate
         g = self.gyro_block.add(t_ns, rx, ry)
         if g is not None:
             outs.append(Out(GYRO.name, g))
+        dx, dy = self.last_drive
+        vx, vy = self._v
         mo = self.motor_block.add(t_ns, dx, dy, vx, vy)
         if mo is not None:
             outs.append(Out(MOTOR.name, mo))
 
-    def _check_rate(self, t_ns: int, rx: float, ry: float, outs: list[Out]) -> None:
-        """Does the gyro say what the drive sent should have done? (the observer's innovation)"""
-        step, res, alpha = self.observer.step, self.residual, self.residual_alpha
-        dx, dy = self.last_drive
-        r0 = res[0] = res[0] + alpha * (step(self.obs_x[0], dx, rx) - res[0])
-        r1 = res[1] = res[1] + alpha * (step(self.obs_x[1], dy, ry) - res[1])
+    def _judge_rate(self, t_ns: int, r0: float, r1: float, outs: list[Out]) -> None:
+        """The residual left the band or the gyro is held implausible: raise or clear that."""
         lim = self.residual_limit
-        if not self.implausible and -lim <= r0 <= lim and -lim <= r1 <= lim:
-            return                          # the usual case: they agree
         worst = max(abs(r0), abs(r1))
         if t_ns < self.check_from_ns:
             return

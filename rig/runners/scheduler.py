@@ -5,6 +5,13 @@ fastest node's rate; every other rate divides it). At each instant the due nodes
 order they were added, and every message published is visible to the nodes that run after it,
 at that instant or later. A node may publish with a later ``deliver_ns`` (a camera's readout
 delay): the scheduler holds the message until then. Same nodes, same seeds -> same messages.
+
+A pair of nodes that close a loop every base tick (the bench and the servo: gyro one way, drive
+the other) may be fused (:meth:`Scheduler.fuse`): over the ticks where nothing else is due and
+nothing is in flight, the scheduler calls their quiet steps back to back and hands the link values
+over directly, instead of routing two messages a tick. Each node says when its tick is the usual
+one (``quiet``) and its ``quiet_step`` does exactly what its ``step`` would, so the messages are
+the same either way (tests/test_scheduler.py compares them).
 """
 
 from __future__ import annotations
@@ -41,6 +48,18 @@ class _Slot:
 MAX_CYCLE = 100_000      # a longer cycle of rates (odd periods) is computed tick by tick instead
 
 
+@dataclass
+class _Fused:
+    """A fused pair: ``first`` publishes ``forward`` to ``second`` at each tick, ``second``
+    publishes ``back`` to ``first`` for the next; ``runs[k]``: fusable ticks from cycle tick k on."""
+
+    first: _Slot
+    second: _Slot
+    forward: str
+    back: str
+    runs: list[int]
+
+
 class Scheduler:
     """Deterministic in-process host for a graph of nodes on a simulated clock."""
 
@@ -55,6 +74,9 @@ class Scheduler:
         self._taps: list[tuple[Tap, frozenset[str] | None]] = []
         self._routes: dict[str, tuple[tuple[Tap, ...], tuple[list[Any], ...]]] = {}
         self._cycle: list[tuple[_Slot, ...]] | None = None
+        self._fuse: tuple[str, str, str, str] | None = None
+        self._fused: _Fused | None = None
+        self.fused_ticks = 0     # ticks run fused (for benchmarks and tests)
         self.t_ns = 0
         self.tick = 0
         self.step_seconds: dict[str, float] | None = None   # per-node CPU time, when profiling
@@ -76,11 +98,42 @@ class Scheduler:
         self._routes.clear()
         self._cycle = None
 
+    def fuse(self, first: str, second: str, forward: str, back: str) -> None:
+        """Run the nodes ``first`` and ``second`` as one loop wherever they can be: see the module's
+        docstring. It applies only where it cannot change a message: both step at every base tick
+        and have quiet steps (a node wrapped by fault injection has none), ``forward`` is heard by
+        ``second`` alone and ``back`` by ``first`` alone, and no tap observes either."""
+        self._fuse = (first, second, forward, back)
+        self._cycle = None
+
+    def _fusion(self, table: list[tuple[_Slot, ...]] | None) -> _Fused | None:
+        if self._fuse is None or not table:
+            return None
+        first, second, forward, back = self._fuse
+        by_name = {slot.node.name: slot for slot in self._slots}
+        a, b = by_name.get(first), by_name.get(second)
+        if (a is None or b is None or a.every != 1 or b.every != 1
+                or self._slots.index(a) > self._slots.index(b)
+                or not all(hasattr(type(s.node), f) for s in (a, b) for f in ("quiet", "quiet_step"))
+                or self._subs.get(forward) != [b] or self._subs.get(back) != [a]
+                or self._route(forward)[0] or self._route(back)[0]):
+            return None
+        fusable = [all(s in (a, b) or s.every == 0 for s in slots) for slots in table]
+        n = len(table)
+        runs = [0] * n
+        if all(fusable):
+            runs = [n] * n
+        else:
+            for k in range(2 * n - 1, -1, -1):        # twice round: runs that wrap the cycle
+                runs[k % n] = runs[(k + 1) % n] + 1 if fusable[k % n] else 0
+        return _Fused(a, b, forward, back, runs)
+
     def tap(self, fn: Tap, topics: Iterable[str] | None = None) -> None:
         """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``, optionally
         only on ``topics``."""
         self._taps.append((fn, frozenset(topics) if topics is not None else None))
         self._routes.clear()
+        self._cycle = None        # (and the fusion: a tap may observe a fused link)
 
     def _route(self, topic: str) -> tuple[tuple[Tap, ...], tuple[list[Any], ...]]:
         """Who gets a message on ``topic``: the taps that observe it, then the subscribers' inboxes."""
@@ -119,7 +172,91 @@ class Scheduler:
         if self._cycle is None:
             cycle = math.lcm(*(s.every for s in self._slots if s.every)) if self._slots else 1
             self._cycle = [self._candidates(k) for k in range(cycle)] if cycle <= MAX_CYCLE else []
+            self._fused = self._fusion(self._cycle)
         return self._cycle or None
+
+    def _publish_now(self, t_ns: int, outs: list[Out]) -> bool:
+        """:meth:`_publish`, and whether anything reached a node's inbox now (a fused span ends)."""
+        reached = False
+        for out in outs:
+            if out.deliver_ns is not None and out.deliver_ns > t_ns:
+                self._order += 1
+                heapq.heappush(self._pending, (out.deliver_ns, self._order, out.topic, out.msg))
+                continue
+            fns, inboxes = self._routes.get(out.topic) or self._route(out.topic)
+            for fn in fns:
+                fn(t_ns, out.topic, out.msg)
+            for inbox in inboxes:
+                inbox.append(out.msg)
+                reached = True
+        return reached
+
+    def _step_slot(self, slot: _Slot, t_ns: int) -> None:
+        """One node's step at ``t_ns`` and its publication (run_until's inner loop inlines this)."""
+        if not slot.every and not any(slot.lists):
+            return
+        timing = self.step_seconds
+        try:
+            t0 = time.perf_counter() if timing is not None else 0.0
+            outs = slot.node.step(t_ns, slot.inbox)
+            if timing is not None:
+                timing[slot.node.name] += time.perf_counter() - t0
+        except Exception as exc:
+            raise NodeError(slot.node.name, t_ns, exc) from exc
+        for lst in slot.lists:
+            lst.clear()
+        self._publish(t_ns, outs or ())
+
+    def _run_fused(self, f: _Fused, t: int, n: int, slots: tuple[_Slot, ...]) -> int:
+        """Up to ``n`` ticks from ``t`` fused (``slots``: the first one's candidates): the ticks done.
+        It stops before a tick where a message is due or either node's tick is not the usual one,
+        and after one whose outputs reached a node (the rest of that tick steps as usual)."""
+        a, b = f.first.node, f.second.node
+        drives = f.first.inbox[f.back]
+        if (len(drives) != 1 or any(lst for lst in f.first.lists if lst is not drives) or any(f.second.lists)
+                or any(s.lists and any(s.lists) for s in slots if not s.every)):
+            return 0
+        drive = drives[0]
+        base, pending, timing = self.base_period_ns, self._pending, self.step_seconds
+        outs: list[Out] = []
+        done = 0
+        node = a
+        try:
+            while done < n:
+                if (pending and pending[0][0] <= t) or not (a.quiet(t, drive) and b.quiet(t)):
+                    break
+                node = a
+                t0 = time.perf_counter() if timing is not None else 0.0
+                gyro = a.quiet_step(t, drive, outs)
+                if timing is not None:
+                    t1 = time.perf_counter()
+                    timing[a.name] += t1 - t0
+                if outs:
+                    reached = self._publish_now(t, outs)
+                    outs = []
+                    if reached:   # a node hears it at this instant: the tick's rest as usual
+                        drives.clear()
+                        f.second.inbox[f.forward].append(gyro)
+                        for slot in slots[slots.index(f.first) + 1:]:
+                            self._step_slot(slot, t)
+                        return done + 1
+                node = b
+                t0 = time.perf_counter() if timing is not None else 0.0
+                drive = b.quiet_step(t, gyro, outs)
+                if timing is not None:
+                    timing[b.name] += time.perf_counter() - t0
+                done += 1
+                t += base
+                if outs:
+                    reached = self._publish_now(t - base, outs)
+                    outs = []
+                    if reached:
+                        break
+        except Exception as exc:
+            raise NodeError(node.name, t, exc) from exc
+        if done:
+            drives[0] = drive
+        return done
 
     def run_until(self, end_ns: int, progress: Callable[[int], None] | None = None,
                   progress_every: int = 0) -> None:
@@ -131,12 +268,25 @@ class Scheduler:
         base = self.base_period_ns
         routes = self._routes
         route_of = self._route
+        fused = self._fused
         while self.t_ns < end_ns:
             t = self.t_ns
             while pending and pending[0][0] <= t:
                 _, _, topic, msg = heapq.heappop(pending)
                 self._deliver(t, topic, msg)
             tick = self.tick
+            if fused is not None and fused.runs[tick % cycle]:
+                n = min(fused.runs[tick % cycle], -(-(end_ns - t) // base))
+                if progress is not None and progress_every:
+                    n = min(n, progress_every - tick % progress_every)
+                done = self._run_fused(fused, t, n, table[tick % cycle])
+                if done:
+                    self.fused_ticks += done
+                    self.tick = tick = tick + done
+                    self.t_ns = tick * base
+                    if progress is not None and progress_every and tick % progress_every == 0:
+                        progress(self.t_ns)
+                    continue
             for slot in (table[tick % cycle] if table else self._candidates(tick)):
                 if not slot.every and not any(slot.lists):
                     continue

@@ -32,7 +32,7 @@ from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
 from rig.logs.mcap import McapRecorder
 from rig.logs.plot import PlotDeriver
 from rig.nodes.design import RigDesign, design
-from rig.nodes.graph import in_process_nodes
+from rig.nodes.graph import FUSED_LOOP, in_process_nodes
 from rig.nodes.inject import FaultAnnouncer, inject
 from rig.runners.scheduler import NodeError, Scheduler
 from rig.runners.verdict import TrialJudge, Verdict
@@ -128,7 +128,7 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
 
 def run_trial(prep: PreparedTrial, out: str | Path | None = None,
               progress: Callable[[float, float], None] | None = None,
-              keep_payloads: bool = False, profile: bool = False, live=None) -> TrialResult:
+              keep_payloads: bool = False, profile: bool = False, live=None, fuse: bool = True) -> TrialResult:
     """Run a prepared trial; log to ``out`` if given. Always finishes the MCAP.
 
     The MCAP's log times start at the trial's real start time (the simulated time plus that
@@ -136,6 +136,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     channels (``log.plot_rate_hz``). ``live`` (a :class:`rig.logs.live.LiveView`) gets every
     message too, and paces the simulation (``live.pace(t_ns)``, every 10 ms simulated).
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
+    ``fuse=False`` steps the bench and the servo one by one (the same messages, slower: to compare).
     """
     cfg = prep.cfg
     why = misplaced(cfg.faults, distributed=False)
@@ -149,6 +150,8 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         sched.add(FaultAnnouncer(schedule, base_ns))   # first: a fault's event precedes its effects
     for node in nodes:
         sched.add(node)
+    if fuse:
+        sched.fuse(*FUSED_LOOP)
     if profile:
         sched.profile()
     encode_s = 0.0
