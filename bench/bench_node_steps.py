@@ -7,7 +7,12 @@ Runs the fault-free in-process trial (ideal camera, nothing logged) for ``--seco
 time ``--repeats`` times and prints the best (least disturbed) process CPU time of the whole loop,
 then, from a profiled run, each node's share: on a shared machine the minimum over repeats is the
 figure that means something. The loop runs with the bench and the servo fused (as trials run) and,
-interleaved with it, stepped one by one: the ratio of the two is the fused loop's gain. Run it against another checkout
+interleaved with it, stepped one by one: the ratio of the two is the fused loop's gain.
+
+Last, the floor: the arithmetic alone of the bench's and the servo's 5 kHz tick (physics, rate
+observer, C_v, the three blocks' rows), with the nodes' own generated functions, in local
+variables, with no message, check or method call. No per-tick Python stepping of this model can
+go below it. Run it against another checkout
 (``PYTHONPATH=/path/to/other python bench/bench_node_steps.py``) to compare.
 """
 
@@ -60,6 +65,38 @@ def main() -> None:
     total = sum(sched.step_seconds.values())
     for name, s in sched.step_seconds.items():
         print(f"  {name:11s} {100 * s / total:5.1f} % of the node steps")
+    nodes = {n.name: n for n in in_process_nodes(prep.design)}
+    ticks = round(args.seconds * cfg.bench.physics_rate_hz)
+    floor = min(_floor(nodes["bench"], nodes["servo"], ticks) for _ in range(args.repeats))
+    print(f"floor (the bench's and the servo's arithmetic alone): {floor / args.seconds * 1e3:.0f} ms CPU per "
+          f"simulated second, {floor / ticks * 1e6:.2f} us a tick")
+
+
+def _floor(bench, servo, ticks: int) -> float:
+    """CPU seconds of ``ticks`` bare ticks of the bench's and the servo's arithmetic (see above)."""
+    tick = bench._tick
+    cv_adv, cv_out = servo._cv_compiled
+    observe = servo.observer.step
+    alpha = servo.residual_alpha
+    px, py, tx, ty = [0.0] * 3, [0.0] * 3, [0.0] * 2, [0.0] * 2
+    cx, cy, ox, oy = [0.0] * 2, [0.0] * 2, [0.0] * 3, [0.0] * 3
+    dx = dy = r0 = r1 = 0.0
+    truth, gyro, motor = [], [], []
+    vx, vy = 1e-3, 2e-3
+    t0 = time.process_time()
+    for k in range(ticks):
+        px, py, tx, ty, rx_, ry_, yx, yy, wx, wy = tick(px, py, tx, ty, dx, dy, 1e-7 * k, 2e-7 * k)
+        truth.append((rx_, ry_, yx, yy, dx, dy))
+        r0 += alpha * (observe(ox, dx, wx) - r0)
+        r1 += alpha * (observe(oy, dy, wy) - r1)
+        ex, ey = vx - wx, vy - wy
+        dx = cv_out(cx, ex)
+        cx = cv_adv(cx, ex)
+        dy = cv_out(cy, ey)
+        cy = cv_adv(cy, ey)
+        gyro.append((wx, wy))
+        motor.append((dx, dy, vx, vy))
+    return time.process_time() - t0
 
 if __name__ == "__main__":
     main()

@@ -11,7 +11,7 @@ the other) may be fused (:meth:`Scheduler.fuse`): over the ticks where nothing e
 nothing is in flight, the scheduler calls their quiet steps back to back and hands the link values
 over directly, instead of routing two messages a tick. Each node says when its tick is the usual
 one (``quiet``) and its ``quiet_step`` does exactly what its ``step`` would, so the messages are
-the same either way (tests/test_scheduler.py compares them).
+the same either way (tests/test_fused_loop.py compares them).
 """
 
 from __future__ import annotations
