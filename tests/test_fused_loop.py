@@ -175,3 +175,27 @@ def test_an_unusual_tick_is_not_quiet():
     assert not servo.quiet(t)
     servo.estopped = False
     assert not servo.quiet(t + servo.gyro_timeout_ns + servo.period_ns)   # a gap in its cycles
+
+
+def test_a_node_that_raises_in_a_fused_span_is_named_with_the_instant():
+    from rig.nodes.graph import FUSED_LOOP, in_process_nodes
+    from rig.runners.scheduler import NodeError
+
+    cfg = trial_cfg(duration_s=1.0)
+    nodes = in_process_nodes(prepare(cfg).design)
+    sched = Scheduler(round(1e9 / cfg.bench.physics_rate_hz))
+    for n in nodes:
+        sched.add(n)
+    sched.fuse(*FUSED_LOOP)
+    servo = next(n for n in nodes if n.name == "servo")
+    real = servo.quiet_step
+
+    def failing(t_ns, rate, outs):
+        if t_ns >= 300_000_000:
+            raise ZeroDivisionError("a bug")
+        return real(t_ns, rate, outs)
+
+    servo.quiet_step = failing
+    with pytest.raises(NodeError) as err:
+        sched.run_until(1_000_000_000)
+    assert err.value.node == "servo" and err.value.t_ns == 300_200_000 and sched.fused_ticks > 0

@@ -217,46 +217,56 @@ class Scheduler:
                 or any(s.lists and any(s.lists) for s in slots if not s.every)):
             return 0
         drive = drives[0]
-        base, pending, timing = self.base_period_ns, self._pending, self.step_seconds
+        base, pending = self.base_period_ns, self._pending
+        step_a, step_b = ((a.quiet_step, b.quiet_step) if self.step_seconds is None else
+                          (self._timed(a.name, a.quiet_step), self._timed(b.name, b.quiet_step)))
         outs: list[Out] = []
         done = 0
-        node = a
+        node = None                  # the node stepping now (a tap's own error is not a node's)
         try:
             while done < n:
                 if (pending and pending[0][0] <= t) or not (a.quiet(t, drive) and b.quiet(t)):
                     break
                 node = a
-                t0 = time.perf_counter() if timing is not None else 0.0
-                gyro = a.quiet_step(t, drive, outs)
-                if timing is not None:
-                    t1 = time.perf_counter()
-                    timing[a.name] += t1 - t0
+                gyro = step_a(t, drive, outs)
+                node = None
                 if outs:
                     reached = self._publish_now(t, outs)
                     outs = []
-                    if reached:   # a node hears it at this instant: the tick's rest as usual
+                    if reached:          # a node hears it at this instant: the tick's rest as usual
                         drives.clear()
                         f.second.inbox[f.forward].append(gyro)
                         for slot in slots[slots.index(f.first) + 1:]:
                             self._step_slot(slot, t)
                         return done + 1
                 node = b
-                t0 = time.perf_counter() if timing is not None else 0.0
-                drive = b.quiet_step(t, gyro, outs)
-                if timing is not None:
-                    timing[b.name] += time.perf_counter() - t0
+                drive = step_b(t, gyro, outs)
+                node = None
                 done += 1
-                t += base
                 if outs:
-                    reached = self._publish_now(t - base, outs)
+                    reached = self._publish_now(t, outs)
                     outs = []
                     if reached:
                         break
+                t += base
         except Exception as exc:
+            if node is None:
+                raise
             raise NodeError(node.name, t, exc) from exc
-        if done:
-            drives[0] = drive
+        drives[0] = drive            # (for the next tick, as the second one's step would have)
         return done
+
+    def _timed(self, name: str, fn: Callable) -> Callable:
+        """``fn`` with its time added to ``name``'s step time (profiling)."""
+        timing = self.step_seconds
+
+        def timed(*args):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args)
+            finally:
+                timing[name] += time.perf_counter() - t0
+        return timed
 
     def run_until(self, end_ns: int, progress: Callable[[int], None] | None = None,
                   progress_every: int = 0) -> None:
