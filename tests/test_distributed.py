@@ -177,7 +177,12 @@ def test_a_killed_controller_aborts_the_trial_after_the_servo_ramped_its_command
     began = timeouts[0].header.stamp_ns * 1e-9 - res.origin_ns * 1e-9
     last_logged = concat_blocks(log.messages["controller/telemetry"]).t[-1] - res.origin_ns * 1e-9
     timeout_s = cfg.servo.cmd_timeout_frames / cfg.bench.frame_rate_hz
-    assert last_logged + timeout_s <= began <= killed["t"] + timeout_s + 0.1, (last_logged, began, killed)
+    # Its last command came after its last logged telemetry by at most the block the kill lost and
+    # the two frames its commands travel ahead. (The kill's time is the trial runner's view of the
+    # rig's time, which lags it on a busy machine: a lower bound only.)
+    ahead_s = cfg.log.block_s + 2 / cfg.bench.frame_rate_hz
+    assert (max(last_logged, killed["t"]) + timeout_s <= began
+            <= last_logged + ahead_s + timeout_s + 0.002), (last_logged, began, killed)
     after = t > began + cfg.servo.ramp_s + 0.002
     assert after.any() and np.all(vcmd[after] == 0.0), vcmd[after][:5]
     stop = [e for e in log.messages["trial/events"] if e.kind == m.EventKind.TRIAL_STOP][-1]
