@@ -39,7 +39,7 @@ from rig.core.topics import (
     LINK_TARGET,
     TRUTH,
 )
-from rig.nodes.motor import STATUS_PERIOD_NS, MotorDriver, MotorState
+from rig.nodes.motor import MotorDriver
 from rig.vision.optics import Optics
 from rig.vision.render import SyntheticCamera, SyntheticCameraConfig
 
@@ -57,14 +57,14 @@ class Bench:
         dt = self.period_ns * 1e-9
         plant, c_rate = discretize_plant(dt)
         self.plant = [FloatStepper(plant) for _ in range(2)]
-        self._angle = _compile_output(tuple(float(v) for v in plant.C[0]), 0.0)
-        self._rate = _compile_output(tuple(float(v) for v in c_rate[0]), 0.0)
+        angle_c, rate_c = (tuple(float(v) for v in c) for c in (plant.C[0], c_rate[0]))
+        self._angle = _compile_output(angle_c, 0.0)
+        self._rate = _compile_output(rate_c, 0.0)
         A, B, C = target_mirror_ss(cfg.target_bandwidth_hz)
         tm = DiscreteSS.from_continuous_ss(A, B, C, np.zeros((1, 1)), dt, "zoh")
         self.target = [FloatStepper(tm) for _ in range(2)]
         # Every tick steps four systems and reads six outputs: one generated function does it all
         # (the same arithmetic as the systems' own functions, without the calls between them).
-        angle_c, rate_c = (tuple(float(v) for v in c) for c in (plant.C[0], c_rate[0]))
         target_c = tuple(float(v) for v in tm.C[0])
         assert not tm.D.any() and not plant.D.any()     # (the outputs have no feedthrough)
         self._tick = compile_tick(self.plant + self.target, [(2, target_c), (3, target_c), (0, angle_c), (1, angle_c),
@@ -197,14 +197,7 @@ class Bench:
         input: the motor driver follows it within its limit and has no state to send, the mirror is
         off its stops and the setpoint buffer holds this tick's sample. :meth:`quiet_step` may then
         stand in for :meth:`step`."""
-        motor = self.motor
-        if (not self._started or self._at_stop or self._setpoints_stale or motor.state is not MotorState.FOLLOWING
-                or motor._status_ns is None or t_ns - motor._status_ns >= STATUS_PERIOD_NS
-                or type(drive) is not tuple or len(drive) != 2):
-            return False
-        lim = motor.limit
-        dx, dy = drive
-        if not (-lim <= dx <= lim and -lim <= dy <= lim):       # (False for NaN)
+        if not self._started or self._at_stop or self._setpoints_stale or not self.motor.usual(t_ns, drive):
             return False
         sp = self._setpoints
         return sp is None or 0 <= (t_ns - sp[0]) // sp[1] < len(sp[2])
@@ -215,10 +208,7 @@ class Bench:
         (the in-process scheduler's fused span, rig.runners.scheduler). Anything else it publishes
         (a block, a frame, a fault) goes to ``outs``, in step's order."""
         motor = self.motor
-        motor.last_valid_ns = t_ns                 # MotorDriver.applied, its usual case
-        motor.command = drive
-        motor.limited = False
-        self.drive = drive
+        self.drive = motor.follow(t_ns, drive)
         target_x, target_y, yx, yy, wx, wy = self._advance(t_ns, outs)
         sp = self._setpoints
         if sp is not None:

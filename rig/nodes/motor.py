@@ -54,20 +54,29 @@ class MotorDriver:
         self._status_ns = t_ns
         outs.append(Out(LINK_MOTOR.name, int(state)))
 
+    def usual(self, t_ns: int, frame) -> bool:
+        """The usual case, every tick: following, no state to send, ``frame`` the one drive frame
+        and within the limit (nothing to report: :meth:`follow` is all :meth:`applied` does)."""
+        if self.state is not MotorState.FOLLOWING or self._status_ns is None or t_ns - self._status_ns >= STATUS_PERIOD_NS:
+            return False
+        if type(frame) is not tuple or len(frame) != 2:
+            return False
+        lim = self.limit
+        dx, dy = frame
+        return -lim <= dx <= lim and -lim <= dy <= lim     # (False for NaN)
+
+    def follow(self, t_ns: int, frame: tuple[float, float]) -> tuple[float, float]:
+        """The drive on the coils for the usual frame (:meth:`usual`)."""
+        self.last_valid_ns = t_ns
+        self.command = frame
+        self.limited = False
+        return frame
+
     def applied(self, t_ns: int, frames: list, outs: list[Out]) -> tuple[float, float]:
         """The drive on the coils over the tick that starts now, given the frames received."""
+        if len(frames) == 1 and self.usual(t_ns, frames[0]):
+            return self.follow(t_ns, frames[0])
         lim = self.limit
-        if (len(frames) == 1 and self.state is MotorState.FOLLOWING and self._status_ns is not None
-                and t_ns - self._status_ns < STATUS_PERIOD_NS):
-            # The usual case, every tick: one frame, within the limits, nothing to report.
-            fr = frames[0]
-            if type(fr) is tuple and len(fr) == 2:
-                dx, dy = fr
-                if -lim <= dx <= lim and -lim <= dy <= lim:     # (False for NaN)
-                    self.last_valid_ns = t_ns
-                    self.command = fr
-                    self.limited = False
-                    return fr
         for fr in frames:
             try:
                 dx, dy = fr

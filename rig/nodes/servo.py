@@ -100,7 +100,6 @@ class Servo:
         self.agree_since: int | None = None
         self.check_from_ns = 0                   # the residual is not judged before (re-convergence)
         self.last_drive = (0.0, 0.0)
-        self._v = (0.0, 0.0)               # the cycle's velocity command, as limited
         self._announced: tuple[int, str] = _DRIVING
         self._state_seq = 0
         block = max(1, round(log.block_s * cfg.rate_hz))
@@ -237,12 +236,11 @@ class Servo:
         ``outs``, in step's order."""
         self.last_gyro_ns = t_ns
         self.rate = rate
-        drive = self._control(t_ns, outs)
-        self._record(t_ns, outs)
+        self._record(t_ns, *self._control(t_ns, outs), outs)
         self.last_cycle_ns = t_ns
         if self.cut is not None:             # cut in this cycle (the gyro disagreed): say so
             self._announce(t_ns, outs)
-        return drive
+        return self.last_drive
 
     def _announce(self, t_ns: int, outs: list[Out], gap: str | None = None) -> None:
         """Publish the drive's state when it changed (``gap``: it was cut, unseen, for this reason)."""
@@ -259,11 +257,13 @@ class Servo:
         self._state_seq += 1
 
     def _cycle(self, t_ns: int, outs: list[Out]) -> None:
-        outs.append(Out(_DRIVE, self._control(t_ns, outs)))
-        self._record(t_ns, outs)
+        dx, dy, vx, vy = self._control(t_ns, outs)
+        outs.append(Out(_DRIVE, self.last_drive))
+        self._record(t_ns, dx, dy, vx, vy, outs)
 
-    def _control(self, t_ns: int, outs: list[Out]) -> tuple[float, float]:
-        """One cycle of the velocity loop on ``self.rate``: the drive (the faults it raises to ``outs``)."""
+    def _control(self, t_ns: int, outs: list[Out]) -> tuple[float, float, float, float]:
+        """One cycle of the velocity loop on ``self.rate``: the drive and the velocity command it
+        followed, as limited (the faults it raises to ``outs``; the drive also in ``last_drive``)."""
         if self.cmd_ns is not None and t_ns - self.cmd_ns > self.timeout_ns:
             if not self.timed_out:
                 self.timed_out = True
@@ -339,18 +339,15 @@ class Servo:
         if clamped and not self.clamped:
             self.faults.report(outs, t_ns, "drive_limited", f"drive clamped to +-{lim:g}")
         self.clamped = clamped
-        self.last_drive = drive = (dx, dy)
-        self._v = (vx, vy)
-        return drive
+        self.last_drive = (dx, dy)
+        return dx, dy, vx, vy
 
-    def _record(self, t_ns: int, outs: list[Out]) -> None:
+    def _record(self, t_ns: int, dx: float, dy: float, vx: float, vy: float, outs: list[Out]) -> None:
         """The cycle's gyro rate and motor command into their blocks (published when full)."""
         rx, ry = self.rate
         g = self.gyro_block.add(t_ns, rx, ry)
         if g is not None:
             outs.append(Out(GYRO.name, g))
-        dx, dy = self.last_drive
-        vx, vy = self._v
         mo = self.motor_block.add(t_ns, dx, dy, vx, vy)
         if mo is not None:
             outs.append(Out(MOTOR.name, mo))

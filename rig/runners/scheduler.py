@@ -144,22 +144,27 @@ class Scheduler:
                 tuple(slot.inbox[topic] for slot in self._subs.get(topic, ())))
         return route
 
-    def _deliver(self, t_ns: int, topic: str, msg: Any) -> None:
+    def _deliver(self, t_ns: int, topic: str, msg: Any) -> bool:
+        """To the taps and the subscribers' inboxes now; whether a node's inbox got it."""
         fns, inboxes = self._routes.get(topic) or self._route(topic)
         for fn in fns:
             fn(t_ns, topic, msg)
         for inbox in inboxes:
             inbox.append(msg)
+        return bool(inboxes)
 
-    def _publish(self, t_ns: int, outs: Iterable[Out]) -> None:
+    def _publish(self, t_ns: int, outs: Iterable[Out]) -> bool:
         """Hold what names a later delivery, deliver the rest now (run_until's inner loop does the
-        same inline, its hot path: a change here is a change there)."""
+        same inline, its hot path: a change here is a change there); whether a node heard any of
+        it now (a fused span ends)."""
+        reached = False
         for out in outs:
             if out.deliver_ns is not None and out.deliver_ns > t_ns:
                 self._order += 1
                 heapq.heappush(self._pending, (out.deliver_ns, self._order, out.topic, out.msg))
-            else:
-                self._deliver(t_ns, out.topic, out.msg)
+            elif self._deliver(t_ns, out.topic, out.msg):
+                reached = True
+        return reached
 
     def _candidates(self, tick: int) -> tuple[_Slot, ...]:
         """The slots that may run at ``tick``, in order: the periodic ones due, and every
@@ -174,22 +179,6 @@ class Scheduler:
             self._cycle = [self._candidates(k) for k in range(cycle)] if cycle <= MAX_CYCLE else []
             self._fused = self._fusion(self._cycle)
         return self._cycle or None
-
-    def _publish_now(self, t_ns: int, outs: list[Out]) -> bool:
-        """:meth:`_publish`, and whether anything reached a node's inbox now (a fused span ends)."""
-        reached = False
-        for out in outs:
-            if out.deliver_ns is not None and out.deliver_ns > t_ns:
-                self._order += 1
-                heapq.heappush(self._pending, (out.deliver_ns, self._order, out.topic, out.msg))
-                continue
-            fns, inboxes = self._routes.get(out.topic) or self._route(out.topic)
-            for fn in fns:
-                fn(t_ns, out.topic, out.msg)
-            for inbox in inboxes:
-                inbox.append(out.msg)
-                reached = True
-        return reached
 
     def _step_slot(self, slot: _Slot, t_ns: int) -> None:
         """One node's step at ``t_ns`` and its publication (run_until's inner loop inlines this)."""
@@ -231,7 +220,7 @@ class Scheduler:
                 gyro = step_a(t, drive, outs)
                 node = None
                 if outs:
-                    reached = self._publish_now(t, outs)
+                    reached = self._publish(t, outs)
                     outs = []
                     if reached:          # a node hears it at this instant: the tick's rest as usual
                         drives.clear()
@@ -244,7 +233,7 @@ class Scheduler:
                 node = None
                 done += 1
                 if outs:
-                    reached = self._publish_now(t, outs)
+                    reached = self._publish(t, outs)
                     outs = []
                     if reached:
                         break
