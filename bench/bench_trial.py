@@ -36,6 +36,8 @@ def main() -> None:
     ap.add_argument("--no-log", action="store_true", help="run without writing an MCAP")
     ap.add_argument("--no-fuse", action="store_true",
                     help="step the bench and the servo one by one, not as one fused loop (to compare)")
+    ap.add_argument("--writer", default="process", choices=("process", "thread"),
+                    help="the MCAP writer: its own process (rig trial's) or a thread of the trial's")
     ap.add_argument("--cases", action="store_true", help="run the acceptance cases and print their table")
     args = ap.parse_args()
     if args.cases:
@@ -101,7 +103,8 @@ def _run_one(args, verbose: bool, planned_s, pixels_s) -> tuple[float, int]:
     prep = prepare(cfg)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
-        res = run_trial(prep, None if args.no_log else out, profile=verbose, fuse=not args.no_fuse)
+        res = run_trial(prep, None if args.no_log else out, profile=verbose, fuse=not args.no_fuse,
+                        writer=args.writer)
         size = 0 if args.no_log else out.stat().st_size
     if not verbose:
         return res.realtime_factor, size
@@ -126,7 +129,7 @@ def _run_one(args, verbose: bool, planned_s, pixels_s) -> tuple[float, int]:
     print(f"wall {res.wall_s:.2f} s -> real-time factor {res.realtime_factor:.1f}x")
     for name, v in rows:
         print(f"  {name:45} {v:7.3f} s  {100 * v / res.wall_s:5.1f} %")
-    print(f"  {'(writer thread, in parallel: MCAP chunks + compression)':45} {t.get('log_writer_thread', 0.0):7.3f} s")
+    print(f"  {f'(writer {args.writer}, in parallel: MCAP chunks + compression)':45} {t.get('log_writer', 0.0):7.3f} s")
     return res.realtime_factor, size
 
 

@@ -139,7 +139,7 @@ def cmd_trial(args: argparse.Namespace) -> int:
     from rig.runners.verdict import EXIT_ABORTED
 
     try:
-        res = run_trial(prep, out, show, live=live)
+        res = run_trial(prep, out, show, live=live, writer="process")
     except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
         raise ConfigError(f"the trial stopped: {exc}") from None
     finally:

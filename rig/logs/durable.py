@@ -27,9 +27,10 @@ class DurableFile:
     it returns (so a killed process loses nothing it wrote), ``safe_bytes`` is where the last
     complete write ended."""
 
-    def __init__(self, path: Path, on_chunk=None) -> None:
+    def __init__(self, path: Path, on_chunk=None, fd: int | None = None) -> None:
+        """``fd``: ``path`` opened already (:func:`create`), e.g. by the process that started this one."""
         self.path = Path(path)
-        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+        self.fd = create(self.path) if fd is None else fd
         self.safe_bytes = 0
         self.on_chunk = on_chunk     # called once a chunk record is wholly in the file
 
@@ -54,6 +55,11 @@ class DurableFile:
         if self.fd >= 0:
             fd, self.fd = self.fd, -1
             os.close(fd)
+
+
+def create(path: Path) -> int:
+    """A new, empty log file (an existing one is truncated), open for writing."""
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
 
 
 class RecordingError(OSError):

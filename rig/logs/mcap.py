@@ -1,10 +1,12 @@
 """MCAP logging of a trial: the bytes on the wire, their protobuf schemas, and the trial metadata.
 
-:class:`McapRecorder` writes on its own thread behind a bounded queue, so chunk compression
-stays off the control loop; ``put`` blocks when the queue is full rather than drop anything.
-Chunks reach the file every 50 ms of log time, and a failed write stops the recorder at once
-with the file sealed at its last complete chunk (:mod:`rig.logs.durable`). ``close`` finishes
-the file (summary and index), also after an error of the caller.
+:class:`LogFile` is one log being written (the file, the ``mcap`` writer, what is safe in it);
+:func:`serve` is its writer's loop. :class:`McapRecorder` runs it on a thread behind a bounded
+queue, so chunk compression stays off the control loop (:class:`rig.logs.writer.ProcessRecorder`
+in a process of its own, off the caller's GIL too); ``put`` blocks when the queue is full rather
+than drop anything. Chunks reach the file every 50 ms of log time, and a failed write stops the
+recorder at once with the file sealed at its last complete chunk (:mod:`rig.logs.durable`).
+``close`` finishes the file (summary and index), also after an error of the caller.
 :func:`read_messages` reads a log back (records parsed by the ``mcap`` library): a damaged
 file yields every intact chunk and names what was lost (:mod:`rig.logs.salvage`), a trial
 recorded in segments reads as one (:mod:`rig.logs.segments`).
@@ -19,7 +21,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
@@ -36,41 +38,39 @@ PROFILE = "pts-rig"
 # the time of every message (an in-process trial anchors its simulated t = 0 at its real start
 # time, so viewers show when it ran); header stamps keep the simulated time.
 TIME_METADATA = "log_time"
-_STOP = object()
+STOP = object()     # the end of a writer's items
 # A crash loses at most this much of the log (with what was in flight): chunks go to the file at
 # this span of log time (or after as much wall time without new messages).
 FLUSH_NS = 50_000_000
 
 
-class McapRecorder:
-    """Thread-backed MCAP writer: one channel per topic, one protobuf schema per message type.
+class LogFile:
+    """One MCAP log being written: the file, the ``mcap`` writer, the channels and what is safe.
 
+    Used from one thread only, the recorder's writer (a thread of the caller's process, or the
+    writer process, :mod:`rig.logs.writer`); the fronts (:class:`McapRecorder`) hand it items.
     Durable like a flight recorder: a chunk goes to the file (the kernel) as soon as it spans
-    ``flush_ns`` of log time, or when nothing new arrived for ``flush_ns`` of wall time, so a
-    killed writer loses at most that much; a failed write (disk full, read-only, ``ulimit -f``)
-    is caught on the writer thread, the file is sealed at its last complete chunk
-    (:func:`rig.logs.durable.seal`) and the next ``put`` raises :class:`RecordingError` (which
-    file, why, what is safe in it): the caller stops at once instead of running on unrecorded."""
+    ``flush_ns`` of log time (the loop, :func:`serve`, flushes after as much wall time without
+    new messages), so a killed writer loses at most that much; a failed write (disk full,
+    read-only, ``ulimit -f``) seals the file at its last complete chunk (:meth:`fail`)."""
 
-    def __init__(self, path: str | Path, compression: str = "lz4", queue_size: int = 256,
-                 flush_ns: int = FLUSH_NS, time_offset_ns: int = 0) -> None:
-        """``time_offset_ns`` is added to every log and publish time (and recorded as metadata)."""
+    def __init__(self, path: str | Path, compression: str = "lz4", flush_ns: int = FLUSH_NS,
+                 time_offset_ns: int = 0, fd: int | None = None, on_safe=None) -> None:
+        """``fd``: the file, opened already (the writer process gets it from its caller);
+        ``on_safe``: called after each chunk is wholly in the file."""
         self.path = Path(path)
         self.time_offset_ns = time_offset_ns
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.flush_ns = flush_ns
+        self.on_safe = on_safe
         self._safe_points: list[tuple[int, int, int | None]] = []    # (bytes, messages, newest) at chunk ends
-        self._file = DurableFile(self.path, on_chunk=self._safe)
+        self._file = DurableFile(self.path, on_chunk=self._safe, fd=fd)
         comp = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
         self._writer = Writer(self._file, compression=comp, chunk_size=1024 * 1024, enable_data_crcs=True)
-        self.flush_ns = flush_ns
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._batch: list[tuple] = []
-        self.busy_s = 0.0          # time the writer thread spent writing (compression included)
-        self._error: BaseException | None = None
-        self._reported = False
+        self.busy_s = 0.0          # time spent writing (compression included)
+        self.error: RecordingError | None = None
         self.count = 0             # messages handed to the MCAP writer
         self.safe_messages = 0     # of them, in complete chunks in the file
         self.safe_until_ns: int | None = None
@@ -83,26 +83,18 @@ class McapRecorder:
         except OSError:
             self._file.close()
             raise
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        self._thread.start()
-        self._closed = False
-        if time_offset_ns:
-            self.metadata(TIME_METADATA, {"offset_ns": str(time_offset_ns),
-                                          "meaning": "log time = header stamp (simulated) + offset_ns"})
 
     @property
     def safe_bytes(self) -> int:
         return self._file.safe_bytes
 
-    @property
-    def error(self) -> BaseException | None:
-        """The write error that stopped this recorder, if any."""
-        return self._error
-
-    def channel_for(self, topic: str, cls: type) -> int:
-        """Register (once) the schema of ``cls`` and a channel for ``topic``; call from the writer thread."""
+    def channel_for(self, topic: str, cls: type | str) -> int:
+        """Register (once) the schema of ``cls`` (a message class or its schema name) and a channel
+        for ``topic``."""
         ch = self._channels.get(topic)
         if ch is None:
+            if isinstance(cls, str):
+                cls = m.message_class(cls)
             name = m.schema_name(cls)
             sid = self._schemas.get(name)
             if sid is None:
@@ -113,27 +105,9 @@ class McapRecorder:
             self._seq[topic] = 0
         return ch
 
-    def _run(self) -> None:
-        try:
-            while True:
-                try:
-                    item = self._queue.get(timeout=self.flush_ns * 1e-9)
-                except queue.Empty:     # nothing new for a while: what is there goes to the file
-                    self._flush()
-                    continue
-                if item is _STOP:
-                    return
-                self._handle(item)
-        except BaseException as exc:  # noqa: BLE001 - seal the file, keep the error, keep draining
-            self._fail(exc)
-            while True:
-                item = self._queue.get()
-                if item is _STOP:
-                    return
-                if item[0] == "batch":
-                    self.lost += len(item[1])
-
-    def _handle(self, item: tuple) -> None:
+    def handle(self, item: tuple) -> None:
+        """One item of a front: ("batch", [(topic, class or schema name, log_ns, pub_ns, data)]),
+        ("channel", topic, cls), ("meta", name, dict) or ("attach", name, log_ns, media, data)."""
         kind = item[0]
         if kind == "batch":
             t0 = time.perf_counter()
@@ -148,7 +122,7 @@ class McapRecorder:
                 if self._chunk_t0 is None:
                     self._chunk_t0 = log_ns
                 elif abs(log_ns - self._chunk_t0) >= self.flush_ns:   # (a time base that jumps back too)
-                    self._flush()
+                    self.flush()
                     self._chunk_t0 = log_ns
                 # Counted first: a chunk the writer closes in add_message holds this message too.
                 self.count += 1
@@ -167,18 +141,26 @@ class McapRecorder:
             _, name, log_ns, media, data = item
             self._writer.add_attachment(log_ns, log_ns, name, media, data)
 
-    def _flush(self) -> None:
+    def flush(self) -> None:
         """The open chunk to the file (the mcap writer's own flush)."""
         if self.count != self.safe_messages:
             self._writer.flush()
+
+    def never_written(self, item: tuple) -> None:
+        """An item that came after a write error: its messages are lost."""
+        if item[0] == "batch":
+            self.lost += len(item[1])
 
     def _safe(self) -> None:
         """A chunk is wholly in the file: every message handed to the writer so far is in it."""
         self.safe_messages = self.count
         self.safe_until_ns = self._newest_ns
         self._safe_points = (self._safe_points + [(self._file.safe_bytes, self.count, self._newest_ns)])[-3:]
+        if self.on_safe is not None:
+            self.on_safe()
 
-    def _fail(self, exc: BaseException) -> None:
+    def fail(self, exc: BaseException) -> None:
+        """A write failed: seal the file and keep the error (:attr:`error`), which says what is safe."""
         cause = exc if isinstance(exc, OSError) else OSError(0, f"{type(exc).__name__}: {exc}")
         lost_before = self.lost
         # The seal, with its note, at the last complete chunk; if the note does not fit there (a
@@ -197,13 +179,76 @@ class McapRecorder:
             err = RecordingError(self.path, cause, safe_bytes, safe_messages, until, self.lost)
             seal(self.path, safe_bytes, None, fd=self._file.fd)
         self.safe_messages, self.safe_until_ns = err.safe_messages, err.safe_until_ns
-        self._error = err      # the caller reports it (the next put raises it)
+        self.error = err
+
+    def finish(self) -> None:
+        """The summary and the index (unless a write failed: the file is sealed already), then close."""
+        if self.error is None:
+            try:
+                self._writer.finish()
+            except BaseException as exc:  # noqa: BLE001 - the summary did not fit: seal what is there
+                self.fail(exc)
+        self._file.close()
 
     def _reject(self, topic: str, why: str) -> None:
         self.rejected[topic] += 1
         n = sum(self.rejected.values())
         if n == 1 or n % 1000 == 0:
             log.warning("%s: not logged on %s (%d so far): %s", self.path.name, topic, n, why)
+
+
+def serve(log_file: LogFile, get: Callable[[float | None], Any], on_error: Callable[[], None] | None = None) -> None:
+    """The writer's loop: the items ``get(timeout)`` returns into ``log_file`` until :data:`STOP`;
+    ``get`` raises :class:`queue.Empty` when nothing came within ``timeout`` (what is there goes
+    to the file then). After a failed write (``on_error`` is told) it drains to STOP, counting
+    what is lost."""
+    try:
+        while True:
+            try:
+                item = get(log_file.flush_ns * 1e-9)
+            except queue.Empty:     # nothing new for a while: what is there goes to the file
+                log_file.flush()
+                continue
+            if item is STOP:
+                return
+            log_file.handle(item)
+    except BaseException as exc:  # noqa: BLE001 - seal the file, keep the error, keep draining
+        log_file.fail(exc)
+        if on_error is not None:
+            on_error()
+        while (item := get(None)) is not STOP:
+            log_file.never_written(item)
+
+
+class _Front:
+    """What the caller of a recorder sees: messages batched (one hand-off per 64), the write
+    error raised by the next call once one happened. A front hands items to its writer with
+    ``_send`` and learns of errors in ``_check``."""
+
+    path: Path
+    time_offset_ns: int
+    _error: RecordingError | None
+    _reported: bool
+    _closed: bool
+
+    def _start(self, path: Path, time_offset_ns: int) -> None:
+        self.path = Path(path)
+        self.time_offset_ns = time_offset_ns
+        self._batch: list[tuple] = []
+        self._error = None
+        self._reported = False
+        self._closed = False
+        if time_offset_ns:
+            self.metadata(TIME_METADATA, {"offset_ns": str(time_offset_ns),
+                                          "meaning": "log time = header stamp (simulated) + offset_ns"})
+
+    @property
+    def error(self) -> BaseException | None:
+        """The write error that stopped this recorder, if any."""
+        return self._error
+
+    def _send(self, item: tuple) -> None:
+        raise NotImplementedError
 
     def _check(self) -> None:
         if self._error is not None:
@@ -218,27 +263,28 @@ class McapRecorder:
 
     def put_bytes(self, topic: str, cls: type, data: bytes, log_ns: int, pub_ns: int) -> None:
         """Raises :class:`RecordingError` once a write has failed."""
-        self._check()
-        # Messages travel to the writer thread in batches: one queue hand-off per 64 messages
+        if self._error is not None:
+            self._check()
+        # Messages travel to the writer in batches: one hand-off per 64 messages
         # (a service hands off each tick too: what is batched here dies with the process).
         self._batch.append((topic, cls, log_ns, pub_ns, data))
         if len(self._batch) >= 64:
             self._flush_batch()
 
     def handoff(self) -> None:
-        """Hand what is batched to the writer thread now (a service calls it once per tick)."""
+        """Hand what is batched to the writer now (a service calls it once per tick)."""
         self._check()
         self._flush_batch()
 
     def _flush_batch(self) -> None:
         if self._batch:
-            self._queue.put(("batch", self._batch))
+            self._send(("batch", self._batch))
             self._batch = []
 
     def _put(self, item: tuple) -> None:
         self._check()
         self._flush_batch()  # keep the order of messages, channels and metadata
-        self._queue.put(item)
+        self._send(item)
 
     def declare(self, topic: str, cls: type) -> None:
         """Register a channel and its schema up front, so that a topic with no messages is still described."""
@@ -250,6 +296,58 @@ class McapRecorder:
     def attachment(self, name: str, data: bytes, log_ns: int = 0, media_type: str = "application/octet-stream") -> None:
         self._put(("attach", name, log_ns, media_type, data))
 
+    def _raise_unreported(self) -> None:
+        if self._error is not None and not self._reported:
+            self._reported = True
+            raise self._error
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class McapRecorder(_Front):
+    """Thread-backed MCAP writer: one channel per topic, one protobuf schema per message type
+    (:class:`LogFile` on a thread of this process, behind a bounded queue).
+
+    A failed write (disk full, read-only, ``ulimit -f``) is caught on the writer thread, the
+    file is sealed at its last complete chunk (:func:`rig.logs.durable.seal`) and the next
+    ``put`` raises :class:`RecordingError` (which file, why, what is safe in it): the caller
+    stops at once instead of running on unrecorded. The writer process
+    (:class:`rig.logs.writer.ProcessRecorder`) behaves the same, off this process's GIL."""
+
+    def __init__(self, path: str | Path, compression: str = "lz4", queue_size: int = 256,
+                 flush_ns: int = FLUSH_NS, time_offset_ns: int = 0) -> None:
+        """``time_offset_ns`` is added to every log and publish time (and recorded as metadata)."""
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self._log = LogFile(path, compression, flush_ns, time_offset_ns)
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        get = self._queue.get
+        self._thread = threading.Thread(target=serve, args=(self._log, lambda timeout: get(timeout=timeout), self._failed),
+                                        name="mcap-writer", daemon=True)
+        self._thread.start()
+        self._start(path, time_offset_ns)
+
+    def _failed(self) -> None:       # (on the writer thread)
+        self._error = self._log.error
+
+    def _send(self, item: tuple) -> None:
+        self._queue.put(item)
+
+    # What the writer did (final once closed).
+    safe_bytes = property(lambda self: self._log.safe_bytes)
+    count = property(lambda self: self._log.count)
+    safe_messages = property(lambda self: self._log.safe_messages)
+    safe_until_ns = property(lambda self: self._log.safe_until_ns)
+    lost = property(lambda self: self._log.lost)
+    rejected = property(lambda self: self._log.rejected)
+    busy_s = property(lambda self: self._log.busy_s)
+
     def close(self) -> None:
         """Finish the file (summary and index). After a write error the file is sealed already;
         the error is raised here unless a ``put`` raised it before."""
@@ -257,23 +355,11 @@ class McapRecorder:
             return
         self._closed = True
         self._flush_batch()
-        self._queue.put(_STOP)
+        self._queue.put(STOP)
         self._thread.join()
-        if self._error is None:
-            try:
-                self._writer.finish()
-            except BaseException as exc:  # noqa: BLE001 - the summary did not fit: seal what is there
-                self._fail(exc)
-        self._file.close()
-        if self._error is not None and not self._reported:
-            self._reported = True
-            raise self._error
-
-    def __enter__(self) -> "McapRecorder":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self._log.finish()
+        self._error = self._log.error
+        self._raise_unreported()
 
 
 # ----------------------------------------------------------------------------- reading

@@ -30,6 +30,7 @@ from rig.core.faultplan import FaultSchedule, misplaced
 from rig.core.provenance import git_revision, package_version
 from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
 from rig.logs.mcap import McapRecorder
+from rig.logs.writer import ProcessRecorder
 from rig.logs.plot import PlotDeriver
 from rig.nodes.design import RigDesign, design
 from rig.nodes.graph import FUSED_LOOP, in_process_nodes
@@ -128,7 +129,8 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
 
 def run_trial(prep: PreparedTrial, out: str | Path | None = None,
               progress: Callable[[float, float], None] | None = None,
-              keep_payloads: bool = False, profile: bool = False, live=None, fuse: bool = True) -> TrialResult:
+              keep_payloads: bool = False, profile: bool = False, live=None, fuse: bool = True,
+              writer: str = "thread") -> TrialResult:
     """Run a prepared trial; log to ``out`` if given. Always finishes the MCAP.
 
     The MCAP's log times start at the trial's real start time (the simulated time plus that
@@ -137,6 +139,8 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     message too, and paces the simulation (``live.pace(t_ns)``, every 10 ms simulated).
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
     ``fuse=False`` steps the bench and the servo one by one (the same messages, slower: to compare).
+    ``writer``: the MCAP writer, ``thread`` (in this process) or ``process`` (its own, off this
+    process's GIL: rig.logs.writer; the same log).
     """
     cfg = prep.cfg
     why = misplaced(cfg.faults, distributed=False)
@@ -161,7 +165,10 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     judge = TrialJudge()
     payloads: list[tuple[str, int, bytes]] | None = [] if keep_payloads else None
     start_ns = time.time_ns()
-    recorder = McapRecorder(out, cfg.log.compression, time_offset_ns=start_ns) if out is not None else None
+    recorder = None
+    if out is not None:
+        recorder = (ProcessRecorder if writer == "process" else McapRecorder)(out, cfg.log.compression,
+                                                                              time_offset_ns=start_ns)
     plots = PlotDeriver(cfg.log.plot_rate_hz) if recorder is not None or live is not None else None
     if live is not None:
         live.declare(ALL + PLOT)
@@ -244,7 +251,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         timing["encode"] = encode_s
         timing["log_wait_at_close"] = close_s
         if recorder is not None:
-            timing["log_writer_thread"] = recorder.busy_s
+            timing["log_writer"] = recorder.busy_s
     freqs = prep.waveform.frequencies()
     metrics = trial_metrics(truth, freqs[0] if len(freqs) == 1 else None, cfg.settle_s)
     faults: dict[str, int] = {}

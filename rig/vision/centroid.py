@@ -41,6 +41,11 @@ import numpy as np
 
 from rig.core import messages as m
 
+# The windows centroided here are small: OpenCV's thread pool gains nothing on them, and its
+# workers spin on the other core, which the log writer (in-process) or the rig's other services
+# need (bench/bench_trial.py: 0.4-0.6 s of CPU per 10 s trial). One thread; results unchanged.
+cv2.setNumThreads(1)
+
 __all__ = ["SpotStatus", "CentroidConfig", "CentroidResult", "centroid", "RoiTracker"]
 
 Roi = tuple[int, int, int, int]

@@ -1,0 +1,237 @@
+"""The MCAP writer in a process of its own: the log's chunks built and compressed off the caller's GIL.
+
+In-process, the trial's nodes and the log writer share one interpreter. On a writer thread the
+``mcap`` library's Python (records, chunk building) holds the GIL for a third of a trial's time
+with 64x64 crops, and as long as the trial itself with every frame whole (bench/bench_trial.py).
+:class:`ProcessRecorder` is :class:`rig.logs.mcap.McapRecorder` with the :class:`LogFile` in a
+child process (``python -m rig.logs.writer``), fed through a pipe:
+
+* The caller opens the file, so a bad path fails at once in its own process, as with the thread;
+  the child writes through that descriptor, and the caller keeps it to seal the file if the child
+  dies.
+* The pipe is the bounded queue: a put blocks while the child is behind, nothing is dropped.
+* The child reports each complete chunk (what is safe), a failed write (the file already sealed
+  by the child: the caller's next put raises the same :class:`RecordingError`) and, at the end,
+  its counts. If the child dies, the caller seals the file at its last reported chunk and raises
+  a RecordingError that says so.
+* The child ignores SIGINT, SIGTERM and SIGHUP (a Ctrl-C or a ``kill`` of the terminal's process
+  group reaches it too: the caller stops the trial and closes the log) and finishes the file when
+  its input ends, also when the caller was killed: a killed trial leaves a complete log (summary
+  and index) of what it had sent, where the writer thread would leave one to be read through.
+
+Which writer a trial uses is the caller's choice (``run_trial(..., writer=)``): a lone trial
+gains from the process; a campaign already has a trial on every core, and a short trial would
+pay the child's start (about 0.2 s) for nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import queue
+import signal
+import subprocess
+import sys
+from collections import Counter
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+import rig
+from rig.logs.durable import RecordingError, create, seal
+from rig.logs.mcap import FLUSH_NS, STOP, LogFile, _Front, serve
+
+WRITERS = ("process", "thread")
+PIPE_BYTES = 1 << 20        # the pipe's buffer: a few whole frames in flight before a put blocks
+
+
+class ProcessRecorder(_Front):
+    """:class:`rig.logs.mcap.McapRecorder`'s interface, the file written by a child process."""
+
+    def __init__(self, path: str | Path, compression: str = "lz4", flush_ns: int = FLUSH_NS,
+                 time_offset_ns: int = 0) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = create(path)
+        to_child, from_parent = os.pipe()[::-1]
+        from_child, to_parent = os.pipe()
+        try:
+            import fcntl
+            fcntl.fcntl(to_child, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        except (ImportError, AttributeError, OSError):
+            pass                                  # the system's default buffer: slower, not wrong
+        env = dict(os.environ)
+        root = str(Path(rig.__file__).resolve().parents[1])     # this rig, however it was imported
+        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "rig.logs.writer", str(from_parent), str(to_parent), str(self._fd), str(path),
+                 compression, str(flush_ns), str(time_offset_ns)],
+                pass_fds=(from_parent, to_parent, self._fd), stdin=subprocess.DEVNULL, env=env)
+        except BaseException:
+            for fd in (to_child, from_parent, from_child, to_parent, self._fd):
+                os.close(fd)
+            raise
+        os.close(from_parent)
+        os.close(to_parent)
+        self._out = Connection(to_child, readable=False)
+        self._in = Connection(from_child, writable=False)
+        self._safe = (0, 0, None)        # (bytes, messages, newest log time) at the last complete chunk
+        self._final: dict = {}
+        self._sent = 0                   # messages handed to the child
+        self._done = False
+        self._torn = False
+        self._start(path, time_offset_ns)
+
+    # -- what the child reports ------------------------------------------------------------
+    def _poll(self, block: bool = False) -> None:
+        """Take in the child's reports (``block``: until its last one, at the end)."""
+        try:
+            while not self._done and (block or self._in.poll()):
+                kind, body = self._in.recv()
+                if kind == "safe":
+                    self._safe = body
+                elif kind == "error":
+                    self._error = _error_from(self.path, body)
+                elif kind == "done":
+                    self._final = body
+                    if body["error"] is not None:
+                        self._error = _error_from(self.path, body["error"])
+                    self._done = True
+        except (EOFError, OSError):
+            self._died()
+
+    def _died(self) -> None:
+        """The child ended without its last report: seal the file at its last complete chunk."""
+        if self._done:
+            return
+        self._done = True
+        code = self._proc.wait()
+        why = f"signal {-code}" if code < 0 else f"exit code {code}"
+        safe_bytes, safe_messages, until = self._safe
+        if self._error is None:
+            err = RecordingError(self.path, OSError(0, f"the log writer process ended ({why})"), safe_bytes,
+                                 safe_messages, until, self._sent + len(self._batch) - safe_messages)
+            seal(self.path, safe_bytes, err.note(), fd=self._fd)
+            self._error = err
+
+    def _check(self) -> None:
+        self._poll()
+        super()._check()
+
+    def _send(self, item: tuple) -> None:
+        if self._done or self._torn:
+            return                            # the child is gone (the error says what was lost), or the
+                                              # pipe ends in a torn item: the child stops there
+        if item[0] == "batch":
+            self._sent += len(item[1])
+            item = ("batch", [(topic, _schema(cls), log_ns, pub_ns, data)
+                              for topic, cls, log_ns, pub_ns, data in item[1]])
+            self._poll()
+        elif item[0] == "channel":
+            item = ("channel", item[1], _schema(item[2]))
+        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            self._out.send_bytes(data)
+        except OSError:                       # (a broken pipe: the child died)
+            self._died()
+        except BaseException:                 # interrupted mid-item (Ctrl-C): nothing more can follow it
+            self._torn = True
+            raise
+
+    # -- what the writer did (final once closed) ------------------------------------------
+    safe_bytes = property(lambda self: self._final.get("safe_bytes", self._safe[0]))
+    count = property(lambda self: self._final.get("count", self._safe[1]))
+    safe_messages = property(lambda self: self._final.get("safe_messages", self._safe[1]))
+    safe_until_ns = property(lambda self: self._final.get("safe_until_ns", self._safe[2]))
+    lost = property(lambda self: self._final.get("lost", 0))
+    rejected = property(lambda self: Counter(self._final.get("rejected", {})))
+    busy_s = property(lambda self: self._final.get("busy_s", 0.0))
+
+    def close(self) -> None:
+        """Finish the file (the child writes the summary and index); raises the write error, if any,
+        unless a put raised it before."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._flush_batch()
+        finally:
+            self._out.close()                 # the end of the child's input: it finishes the file
+            self._poll(block=True)
+            self._in.close()
+            self._proc.wait()
+            os.close(self._fd)
+        self._raise_unreported()
+
+
+_SCHEMAS: dict[type, str] = {}
+
+
+def _schema(cls) -> str:
+    """The schema name of a message class (the child looks the class up by it)."""
+    name = _SCHEMAS.get(cls)
+    if name is None:
+        from rig.core.messages import schema_name
+        name = _SCHEMAS[cls] = schema_name(cls)
+    return name
+
+
+def _report_error(err: RecordingError) -> dict:
+    return {"errno": err.errno, "why": err.why, "safe_bytes": err.safe_bytes, "safe_messages": err.safe_messages,
+            "safe_until_ns": err.safe_until_ns, "lost": err.lost_messages}
+
+
+def _error_from(path: Path, e: dict) -> RecordingError:
+    return RecordingError(path, OSError(e["errno"], e["why"]), e["safe_bytes"], e["safe_messages"],
+                          e["safe_until_ns"], e["lost"])
+
+
+# ---------------------------------------------------------------------------- the child
+
+def main(argv: list[str]) -> int:
+    """``python -m rig.logs.writer IN_FD OUT_FD FILE_FD PATH COMPRESSION FLUSH_NS OFFSET_NS``: write
+    the items read from IN_FD into the log open on FILE_FD; report on OUT_FD."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):   # the caller decides when the log ends
+        signal.signal(sig, signal.SIG_IGN)
+    in_fd, out_fd, file_fd = (int(a) for a in argv[:3])
+    path, compression, flush_ns, offset_ns = argv[3], argv[4], int(argv[5]), int(argv[6])
+    source = Connection(in_fd, writable=False)
+    report = Connection(out_fd, readable=False)
+
+    def tell(kind: str, body) -> None:
+        try:
+            report.send((kind, body))
+        except OSError:
+            pass           # the caller is gone: the log is still finished with what it sent
+
+    def safe() -> None:
+        tell("safe", (log_file.safe_bytes, log_file.safe_messages, log_file.safe_until_ns))
+
+    def get(timeout: float | None):
+        if timeout is not None and not source.poll(timeout):
+            raise queue.Empty
+        try:
+            return pickle.loads(source.recv_bytes())
+        except (EOFError, OSError):   # the caller closed the pipe, or died (or was interrupted) mid-item
+            return STOP
+
+    try:
+        log_file = LogFile(path, compression, flush_ns, offset_ns, fd=file_fd, on_safe=safe)
+    except OSError as exc:     # the header could not be written
+        err = RecordingError(Path(path), exc, 0, 0, None, 0)
+        seal(Path(path), 0, err.note())
+        tell("done", {"count": 0, "safe_messages": 0, "safe_until_ns": None, "safe_bytes": 0, "lost": 0,
+                      "rejected": {}, "busy_s": 0.0, "error": _report_error(err)})
+        return 1
+    serve(log_file, get, lambda: tell("error", _report_error(log_file.error)))
+    log_file.finish()
+    error = log_file.error
+    tell("done", {"count": log_file.count, "safe_messages": log_file.safe_messages,
+                  "safe_until_ns": log_file.safe_until_ns, "safe_bytes": log_file.safe_bytes, "lost": log_file.lost,
+                  "rejected": dict(log_file.rejected), "busy_s": log_file.busy_s,
+                  "error": None if error is None else _report_error(error)})
+    return 0 if error is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
