@@ -177,6 +177,26 @@ def test_a_node_that_raises_aborts_the_trial_and_the_log_says_which(tmp_path, mo
     assert v["verdict"] == "aborted" and v["source"] == "controller"
 
 
+def test_a_node_that_raises_as_the_trial_ends_is_named_and_the_others_still_flush(tmp_path, monkeypatch):
+    """The end of a trial is a step too: a node whose flush raises aborts the trial with its name,
+    and every other node still flushes (the servo commands the motors safe, its last blocks are
+    logged)."""
+    from rig.nodes.controller import Controller
+    from rig.runners.trial import prepare, run_trial
+    from tests.conftest import trial_cfg
+
+    def failing(self, t_ns):
+        raise RuntimeError("flush failed")
+
+    monkeypatch.setattr(Controller, "finish", failing)
+    res = run_trial(prepare(trial_cfg(duration_s=1.03, bench={"camera": {"backend": "ideal"}})), tmp_path / "r.mcap")
+    assert res.verdict.aborted and res.verdict.reason.startswith("controller.raised at 1.030 s: RuntimeError: flush")
+    log = read_messages(tmp_path / "r.mcap")
+    assert stop_event(log)["source"] == "controller"
+    motor = concat_blocks(log.messages["servo/motor"])
+    assert motor.t[-1] >= 1.0298        # the servo's partial last block, flushed after the controller failed
+
+
 def test_a_csv_target_beyond_the_range_is_refused(tmp_path, capsys):
     csv = tmp_path / "big.csv"
     csv.write_text("t,x,y\n0,0,0\n1,1e6,0\n2,0,0\n")

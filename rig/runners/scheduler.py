@@ -320,19 +320,31 @@ class Scheduler:
     def finish(self) -> None:
         """End of run at the current time: deliver what is in flight, let event-driven nodes handle
         it (a frame read out at the last instant is still centroided), then let every node flush
-        (partial blocks, safe commands). Nothing published is lost."""
+        (partial blocks, safe commands). Nothing published is lost. A node that raises here (its
+        step or its flush) does not keep the others from flushing (the servo still commands the
+        motors safe): the first such failure is raised as :class:`NodeError` once all are done."""
         t = self.t_ns
-        while self._pending:
-            _, _, topic, msg = heapq.heappop(self._pending)
-            self._deliver(t, topic, msg)
+        failures: list[NodeError] = []
+        self._drain(t)
         for slot in self._slots:
-            if slot.every == 0 and any(slot.inbox.values()):
-                outs = slot.node.step(t, slot.inbox)
-                for lst in slot.inbox.values():
-                    lst.clear()
-                self._publish(t, outs or [])
+            if slot.every == 0:
+                try:
+                    self._step_slot(slot, t)
+                except NodeError as exc:
+                    failures.append(exc)
         for slot in self._slots:
-            self._publish(t, slot.node.finish(t))
+            try:
+                outs = slot.node.finish(t)
+            except Exception as exc:
+                failures.append(NodeError(slot.node.name, t, exc))
+                continue
+            self._publish(t, outs or ())
+        self._drain(t)
+        if failures:
+            raise failures[0] from failures[0].exc
+
+    def _drain(self, t: int) -> None:
+        """Deliver everything in flight now."""
         while self._pending:
             _, _, topic, msg = heapq.heappop(self._pending)
             self._deliver(t, topic, msg)
