@@ -21,6 +21,7 @@ from pathlib import Path
 from rig.vision import render as vcam
 
 from rig.core.config import load_config
+from rig.logs.writer import WRITERS
 from rig.runners.trial import prepare, run_trial
 
 
@@ -36,7 +37,7 @@ def main() -> None:
     ap.add_argument("--no-log", action="store_true", help="run without writing an MCAP")
     ap.add_argument("--no-fuse", action="store_true",
                     help="step the bench and the servo one by one, not as one fused loop (to compare)")
-    ap.add_argument("--writer", default="process", choices=("process", "thread"),
+    ap.add_argument("--writer", default="process", choices=WRITERS,
                     help="the MCAP writer: its own process (rig trial's) or a thread of the trial's")
     ap.add_argument("--cases", action="store_true", help="run the acceptance cases and print their table")
     args = ap.parse_args()

@@ -220,7 +220,7 @@ def serve(log_file: LogFile, get: Callable[[float | None], Any], on_error: Calla
             log_file.never_written(item)
 
 
-class _Front:
+class Recorder:
     """What the caller of a recorder sees: messages batched (one hand-off per 64), the write
     error raised by the next call once one happened. A front hands items to its writer with
     ``_send`` and learns of errors in ``_check``."""
@@ -311,7 +311,7 @@ class _Front:
         raise NotImplementedError
 
 
-class McapRecorder(_Front):
+class McapRecorder(Recorder):
     """Thread-backed MCAP writer: one channel per topic, one protobuf schema per message type
     (:class:`LogFile` on a thread of this process, behind a bounded queue).
 

@@ -38,13 +38,13 @@ from pathlib import Path
 
 import rig
 from rig.logs.durable import RecordingError, create, seal
-from rig.logs.mcap import FLUSH_NS, STOP, LogFile, _Front, serve
+from rig.logs.mcap import FLUSH_NS, STOP, LogFile, McapRecorder, Recorder, serve
 
-WRITERS = ("process", "thread")
+WRITERS = ("process", "thread")    # by name: open_recorder
 PIPE_BYTES = 1 << 20        # the pipe's buffer: a few whole frames in flight before a put blocks
 
 
-class ProcessRecorder(_Front):
+class ProcessRecorder(Recorder):
     """:class:`rig.logs.mcap.McapRecorder`'s interface, the file written by a child process."""
 
     def __init__(self, path: str | Path, compression: str = "lz4", flush_ns: int = FLUSH_NS,
@@ -162,6 +162,15 @@ class ProcessRecorder(_Front):
             self._proc.wait()
             os.close(self._fd)
         self._raise_unreported()
+
+
+def open_recorder(writer: str, path: str | Path, compression: str = "lz4", time_offset_ns: int = 0) -> Recorder:
+    """A recorder for ``path`` with the writer named (:data:`WRITERS`)."""
+    if writer == "process":
+        return ProcessRecorder(path, compression, time_offset_ns=time_offset_ns)
+    if writer == "thread":
+        return McapRecorder(path, compression, time_offset_ns=time_offset_ns)
+    raise ValueError(f"unknown log writer {writer!r} (one of {', '.join(WRITERS)})")
 
 
 _SCHEMAS: dict[type, str] = {}

@@ -29,9 +29,8 @@ from rig.core.config import ConfigError, TrialConfig, as_dict
 from rig.core.faultplan import FaultSchedule, misplaced
 from rig.core.provenance import git_revision, package_version
 from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
-from rig.logs.mcap import McapRecorder
-from rig.logs.writer import ProcessRecorder
 from rig.logs.plot import PlotDeriver
+from rig.logs.writer import open_recorder
 from rig.nodes.design import RigDesign, design
 from rig.nodes.graph import FUSED_LOOP, in_process_nodes
 from rig.nodes.inject import FaultAnnouncer, inject
@@ -165,10 +164,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     judge = TrialJudge()
     payloads: list[tuple[str, int, bytes]] | None = [] if keep_payloads else None
     start_ns = time.time_ns()
-    recorder = None
-    if out is not None:
-        recorder = (ProcessRecorder if writer == "process" else McapRecorder)(out, cfg.log.compression,
-                                                                              time_offset_ns=start_ns)
+    recorder = open_recorder(writer, out, cfg.log.compression, start_ns) if out is not None else None
     plots = PlotDeriver(cfg.log.plot_rate_hz) if recorder is not None or live is not None else None
     if live is not None:
         live.declare(ALL + PLOT)
