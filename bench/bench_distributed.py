@@ -13,9 +13,9 @@ prints from the services' last status and the recorded MCAP:
 * per hop, the latency from publication to receipt (p50/p99; Zenoh's sample timestamps, the CAN
   frames' send stamps): gyro bench -> servo, drive servo -> bench, setpoints target -> bench,
   frames bench -> camera, boresight camera -> controller, commands controller -> servo;
-* where the wall time goes: each service's CPU, the machine's (how much the VM's host stole),
-  and how long the bench's clock held for the servo's answers, for the target's setpoints,
-  and through its own process's stalls;
+* where the wall time goes: each service's CPU during the trial (its start-up left out), the
+  machine's (how much the VM's host stole), and how long the bench's clock held for the servo's
+  answers, for the target's setpoints, and through its own process's stalls;
 * messages lost, and RMS / ETF against the in-process trial of the same configuration.
 """
 
@@ -61,10 +61,13 @@ def main() -> None:
         res = run_distributed(prep, Path(tmp) / "bench.mcap", log_dir=Path(tmp) / "logs")
         machine = psutil.cpu_times()
         log = read_messages(res.out)
-    last = {}
-    for st in log.messages.get("rig/status", []):
+    last, first = {}, {}
+    origin = log.origin_ns or 0
+    for st, t in zip(log.messages.get("rig/status", []), log.log_times.get("rig/status", [])):
         if st.state == "running":
             last[st.service] = (st, json.loads(st.json or "{}"))
+            if t >= origin:          # (the first of the trial: its CPU before is the service's start-up)
+                first.setdefault(st.service, last[st.service])
     print(f"{args.duration:g} s distributed DCCC trial, camera {args.camera}, servo at {cfg.servo.rate_hz:g} Hz over "
           f"CAN-over-Zenoh, lockstep {args.lockstep}: {res.verdict}")
     print(f"real-time factor while the trial ran: {res.realtime_factor:.2f}x ({res.sim_s:.1f} s in "
@@ -74,10 +77,11 @@ def main() -> None:
         hop = last.get(service, (None, {}))[1].get("hops_us", {}).get(topic)
         if hop:
             print(f"  {label:34} {hop[0] / 1e3:7.3f} / {hop[1] / 1e3:7.3f}")
-    wall = res.run_wall_s or 1.0
-    print("CPU per service during the run [s] (process time; the run had "
-          f"{wall:.1f} s of wall time on 2 cores): "
-          + ", ".join(f"{k} {v[1].get('cpu_s', 0):.1f}" for k, v in sorted(last.items())))
+    def cpu(k: str) -> str:      # process time between the service's first and last status of the trial
+        (a, ja), (b, jb) = first.get(k, last[k]), last[k]
+        return f"{k} {jb.get('cpu_s', 0) - ja.get('cpu_s', 0):.1f} in {b.uptime_s - a.uptime_s:.1f}"
+    print("CPU per service during the trial [s of CPU in s of wall time, between its first and last status; "
+          "2 cores]: " + ", ".join(cpu(k) for k in sorted(last)))
     # (guest time is counted in user time already)
     d = {k: getattr(machine, k) - getattr(before, k) for k in machine._fields if not k.startswith("guest")}
     share = {k: 100 * v / (sum(d.values()) or 1) for k, v in d.items()}
