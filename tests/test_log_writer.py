@@ -37,9 +37,26 @@ def test_the_writer_process_logs_exactly_what_the_writer_thread_logs(tmp_path):
     assert sum(map(len, process.messages.values())) > 1000
 
 
-def _rig(out: Path, **popen) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "rig.cli", *LONG_TRIAL, "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+@pytest.fixture
+def rig_trial(tmp_path):
+    """Start a long ``rig trial`` logging to ``tmp_path/t.mcap``: (process, log path). Whatever the
+    test does, the trial is gone afterwards."""
+    started = []
+
+    def start(**popen) -> tuple[subprocess.Popen, Path]:
+        out = tmp_path / "t.mcap"
+        # SIGINT as in a terminal's foreground job: a test run in the background (CI, `cmd &`)
+        # inherits it ignored, and the trial would never see the Ctrl-C.
+        p = subprocess.Popen([sys.executable, "-m", "rig.cli", *LONG_TRIAL, "--out", str(out)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **popen)
+        started.append(p)
+        return p, out
+    yield start
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
 
 
 def _running(p: subprocess.Popen, out: Path) -> psutil.Process:
@@ -55,9 +72,8 @@ def _running(p: subprocess.Popen, out: Path) -> psutil.Process:
     pytest.fail(f"the trial did not start logging within {PATIENCE_S} s")
 
 
-def test_a_trial_whose_writer_process_dies_stops_with_one_line_and_a_sealed_log(tmp_path):
-    out = tmp_path / "t.mcap"
-    p = _rig(out)
+def test_a_trial_whose_writer_process_dies_stops_with_one_line_and_a_sealed_log(rig_trial):
+    p, out = rig_trial()
     _running(p, out).kill()
     _, err = p.communicate(timeout=PATIENCE_S)
     assert p.returncode == 2 and err.count("\n") == 1 and "Traceback" not in err, err
@@ -68,9 +84,8 @@ def test_a_trial_whose_writer_process_dies_stops_with_one_line_and_a_sealed_log(
     assert len(cmds) > 100 and [c.header.seq for c in cmds] == list(range(len(cmds)))
 
 
-def test_a_killed_trial_leaves_a_complete_log_of_what_it_had_sent(tmp_path):
-    out = tmp_path / "t.mcap"
-    p = _rig(out)
+def test_a_killed_trial_leaves_a_complete_log_of_what_it_had_sent(rig_trial):
+    p, out = rig_trial()
     writer = _running(p, out)
     p.kill()                         # the trial, not its writer: the writer sees its input end
     p.communicate(timeout=PATIENCE_S)
@@ -81,9 +96,8 @@ def test_a_killed_trial_leaves_a_complete_log_of_what_it_had_sent(tmp_path):
     assert len(cmds) > 100 and [c.header.seq for c in cmds] == list(range(len(cmds)))
 
 
-def test_ctrl_c_ends_the_trial_with_a_complete_log(tmp_path):
-    out = tmp_path / "t.mcap"
-    p = _rig(out, start_new_session=True)
+def test_ctrl_c_ends_the_trial_with_a_complete_log(rig_trial):
+    p, out = rig_trial(start_new_session=True)
     writer = _running(p, out)
     os.killpg(p.pid, signal.SIGINT)  # as the terminal does: the writer gets it too, and ignores it
     _, err = p.communicate(timeout=PATIENCE_S)
