@@ -59,12 +59,19 @@ def rig_trial(tmp_path):
             p.communicate()
 
 
+def _cmdline(proc: psutil.Process) -> str:
+    try:
+        return " ".join(proc.cmdline())
+    except psutil.NoSuchProcess:      # a short-lived child (the provenance's git) already gone
+        return ""
+
+
 def _running(p: subprocess.Popen, out: Path) -> psutil.Process:
     """The trial's writer process, once the log holds a few chunks."""
     deadline = time.monotonic() + PATIENCE_S
     while time.monotonic() < deadline:
         assert p.poll() is None, p.communicate()
-        writers = [c for c in psutil.Process(p.pid).children() if "rig.logs.writer" in " ".join(c.cmdline())]
+        writers = [c for c in psutil.Process(p.pid).children() if "rig.logs.writer" in _cmdline(c)]
         if writers and out.exists() and out.stat().st_size > 200_000:
             return writers[0]
         time.sleep(0.05)
@@ -156,3 +163,21 @@ def test_the_writer_process_seals_the_log_at_the_file_size_limit_and_the_next_pu
     log = read_messages(out)
     assert log.count("servo/estop") == err.value.safe_messages == rec.safe_messages
     assert "File too large" in log.warning
+
+
+def test_a_writer_process_that_dies_before_its_first_chunk_leaves_a_valid_log_that_names_the_loss(tmp_path):
+    from rig.core import messages as m
+    from rig.logs.durable import RecordingError
+
+    out = tmp_path / "early.mcap"
+    rec = ProcessRecorder(out)
+    rec.metadata("trial", {"seed": "1"})
+    rec.put("servo/estop", m.TrialEvent(header=m.header(1, 0, "t"), text="x"), log_ns=1)
+    rec._proc.kill()
+    rec._proc.wait(timeout=PATIENCE_S)         # (dead before its first chunk was complete)
+    with pytest.raises(RecordingError) as err:
+        rec.close()
+    assert "the log writer process ended (signal 9)" in str(err.value) and err.value.safe_messages == 0
+    assert err.value.lost_messages == 1
+    log = read_messages(out)
+    assert log.truncated and "the log writer process ended" in log.warning and not log.messages

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import DataEnd, Footer, Metadata
+from mcap.records import DataEnd, Footer, Header, Metadata
 
 from rig.logs.salvage import MAGIC
 
@@ -95,6 +95,13 @@ class RecordingError(OSError):
                 "error": self.why, "safe_messages": str(self.safe_messages),
                 "safe_until_ns": str(self.safe_until_ns if self.safe_until_ns is not None else ""),
                 "lost_messages": str(self.lost_messages)}
+
+
+def start_records(profile: str) -> bytes:
+    """The magic and the header of an MCAP file (for a log whose writer died before writing them)."""
+    rb = RecordBuilder()
+    Header(profile=profile, library="pts-rig").write(rb)
+    return MAGIC + rb.end()
 
 
 def end_records(note: dict[str, str] | None) -> bytes:

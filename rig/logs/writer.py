@@ -37,8 +37,8 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 
 import rig
-from rig.logs.durable import RecordingError, create, seal
-from rig.logs.mcap import FLUSH_NS, STOP, LogFile, McapRecorder, Recorder, serve
+from rig.logs.durable import RecordingError, create, seal, start_records
+from rig.logs.mcap import FLUSH_NS, PROFILE, STOP, LogFile, McapRecorder, Recorder, serve
 
 WRITERS = ("process", "thread")    # by name: open_recorder
 PIPE_BYTES = 1 << 20        # the pipe's buffer: a few whole frames in flight before a put blocks
@@ -109,8 +109,12 @@ class ProcessRecorder(Recorder):
         why = f"signal {-code}" if code < 0 else f"exit code {code}"
         safe_bytes, safe_messages, until = self._safe
         if self._error is None:
+            if safe_bytes == 0:             # (it died before its header): the file starts with one
+                start = start_records(PROFILE)
+                os.pwrite(self._fd, start, 0)
+                safe_bytes = len(start)
             err = RecordingError(self.path, OSError(0, f"the log writer process ended ({why})"), safe_bytes,
-                                 safe_messages, until, self._sent + len(self._batch) - safe_messages)
+                                 safe_messages, until, self._sent - safe_messages)
             seal(self.path, safe_bytes, err.note(), fd=self._fd)
             self._error = err
 
@@ -232,6 +236,7 @@ def main(argv: list[str]) -> int:
         tell("done", {"count": 0, "safe_messages": 0, "safe_until_ns": None, "safe_bytes": 0, "lost": 0,
                       "rejected": {}, "busy_s": 0.0, "error": _report_error(err)})
         return 1
+    safe()                 # the header: what the caller keeps if this process dies before a chunk
     serve(log_file, get, lambda: tell("error", _report_error(log_file.error)))
     log_file.finish()
     error = log_file.error
