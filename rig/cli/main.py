@@ -336,7 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 f"{EXIT_DEVIATED} (--distributed) completed but not as asked (a trial attached to a\n"
                                 "standing rig whose start reached the target late).")
     _add_trial_options(p)
-    p.add_argument("--out", default="trial.mcap", metavar="FILE", help="MCAP output (default trial.mcap)")
+    p.add_argument("--out", default="trial.mcap", metavar="FILE", help="MCAP output (default trial.mcap), written by a process of its own: a "
+                   "killed or interrupted trial leaves a complete log of what it ran")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--no-log", action="store_true", help="do not write an MCAP (summary only)")
     p.add_argument("--frames", choices=("all", "none"), help="log camera frames (default all)")
