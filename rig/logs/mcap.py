@@ -327,11 +327,11 @@ class McapRecorder(Recorder):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         self._log = LogFile(path, compression, flush_ns, time_offset_ns)
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._start(path, time_offset_ns)        # (before the thread: it may report an error)
         get = self._queue.get
-        self._thread = threading.Thread(target=serve, args=(self._log, lambda timeout: get(timeout=timeout), self._failed),
-                                        name="mcap-writer", daemon=True)
+        self._thread = threading.Thread(target=serve, name="mcap-writer", daemon=True,
+                                        args=(self._log, lambda timeout: get(timeout=timeout), self._failed))
         self._thread.start()
-        self._start(path, time_offset_ns)
 
     def _failed(self) -> None:       # (on the writer thread)
         self._error = self._log.error
