@@ -44,6 +44,12 @@ STOP = object()     # the end of a writer's items
 FLUSH_NS = 50_000_000
 
 
+# What a recorder's writer did (LogFile.counts): messages written, of them in complete chunks (and
+# up to which log time, in how many bytes), lost after a write error, rejected by topic, seconds busy.
+NO_COUNTS = {"count": 0, "safe_messages": 0, "safe_until_ns": None, "safe_bytes": 0, "lost": 0, "rejected": {},
+             "busy_s": 0.0}
+
+
 class LogFile:
     """One MCAP log being written: the file, the ``mcap`` writer, the channels and what is safe.
 
@@ -87,6 +93,12 @@ class LogFile:
     @property
     def safe_bytes(self) -> int:
         return self._file.safe_bytes
+
+    def counts(self) -> dict:
+        """What the writer did (:data:`NO_COUNTS`' keys), as plain values."""
+        return {"count": self.count, "safe_messages": self.safe_messages, "safe_until_ns": self.safe_until_ns,
+                "safe_bytes": self.safe_bytes, "lost": self.lost, "rejected": dict(self.rejected),
+                "busy_s": self.busy_s}
 
     def channel_for(self, topic: str, cls: type | str) -> int:
         """Register (once) the schema of ``cls`` (a message class or its schema name) and a channel
@@ -250,6 +262,18 @@ class Recorder:
     def _send(self, item: tuple) -> None:
         raise NotImplementedError
 
+    def counts(self) -> dict:
+        """What the writer did so far (final once closed): :data:`NO_COUNTS`' keys."""
+        raise NotImplementedError
+
+    safe_bytes = property(lambda self: self.counts()["safe_bytes"])
+    count = property(lambda self: self.counts()["count"])
+    safe_messages = property(lambda self: self.counts()["safe_messages"])
+    safe_until_ns = property(lambda self: self.counts()["safe_until_ns"])
+    lost = property(lambda self: self.counts()["lost"])
+    rejected = property(lambda self: Counter(self.counts()["rejected"]))
+    busy_s = property(lambda self: self.counts()["busy_s"])
+
     def _check(self) -> None:
         if self._error is not None:
             self._reported = True
@@ -339,14 +363,8 @@ class McapRecorder(Recorder):
     def _send(self, item: tuple) -> None:
         self._queue.put(item)
 
-    # What the writer did (final once closed).
-    safe_bytes = property(lambda self: self._log.safe_bytes)
-    count = property(lambda self: self._log.count)
-    safe_messages = property(lambda self: self._log.safe_messages)
-    safe_until_ns = property(lambda self: self._log.safe_until_ns)
-    lost = property(lambda self: self._log.lost)
-    rejected = property(lambda self: self._log.rejected)
-    busy_s = property(lambda self: self._log.busy_s)
+    def counts(self) -> dict:
+        return self._log.counts()
 
     def close(self) -> None:
         """Finish the file (summary and index). After a write error the file is sealed already;

@@ -32,13 +32,13 @@ import queue
 import signal
 import subprocess
 import sys
-from collections import Counter
 from multiprocessing.connection import Connection
 from pathlib import Path
 
 import rig
+from rig.core.messages import schema_name
 from rig.logs.durable import RecordingError, create, seal, start_records
-from rig.logs.mcap import FLUSH_NS, PROFILE, STOP, LogFile, McapRecorder, Recorder, serve
+from rig.logs.mcap import FLUSH_NS, NO_COUNTS, PROFILE, STOP, LogFile, McapRecorder, Recorder, serve
 
 WRITERS = ("process", "thread")    # by name: open_recorder
 PIPE_BYTES = 1 << 20        # the pipe's buffer: a few whole frames in flight before a put blocks
@@ -75,8 +75,7 @@ class ProcessRecorder(Recorder):
         os.close(to_parent)
         self._out = Connection(to_child, readable=False)
         self._in = Connection(from_child, writable=False)
-        self._safe = (0, 0, None)        # (bytes, messages, newest log time) at the last complete chunk
-        self._final: dict = {}
+        self._counts = dict(NO_COUNTS)   # as the child last reported them (its last complete chunk)
         self._sent = 0                   # messages handed to the child
         self._done = False
         self._torn = False
@@ -89,11 +88,11 @@ class ProcessRecorder(Recorder):
             while not self._done and (block or self._in.poll()):
                 kind, body = self._in.recv()
                 if kind == "safe":
-                    self._safe = body
+                    self._counts.update(body)
                 elif kind == "error":
                     self._error = _error_from(self.path, body)
                 elif kind == "done":
-                    self._final = body
+                    self._counts.update(body["counts"])
                     if body["error"] is not None:
                         self._error = _error_from(self.path, body["error"])
                     self._done = True
@@ -107,7 +106,8 @@ class ProcessRecorder(Recorder):
         self._done = True
         code = self._proc.wait()
         why = f"signal {-code}" if code < 0 else f"exit code {code}"
-        safe_bytes, safe_messages, until = self._safe
+        c = self._counts
+        safe_bytes, safe_messages, until = c["safe_bytes"], c["safe_messages"], c["safe_until_ns"]
         if self._error is None:
             if safe_bytes == 0:             # (it died before its header): the file starts with one
                 start = start_records(PROFILE)
@@ -128,11 +128,11 @@ class ProcessRecorder(Recorder):
                                               # pipe ends in a torn item: the child stops there
         if item[0] == "batch":
             self._sent += len(item[1])
-            item = ("batch", [(topic, _schema(cls), log_ns, pub_ns, data)
+            item = ("batch", [(topic, schema_name(cls), log_ns, pub_ns, data)
                               for topic, cls, log_ns, pub_ns, data in item[1]])
             self._poll()
         elif item[0] == "channel":
-            item = ("channel", item[1], _schema(item[2]))
+            item = ("channel", item[1], schema_name(item[2]))
         data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
         try:
             self._out.send_bytes(data)
@@ -142,14 +142,8 @@ class ProcessRecorder(Recorder):
             self._torn = True
             raise
 
-    # -- what the writer did (final once closed) ------------------------------------------
-    safe_bytes = property(lambda self: self._final.get("safe_bytes", self._safe[0]))
-    count = property(lambda self: self._final.get("count", self._safe[1]))
-    safe_messages = property(lambda self: self._final.get("safe_messages", self._safe[1]))
-    safe_until_ns = property(lambda self: self._final.get("safe_until_ns", self._safe[2]))
-    lost = property(lambda self: self._final.get("lost", 0))
-    rejected = property(lambda self: Counter(self._final.get("rejected", {})))
-    busy_s = property(lambda self: self._final.get("busy_s", 0.0))
+    def counts(self) -> dict:
+        return dict(self._counts)
 
     def close(self) -> None:
         """Finish the file (the child writes the summary and index); raises the write error, if any,
@@ -175,18 +169,6 @@ def open_recorder(writer: str, path: str | Path, compression: str = "lz4", time_
     if writer == "thread":
         return McapRecorder(path, compression, time_offset_ns=time_offset_ns)
     raise ValueError(f"unknown log writer {writer!r} (one of {', '.join(WRITERS)})")
-
-
-_SCHEMAS: dict[type, str] = {}
-
-
-def _schema(cls) -> str:
-    """The schema name of a message class (the child looks the class up by it)."""
-    name = _SCHEMAS.get(cls)
-    if name is None:
-        from rig.core.messages import schema_name
-        name = _SCHEMAS[cls] = schema_name(cls)
-    return name
 
 
 def _report_error(err: RecordingError) -> dict:
@@ -218,7 +200,7 @@ def main(argv: list[str]) -> int:
             pass           # the caller is gone: the log is still finished with what it sent
 
     def safe() -> None:
-        tell("safe", (log_file.safe_bytes, log_file.safe_messages, log_file.safe_until_ns))
+        tell("safe", {k: v for k, v in log_file.counts().items() if k.startswith("safe")})
 
     def get(timeout: float | None):
         if timeout is not None and not source.poll(timeout):
@@ -233,17 +215,13 @@ def main(argv: list[str]) -> int:
     except OSError as exc:     # the header could not be written
         err = RecordingError(Path(path), exc, 0, 0, None, 0)
         seal(Path(path), 0, err.note())
-        tell("done", {"count": 0, "safe_messages": 0, "safe_until_ns": None, "safe_bytes": 0, "lost": 0,
-                      "rejected": {}, "busy_s": 0.0, "error": _report_error(err)})
+        tell("done", {"counts": NO_COUNTS, "error": _report_error(err)})
         return 1
     safe()                 # the header: what the caller keeps if this process dies before a chunk
     serve(log_file, get, lambda: tell("error", _report_error(log_file.error)))
     log_file.finish()
     error = log_file.error
-    tell("done", {"count": log_file.count, "safe_messages": log_file.safe_messages,
-                  "safe_until_ns": log_file.safe_until_ns, "safe_bytes": log_file.safe_bytes, "lost": log_file.lost,
-                  "rejected": dict(log_file.rejected), "busy_s": log_file.busy_s,
-                  "error": None if error is None else _report_error(error)})
+    tell("done", {"counts": log_file.counts(), "error": None if error is None else _report_error(error)})
     return 0 if error is None else 1
 
 
