@@ -228,7 +228,7 @@ class Controller:
         lost_scale = max(0.0, 1.0 - (t_ns - self.lost_ns) / self.lost_ramp_ns) if stale else 0.0
         limit = self.cfg.velocity_limit
         law = self._law
-        sample: list[float] = []
+        sample: list[tuple[float, ...]] = []
         u_out = [0.0] * AXES
         clipped = False
         for a in range(AXES):
@@ -249,19 +249,20 @@ class Controller:
             # Model 1/s with the held command: exact integration over the tick.
             self.ym[a] = ym + u * self.dt
             self.hist[a].appendleft(self.ym[a])
-            sample += (u, ym, ymd, e, r, rhat, vhat, ff)
+            sample.append((u, ym, ymd, e, r, rhat, vhat, ff))
         if clipped and not self.saturated:
             self.faults.report(outs, t_ns, "velocity_limited", f"velocity command clamped to +-{limit:g} rad/s")
         self.saturated = clipped
-        cmd = m.VelocityCommand(header=m.Header(stamp_ns=t_ns, seq=self.seq, source=self.source),
-                                vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq,
+        cmd = m.VelocityCommand(vx=u_out[0], vy=u_out[1], frame_seq=self.frame_seq,
                                 frame_available_ns=self.frame_available_ns)
+        h = cmd.header            # (filled in place: half the cost of building a Header to copy in)
+        h.stamp_ns, h.seq, h.source = t_ns, self.seq, self.source
         if stale:
             cmd.state = m.CommandState.LOST
         self.seq += 1
         outs.append(Out(VELOCITY_CMD.name, cmd))
         # Telemetry signals are interleaved per axis in TELEMETRY_SIGNALS order (x, y pairs).
-        block = self.telemetry.add(t_ns, *_interleave(sample))
+        block = self.telemetry.add(t_ns, *_interleave(*sample))
         if block is not None:
             outs.append(Out(TELEMETRY.name, block))
         return outs
@@ -274,9 +275,6 @@ class Controller:
         return outs + self.faults.summary(t_ns)
 
 
-_PER_AXIS = 8
-
-
-def _interleave(sample: list[float]) -> list[float]:
-    """[x0..x7, y0..y7] -> [x0, y0, x1, y1, ...] to match TELEMETRY_SIGNALS."""
-    return [v for pair in zip(sample[:_PER_AXIS], sample[_PER_AXIS:]) for v in pair]
+def _interleave(x: tuple[float, ...], y: tuple[float, ...]) -> tuple[float, ...]:
+    """The two axes' eight signals (x0..x7, y0..y7) as TELEMETRY_SIGNALS orders them: x0, y0, x1, y1, ..."""
+    return x[0], y[0], x[1], y[1], x[2], y[2], x[3], y[3], x[4], y[4], x[5], y[5], x[6], y[6], x[7], y[7]
