@@ -334,3 +334,36 @@ def test_junit_into_a_directory_is_one_line_and_exit_2_before_anything_runs(tmp_
     r = rig("campaign", str(src), "-o", str(tmp_path / "runs"), "--junit", str(tmp_path))
     assert r.returncode == 2 and "--junit" in one_error_line(r.stderr)
     assert not (tmp_path / "runs").exists()
+
+
+# ----------------------------------------------------------------------------- bad input, one line
+
+def test_analyze_refuses_a_settle_time_that_is_not_a_finite_number(tmp_path):
+    log = tmp_path / "t.mcap"
+    assert main(["trial", "--camera", "ideal", "--frames", "none", "--duration", "1", "--out", str(log), "--quiet"]) == 0
+    for bad in ("inf", "nan", "-1"):
+        r = rig("analyze", str(log), "--settle", bad)
+        assert r.returncode == 2 and "--settle must be a finite number of seconds >= 0" in one_error_line(r.stderr)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["trial", "--no-log", "--duration", "1e9"], "duration_s must be <= 86400 s"),
+    (["design", "--duration", "1e9"], "duration_s must be <= 86400 s"),
+    (["trial", "--no-log", "--duration", "1", "--set", "waveform.params=3"], "waveform.params must be a table"),
+])
+def test_a_huge_duration_or_a_non_table_waveform_params_is_one_line(argv, needle):
+    r = rig(*argv)
+    assert r.returncode == 2 and needle in one_error_line(r.stderr)
+
+
+@pytest.mark.parametrize("waveform", [["--waveform", "chirp", "--f0", "0.5", "--f1", "2"],
+                                      ["--waveform", "multisine", "--freqs", "0.5,1"]])
+def test_the_documented_default_amplitude_applies_to_every_waveform_with_one(waveform, tmp_path):
+    log = tmp_path / "w.mcap"
+    assert main(["trial", *waveform, "--camera", "ideal", "--frames", "none", "--duration", "1", "--out", str(log),
+                 "--quiet"]) == 0
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as f:
+        trial = next(md.metadata for md in make_reader(f).iter_metadata() if md.name == "trial")
+    assert json.loads(trial["config_json"])["waveform"]["params"]["amplitude"] == "1mrad"

@@ -32,6 +32,9 @@ def test_config_objects_are_frozen():
     ({"duration_s": 1.0, "settle_s": 2.0}, "settle_s"),
     ({"controller": {"cp": float("nan")}}, "finite"),
     ({"services": {"base_port": 65511}}, "base_port must be at most 65510"),
+    ({"waveform": {"params": 3}}, "waveform.params must be a table"),
+    ({"waveform": {"params": "x"}}, "waveform.params must be a table"),
+    ({"duration_s": 1e9}, "duration_s must be <= 86400 s"),
 ])
 def test_bad_values_raise_one_clear_config_error(over, needle):
     with pytest.raises(ConfigError, match=needle):
@@ -57,3 +60,19 @@ def test_the_port_plan_stays_inside_the_span_the_config_checks():
 
     base = 65536 - PORT_PLAN_SPAN                # the highest base_port the config accepts
     assert base <= min(port_plan(base)) and max(port_plan(base)) <= 65535
+
+
+def test_setting_one_waveform_parameter_keeps_the_others(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[waveform.params]\nfreq = "2"\n')
+    assert dict(load_config(f, environ={}).waveform.params) == {"amplitude": "1mrad", "freq": "2"}
+    cli = parse_set(["waveform.params.amplitude=0.5mrad"])
+    assert dict(load_config(f, cli, environ={}).waveform.params) == {"amplitude": "0.5mrad", "freq": "2"}
+
+
+def test_naming_another_waveform_starts_from_its_own_parameters():
+    wf = load_config(cli={"waveform": {"name": "chirp", "params": {"f0": "1"}}}, environ={}).waveform
+    assert wf.name == "chirp" and dict(wf.params) == {"f0": "1"}
+    # The same waveform named again (any case): its parameters still merge.
+    wf = load_config(cli={"waveform": {"name": "Sine", "params": {"freq": "3"}}}, environ={}).waveform
+    assert dict(wf.params) == {"amplitude": "1mrad", "freq": "3"}

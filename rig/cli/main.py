@@ -65,6 +65,9 @@ def _trial_overrides(args: argparse.Namespace) -> dict:
     return out
 
 
+DEFAULT_AMPLITUDE = "1mrad"     # --amplitude's default, for every waveform that has an amplitude
+
+
 def _waveform_params(args: argparse.Namespace, base: TrialConfig | None) -> dict | None:
     """Waveform section from --waveform and its options; params of a different waveform are dropped."""
     given = {k: v for k, v in (("amplitude", args.amplitude), ("freq", args.freq), ("freqs", args.freqs),
@@ -81,12 +84,14 @@ def _waveform_params(args: argparse.Namespace, base: TrialConfig | None) -> dict
     if base is not None and base.waveform.name == name:
         params = dict(base.waveform.params)
     elif name == "sine":
-        params = {"amplitude": "1mrad", "freq": "1"}
+        params = {"amplitude": DEFAULT_AMPLITUDE, "freq": "1"}
     elif name in ("manoeuvre", "maneuver"):
-        params = {"amplitude": "1mrad"}
+        params = {"amplitude": DEFAULT_AMPLITUDE}
     if name == "chirp" and "duration" not in given and "duration" not in params:
         given["duration"] = str(args.duration or (base.duration_s if base else 20.0))
     params.update(given)
+    if name in ("chirp", "multisine") and not params.keys() & {"amplitude", "amplitudes"}:
+        params["amplitude"] = DEFAULT_AMPLITUDE          # (--amplitude's default, as its help says)
     return {"name": name, "params": params}
 
 
@@ -285,7 +290,7 @@ def _add_trial_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML config file (defaults < file < RIG_* env < options)")
     p.add_argument("--controller", metavar="KIND", help=f"one of {', '.join(CONTROLLERS)} (default dccc)")
     p.add_argument("--waveform", metavar="NAME", help="sine, multisine, chirp, steps, manoeuvre, csv (default sine)")
-    p.add_argument("--amplitude", metavar="ANGLE", help="target amplitude, e.g. 1mrad, 250urad (default 1mrad)")
+    p.add_argument("--amplitude", metavar="ANGLE", help=f"target amplitude, e.g. 1mrad, 250urad (default {DEFAULT_AMPLITUDE})")
     p.add_argument("--freq", metavar="HZ", help="sine frequency (default 1)")
     p.add_argument("--freqs", metavar="LIST", help="multisine frequencies, e.g. 0.1,0.5,1")
     p.add_argument("--f0", metavar="HZ", help="chirp start frequency")

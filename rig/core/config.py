@@ -10,6 +10,7 @@ Environment variables are ``RIG_<SECTION>_<KEY>`` (e.g. ``RIG_CONTROLLER_KIND=sp
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import math
 import os
@@ -212,6 +213,9 @@ class ServoConfig:
     rate_residual_limit: float = 0.07
 
 
+MAX_DURATION_S = 86_400.0    # the longest trial: one day (its log, its range check and its analysis fit a machine)
+
+
 @dataclass(frozen=True)
 class WaveformConfig:
     name: str = "sine"
@@ -375,13 +379,21 @@ def parse_set(items: list[str]) -> dict:
 
 
 def merge(base: dict, over: Mapping) -> dict:
+    """``over`` on top of ``base``, table by table. A waveform's ``params`` are merged too (set one
+    parameter, keep the others), unless ``over`` names another waveform: then only its own count."""
     out = dict(base)
+    if "name" in over and "params" in out and not _same_name(over["name"], out.get("name")):
+        del out["params"]                  # another waveform's parameters are not this one's
     for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and k != "params":
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
             out[k] = merge(dict(out[k]), v)
         else:
             out[k] = v
     return out
+
+
+def _same_name(a: Any, b: Any) -> bool:
+    return (a.strip().lower() if isinstance(a, str) else a) == (b.strip().lower() if isinstance(b, str) else b)
 
 
 def read_text_file(path: str | Path, what: str = "config") -> str:
@@ -407,7 +419,10 @@ def read_toml(path: str | Path) -> dict:
 
 def load_config(file: str | Path | None = None, cli: Mapping | None = None,
                 environ: Mapping[str, str] | None = None) -> TrialConfig:
-    layers: dict = {}
+    # The default waveform as the first layer: a file or flag that sets one of its parameters
+    # keeps the others (merge); one that names another waveform starts from that one's own.
+    default = WaveformConfig()
+    layers: dict = {"waveform": {"name": default.name, "params": dict(default.params)}}
     if file is not None:
         layers = merge(layers, read_toml(file))
     layers = merge(layers, env_layer(environ))
@@ -496,7 +511,7 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
         if len(value) != len(args):
             raise ConfigError(f"{key} must be a list of {len(args)} values, got {value!r}")
         return tuple(_coerce(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, value)))
-    if typing.get_origin(hint) in (Mapping, dict) or hint is Mapping:
+    if typing.get_origin(hint) in (collections.abc.Mapping, dict) or hint is Mapping:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key} must be a table, got {value!r}")
         return dict(value)
@@ -612,6 +627,9 @@ def _validate(obj: Any, where: str) -> None:
         _positive(obj, where, "frame_crop", "full_frame_s", "plot_rate_hz", allow_zero=True)
     elif isinstance(obj, TrialConfig):
         _positive(obj, where, "duration_s")
+        if obj.duration_s > MAX_DURATION_S:
+            raise ConfigError(f"duration_s must be <= {MAX_DURATION_S:g} s (one day; split a longer soak into "
+                              f"trials), got {obj.duration_s:g}")
         _positive(obj, where, "settle_s", "seed", allow_zero=True)
         if not obj.rig_id or any(c in obj.rig_id for c in "/*?#$ ") or obj.rig_id.startswith("@"):
             raise ConfigError(f"rig_id must be one Zenoh key segment (no / * ? # $ or spaces), got {obj.rig_id!r}")

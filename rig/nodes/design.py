@@ -4,6 +4,7 @@ them takes it from here, so the same config never yields two designs."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,7 @@ def design(cfg: TrialConfig) -> RigDesign:
 
 
 RANGE_CHECK_HZ = 2000.0     # the waveform is checked on this grid over the whole trial
+RANGE_CHECK_CHUNK = 1 << 20  # grid points evaluated at once
 
 
 def check_range(waveform, cfg: TrialConfig) -> None:
@@ -45,16 +47,27 @@ def check_range(waveform, cfg: TrialConfig) -> None:
     the servo's rate limit. Checked on a grid over the whole trial (every waveform is a pure
     function of time, so this is what the trial will ask for)."""
     n = max(2, int(cfg.duration_s * RANGE_CHECK_HZ) + 1)
-    t = np.linspace(0.0, cfg.duration_s, n)
+    step = cfg.duration_s / (n - 1)
     s = cfg.servo
     for axis, wf in (("x", waveform.x), ("y", waveform.y)):
-        angle = np.abs(np.asarray(wf.value(t), float))
-        rate = np.abs(np.asarray(wf.velocity(t), float))
-        peak, i = float(np.max(angle)), int(np.argmax(angle))
-        if not np.isfinite(peak) or peak > s.angle_limit:
-            raise ConfigError(f"waveform: the target reaches {peak:.4g} rad on {axis} at {t[i]:.3g} s, beyond the "
+        # (peak, its time) of the angle and of the rate over the whole grid, a chunk at a time:
+        # a day-long trial's grid does not have to fit in memory at once.
+        # The first non-finite value, else the largest (np.max's answer on the whole grid).
+        worst = {"angle": (0.0, 0.0), "rate": (0.0, 0.0)}
+        for j0 in range(0, n, RANGE_CHECK_CHUNK):
+            t = np.arange(j0, min(n, j0 + RANGE_CHECK_CHUNK)) * step
+            for what, values in (("angle", wf.value(t)), ("rate", wf.velocity(t))):
+                if not math.isfinite(worst[what][0]):
+                    continue
+                v = np.abs(np.broadcast_to(np.asarray(values, float), t.shape))
+                bad = ~np.isfinite(v)
+                i = int(np.argmax(bad)) if bad.any() else int(np.argmax(v))
+                if bad.any() or v[i] > worst[what][0]:
+                    worst[what] = (float(v[i]), float(t[i]))
+        (peak, at), (fastest, at_rate) = worst["angle"], worst["rate"]
+        if not math.isfinite(peak) or peak > s.angle_limit:
+            raise ConfigError(f"waveform: the target reaches {peak:.4g} rad on {axis} at {at:.3g} s, beyond the "
                               f"bench's tracking range servo.angle_limit = {s.angle_limit:g} rad")
-        fastest, i = float(np.max(rate)), int(np.argmax(rate))
-        if not np.isfinite(fastest) or fastest > s.rate_limit:
-            raise ConfigError(f"waveform: the target moves at {fastest:.4g} rad/s on {axis} at {t[i]:.3g} s, faster "
+        if not math.isfinite(fastest) or fastest > s.rate_limit:
+            raise ConfigError(f"waveform: the target moves at {fastest:.4g} rad/s on {axis} at {at_rate:.3g} s, faster "
                               f"than the servo's rate limit servo.rate_limit = {s.rate_limit:g} rad/s")
