@@ -367,3 +367,24 @@ def test_the_documented_default_amplitude_applies_to_every_waveform_with_one(wav
     with open(log, "rb") as f:
         trial = next(md.metadata for md in make_reader(f).iter_metadata() if md.name == "trial")
     assert json.loads(trial["config_json"])["waveform"]["params"]["amplitude"] == "1mrad"
+
+
+def test_a_device_or_fifo_given_as_a_log_is_named_as_such(tmp_path):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for argv in (["info", "/dev/null"], ["analyze", "/dev/null"], ["info", str(fifo)], ["analyze", str(fifo)]):
+        r = rig(*argv)
+        assert r.returncode == 2 and "is not a regular file" in one_error_line(r.stderr), argv
+
+
+def test_an_output_under_a_file_names_the_file_in_the_way(tmp_path):
+    (tmp_path / "good.mcap").write_bytes(b"x")
+    r = rig("trial", "--camera", "ideal", "--frames", "none", "--duration", "1", "--out", str(tmp_path / "good.mcap" / "x.mcap"))
+    assert r.returncode == 2 and f"{tmp_path / 'good.mcap'} is a file, not a folder" in one_error_line(r.stderr)
+
+
+def test_analyze_of_an_empty_log_prints_no_empty_table(tmp_path):
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    r = rig("analyze", str(empty))
+    assert r.returncode == 1 and r.stdout.strip() == "" and "nothing readable in this log" in r.stderr

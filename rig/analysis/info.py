@@ -1,10 +1,11 @@
 """``rig info FILE.mcap``: what a trial log holds, at a glance (like ``mcap info`` / ``ros2 bag info``).
 
 From the file's summary section (channels, schemas, message counts, time span, compression) and
-its metadata (trial config, provenance, verdict), plus one pass over the small topics for the
+its metadata (trial config, provenance), plus one pass over the small topics for the
 integrity figures: dropped messages (header sequence gaps per topic and source), faults (final
-count per source and code) and whether the TRIAL_STOP event is there. A damaged file (no summary,
-truncated) is described as far as it reads, with a one-line warning; nothing here raises on one.
+count per source and code) and whether the TRIAL_STOP event is there. The verdict is the one the
+TRIAL_STOP event states (in-process and distributed trials both put it there); a log without one
+says it is unknown. A damaged file (no summary, truncated) is described as far as it reads, with a one-line warning; nothing here raises on one.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from rig.analysis.analyze import fault_counts, sequence_gaps
+from rig.analysis.effects import verdict_of_event
 from rig.core import messages as m
 from rig.core.topics import CAMERA_FRAME, EVENTS, PLOT
 from rig.logs.mcap import TIME_METADATA, read_messages
@@ -43,6 +45,7 @@ class LogInfo:
     dropped: dict[str, int] = field(default_factory=dict)
     faults: dict[str, int] = field(default_factory=dict)
     complete: bool = False
+    stop: dict | None = None             # the last TRIAL_STOP event's verdict JSON ({} before verdicts)
     warning: str | None = None
 
     @property
@@ -84,7 +87,9 @@ def log_info(path: str | Path) -> LogInfo:
             info.start_ns, info.end_ns = min(times) + off, max(times) + off
     info.dropped, _ = sequence_gaps(log)
     info.faults = fault_counts(log)
-    info.complete = any(e.kind == m.EventKind.TRIAL_STOP for e in log.messages.get(EVENTS.name, []))
+    stops = [e for e in log.messages.get(EVENTS.name, []) if e.kind == m.EventKind.TRIAL_STOP]
+    info.complete = bool(stops)
+    info.stop = verdict_of_event(stops[-1]) if stops else None
     return info
 
 
@@ -155,6 +160,22 @@ def _json(text):
         return None
 
 
+def verdict_text(info: LogInfo) -> str:
+    """``<verdict>: <reason>`` as the TRIAL_STOP event states it (rig.runners.verdict,
+    rig.hosts.distributed), or why there is none."""
+    stated = info.stop
+    if stated and stated.get("verdict"):
+        reason = str(stated.get("reason") or "")
+        text = str(stated["verdict"]) + (f": {reason}" if reason else "")
+        rode = _json(stated.get("faults")) if isinstance(stated.get("faults"), str) else stated.get("faults")
+        if isinstance(rode, list) and rode and stated["verdict"] != "aborted":
+            text += f" (rode through {len(rode)} fault(s))"
+        return text
+    if info.complete:                       # a TRIAL_STOP from before verdicts: the trial ran to its end
+        return "completed (its TRIAL_STOP event states no verdict: a log from before verdicts)"
+    return "unknown (no TRIAL_STOP event: the trial did not finish, e.g. it was killed)"
+
+
 def format_info(info: LogInfo) -> str:
     md = info.metadata
     lines = [f"file:       {info.path} ({_size(info.size)})"]
@@ -170,9 +191,7 @@ def format_info(info: LogInfo) -> str:
                      + (f", T {float(design['ff_T_s']) * 1e3:.4g} ms" if design.get("ff_T_s") else "")
                      + (f", loop spectral radius {float(design['loop_spectral_radius']):.4f}"
                         if design.get("loop_spectral_radius") else ""))
-    verdict = md.get("verdict")
-    if verdict:
-        lines.append("verdict:    " + ", ".join(f"{k}={v}" for k, v in sorted(verdict.items())))
+    lines.append(f"verdict:    {verdict_text(info)}")
     lines.append(f"finished:   {'yes (TRIAL_STOP event)' if info.complete else 'NO (no TRIAL_STOP event)'}")
     if info.start_ns is not None:
         anchored = TIME_METADATA in md

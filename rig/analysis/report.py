@@ -44,6 +44,8 @@ from rig.analysis.analyze import (  # noqa: E402
     sweep,
 )
 from rig.analysis.distribution import Cell, montecarlo_cells  # noqa: E402
+from rig.core.config import ConfigError  # noqa: E402
+from rig.core.files import write_whole  # noqa: E402
 from rig.logs.segments import trial_logs  # noqa: E402
 
 COLORS = {"dual": "tab:gray", "sp": "tab:blue", "sp_tp": "tab:green", "sp_vff": "tab:orange", "dccc": "tab:red",
@@ -61,12 +63,21 @@ class Report:
 
 
 def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
+    """Raises ConfigError when the folder has no readable trial log but had (or lists) some."""
     src, out = Path(src), Path(out)
     paths = trial_logs(src)        # a trial recorded in segments is one trial
-    index = _read_index(src)
+    notes: list[str] = []
+    index = _read_index(src, notes)
+    missing = _missing_logs(src, index)
+    if missing:
+        notes.append(f"{len(missing)} trial log(s) listed in {src / 'index.json'} are missing, left out of the "
+                     f"report: {_names(missing)} (run the campaign again to redo them)")
     analyses = analyze_paths(paths, traces=True, workers=workers)
+    if (paths or missing) and not any(any(a.counts.values()) for a in analyses):
+        what = "; ".join(notes + ([f"unreadable: {_names([p.name for p in paths])}"] if paths else []))
+        raise ConfigError(f"{src}: no readable trial log, nothing to report ({what})")
     out.mkdir(parents=True, exist_ok=True)
-    rep = Report(out / "index.html", trials=len(analyses))
+    rep = Report(out / "index.html", trials=len(analyses), warnings=notes)
     for a in analyses:
         rep.warnings += [f"{a.trial_id}: {w}" for w in a.warnings]
         if a.truncated:
@@ -82,8 +93,10 @@ def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
         if fig is None:
             return
         p = out / name
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+        try:
+            write_whole(p, lambda f: fig.savefig(f, dpi=110, format="png"))
+        finally:
+            plt.close(fig)
         rep.figures.append(p)
         figs.append((title, caption, p))
 
@@ -127,16 +140,37 @@ def build_report(src: str | Path, out: str | Path, workers: int = 1) -> Report:
 
         for name, title, caption, fig in rb.figures(analyses, baseline):
             add(name, title, caption, fig)
-    rep.html.write_text(_html(src, analyses, index, figs, curves, cells))
+    page = _html(src, analyses, index, figs, curves, cells)
+    write_whole(rep.html, lambda f: f.write_text(page))
     return rep
 
 
-def _read_index(src: Path) -> dict | None:
+def _read_index(src: Path, notes: list[str]) -> dict | None:
+    """The campaign's index.json (None: there is none, or it is damaged: a note says it was ignored)."""
     p = src / "index.json"
-    try:
-        return json.loads(p.read_text()) if p.is_file() else None
-    except json.JSONDecodeError:
+    if not p.is_file():
         return None
+    try:
+        index = json.loads(p.read_text())
+    except (OSError, ValueError) as exc:      # unreadable, not UTF-8, not JSON
+        why = f"not JSON ({exc.msg})" if isinstance(exc, json.JSONDecodeError) else f"unreadable ({exc})"
+    else:
+        if isinstance(index, dict) and isinstance(index.get("trials", []), list):
+            return index
+        why = "not a campaign index"
+    notes.append(f"{p}: {why}, ignored: the report has no criteria checks, campaign file or Monte-Carlo figures")
+    return None
+
+
+def _missing_logs(src: Path, index: dict | None) -> list[str]:
+    """The trials the index lists with a log that is not in the folder."""
+    rows = (index or {}).get("trials", [])
+    return [str(r.get("id", r["file"])) for r in rows
+            if isinstance(r, dict) and isinstance(r.get("file"), str) and not (src / r["file"]).is_file()]
+
+
+def _names(items: list[str], n: int = 10) -> str:
+    return ", ".join(items[:n]) + (", ..." if len(items) > n else "")
 
 
 # ----------------------------------------------------------------------------- figures

@@ -718,11 +718,21 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
 
     ``progress(total_cost, n)`` makes a progress display for the trials to run: an object with
     ``update(cost, trial_id)`` (after each trial; a trial's cost is :attr:`TrialSpec.cost`, so that
-    the ETA weighs long trials) and ``close()``."""
+    the ETA weighs long trials) and ``close()``.
+
+    A folder that holds another campaign's record (its index.json or campaign.toml names another
+    campaign) is refused (ConfigError) unless ``force``: running would replace that record."""
     out = Path(out_dir)
+    say = log or (lambda s: None)
+    held = held_campaign(out)
+    if held is not None and held != campaign.name:
+        if not force:
+            raise ConfigError(f"{out} holds another campaign, {held!r} (its index and campaign file), not "
+                              f"{campaign.name!r}: give another -o DIR, or --force to replace that record")
+        say(f"rig: warning: {out}: replacing campaign {held!r}'s index with {campaign.name!r}'s (--force); "
+            f"its logs stay, unindexed")
     out.mkdir(parents=True, exist_ok=True)
     where = out.resolve()                # the workers open the same absolute path
-    say = log or (lambda s: None)
     t0 = time.perf_counter()
     outcomes: dict[str, TrialOutcome] = {}
     runnable = []
@@ -960,13 +970,29 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
+def held_campaign(out_dir: str | Path) -> str | None:
+    """The name of the campaign whose record a folder holds: its index.json's, else the name in its
+    copy of the campaign file (None: no record, or none that names it)."""
+    out = Path(out_dir)
+    index = read_index(out)
+    name = ((index or {}).get("campaign") or {}).get("name") if isinstance(index, dict) else None
+    if isinstance(name, str) and name:
+        return name
+    try:
+        head = tomllib.loads((out / "campaign.toml").read_text()).get("campaign", {})
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    name = head.get("name") if isinstance(head, dict) else None
+    return str(name) if name else None
+
+
 def read_index(out_dir: str | Path) -> dict | None:
     p = Path(out_dir) / "index.json"
     if not p.is_file():
         return None
     try:
         return json.loads(p.read_text())
-    except json.JSONDecodeError:
+    except (OSError, ValueError):      # unreadable, not UTF-8, not JSON
         return None
 
 

@@ -167,8 +167,11 @@ class Cluster:
         token file the client just wrote is probably writing to a folder of its own (a warning:
         a network file system may show a new file late)."""
         token = out / f".rig-probe-{uuid.uuid4().hex}"
-        token.write_text(socket.gethostname())
         try:
+            try:
+                token.write_text(socket.gethostname())
+            except OSError as exc:   # (a full disk: no stray token left behind)
+                raise ConfigError(f"cannot write to {out}: {exc.strerror or exc}") from None
             seen = self.client.run(_probe, str(out), token.name)
         except (ImportError, AttributeError) as exc:
             raise ConfigError(f"a Dask worker cannot import pts-rig ({exc}): install it on every worker "

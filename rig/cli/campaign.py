@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
-from rig.cli.common import existing_log, writable_dir
+from rig.cli.common import existing_log, writable_dir, writable_later
 from rig.core.config import CONTROLLERS, ConfigError
 from rig.logs.segments import trial_logs
 
@@ -57,6 +58,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     junit = Path(args.junit) if args.junit else None
     if junit is not None and junit.is_dir():
         raise ConfigError(f"--junit {junit}: a directory (give a file name, e.g. {junit / 'junit.xml'})")
+    if junit is not None:
+        writable_later(junit, "--junit")   # before any trial runs, as -o is
     out = writable_dir(Path(args.out or f"campaign-{campaign.name}"))     # the last check: it makes the folder
 
     def bar(total_cost: float, n: int):
@@ -105,10 +108,8 @@ def _log_paths(items: list[str]) -> list[Path]:
             if not found:
                 raise ConfigError(f"{p}: no .mcap files in this directory")
             paths += found
-        elif p.is_file():
-            paths.append(p)
         else:
-            raise ConfigError(f"no such file or directory: {p}")
+            paths.append(existing_log(p))     # (one line for a missing file, a device or a FIFO)
     return paths
 
 
@@ -117,8 +118,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from rig.logs.mcap import read_messages
 
     paths = _log_paths(args.paths)
-    if args.settle is not None and args.settle < 0:
-        raise ConfigError("--settle must be >= 0")
+    if args.settle is not None and not 0 <= args.settle < math.inf:     # (False for NaN)
+        raise ConfigError(f"--settle must be a finite number of seconds >= 0, got {args.settle:g}")
     results = [analyze_log(read_messages(p), settle_s=args.settle) for p in paths]
     empty = [a for a in results if not any(a.counts.values())]
     for a in results:
@@ -130,7 +131,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         print(json.dumps(doc, indent=1, default=lambda x: x.tolist() if hasattr(x, "tolist") else str(x)))
     else:
         for a in results:
-            print(format_trial(a))
+            if not any(a is e for e in empty):      # (an empty table says nothing: its error below)
+                print(format_trial(a))
         if curves:
             print(format_sweep(curves))
     for a in empty:
@@ -142,6 +144,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from rig.analysis.report import build_report
 
     src = Path(args.dir)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("--workers must be >= 1")
     if src.is_file():
         raise ConfigError(f"{src} is a file: rig report reads a campaign's directory (rig analyze reads one log)")
     if not src.is_dir():
@@ -173,14 +177,27 @@ def cmd_resim(args: argparse.Namespace) -> int:
         return 0
     if not args.out:
         raise ConfigError("resim needs -o NEW.mcap (or --open-loop)")
+    from rig.logs.durable import RecordingError
+
     out = Path(args.out)
-    if out.resolve() == src.resolve():
-        raise ConfigError("-o must differ from the input log")
+    if out.resolve() == src.resolve() or (out.exists() and _same_file(out, src)):  # (a hard link too)
+        raise ConfigError(f"-o must differ from the input log ({out} is {src})")
     if out.exists() and not args.force:
         raise ConfigError(f"{out} exists (use --force to overwrite)")
-    rep = resim.closed_loop(src, out, args.controller, args.set or [])
+    try:
+        rep = resim.closed_loop(src, out, args.controller, args.set or [])
+    except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
+        raise ConfigError(f"the resim stopped: {exc}") from None
     print(resim.format_closed_loop(rep))
     return 0
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` are one file (a hard link, a symlink, another path to it)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -210,7 +227,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dashboard", metavar="[HOST]:PORT",
                    help="where the local cluster serves the Dask dashboard (default 127.0.0.1:0, a free port; "
                         "the address is printed); 'off' for none")
-    p.add_argument("--force", action="store_true", help="redo every trial, complete or not")
+    p.add_argument("--force", action="store_true", help="redo every trial, complete or not; and replace the "
+                   "record (index, campaign file) of another campaign held in DIR, which is refused without it")
     p.add_argument("--list", action="store_true", help="list the trials and exit")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--junit", metavar="FILE",

@@ -94,6 +94,9 @@ def writable_dir(path: Path) -> Path:
         with tempfile.NamedTemporaryFile(dir=path, prefix=".rig-write-check-"):
             pass
     except OSError as exc:
+        blocking = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+        if blocking is not None:        # (mkdir says "File exists" of a file in the way)
+            raise ConfigError(f"cannot write to {path}: {blocking} is a file, not a folder") from None
         raise ConfigError(f"cannot write to {path}: {exc.strerror}") from None
     return path
 
@@ -103,8 +106,10 @@ def existing_log(path: str | Path) -> Path:
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{p} is a directory, not a trial log (give an .mcap file)")
-    if not p.is_file():
+    if not p.exists():
         raise ConfigError(f"no such file: {p}")
+    if not p.is_file():
+        raise ConfigError(f"{p} is not a regular file (a device, FIFO or socket): give an .mcap file")
     return p
 
 
@@ -117,3 +122,23 @@ def writable_file(path: Path, force: bool) -> Path:
         raise ConfigError(f"{path} exists (use --force to overwrite)")
     writable_dir(path.parent)
     return path
+
+
+def writable_later(path: Path, option: str) -> None:
+    """``path`` can be written later (its folder, or the nearest one there, takes a file), checked
+    without making anything: one line naming the path if not."""
+    import tempfile
+
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        if not folder.is_dir():
+            raise NotADirectoryError(20, "Not a directory", str(folder))
+        if path.exists() and not os.access(path, os.W_OK):
+            raise PermissionError(13, "Permission denied", str(path))
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".rig-write-check-"):
+            pass
+    except OSError as exc:
+        where = path if exc.filename == str(path) else folder
+        raise ConfigError(f"{option} {path}: cannot write to {where}: {exc.strerror or exc}") from None

@@ -86,10 +86,13 @@ def cmd_live(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="what a trial log holds: config, verdict, duration, channels, drops, faults",
                        description="Summarise MCAP trial logs like `mcap info`: the trial's config, software, "
-                                   "verdict, duration, every channel with its schema, count and rate, dropped "
-                                   "messages (header sequence gaps), faults and size. A damaged file is described "
-                                   "as far as it reads, with a warning.",
-                       epilog="Exit status: 0 described; 1 a file held nothing readable; 2 no such file.")
+                                   "verdict (completed, or aborted with the reason, as the TRIAL_STOP event "
+                                   "states it; unknown for a trial that did not finish), duration, every channel "
+                                   "with its schema, count and rate, dropped messages (header sequence gaps), "
+                                   "faults and size. A damaged file is described as far as it reads, with a warning.",
+                       epilog="Exit status: 0 described, whatever the trial's verdict (`rig trial` exits 3 for an "
+                              "aborted trial; here the verdict line says it); 1 a file held nothing readable; "
+                              "2 no such file.")
     p.add_argument("files", nargs="+", metavar="FILE.mcap")
     p.set_defaults(func=cmd_info)
 

@@ -15,6 +15,7 @@ from proto_schema_parser import ast
 from proto_schema_parser.generator import Generator
 
 from rig.core import messages as m
+from rig.core.files import write_whole
 
 _F = descriptor_pb2.FieldDescriptorProto
 _SCALARS = {
@@ -51,11 +52,13 @@ def proto_files() -> dict[str, str]:
 
 
 def write_proto_files(out_dir: str | Path) -> list[Path]:
+    """Each file whole or not at all (an OSError names the file that could not be written)."""
     out = Path(out_dir)
     written = []
     for name, text in proto_files().items():
         p = out / name
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(text)
+        write_whole(p, lambda part, text=text: part.write_text(text))
         written.append(p)
     return written
+

@@ -74,6 +74,14 @@ class RecordingError(OSError):
         self.safe_messages = safe_messages
         self.safe_until_ns = safe_until_ns
         self.lost_messages = lost_messages
+        self.removed = False         # the file held nothing recorded and was removed (discard_unrecorded)
+
+    @property
+    def unrecorded(self) -> bool:
+        """The file holds nothing recorded: not even a complete header, or no message because the
+        file system refused the log from its start (a full disk, a size limit). A log whose writer
+        died before its first chunk keeps its file (its note names the loss)."""
+        return self.safe_bytes == 0 or (self.safe_messages == 0 and bool(self.errno))
 
     @property
     def why(self) -> str:
@@ -85,6 +93,8 @@ class RecordingError(OSError):
         return f"{self.safe_messages} messages{until} ({self.safe_bytes / 1e6:.2f} MB) are safe in it"
 
     def __str__(self) -> str:
+        if self.removed:
+            return f"writing {self.path} failed: {self.why}; nothing was recorded (the file is removed)"
         return f"writing {self.path} failed: {self.why}; {self.safe()}"
 
     def note(self) -> dict[str, str]:
@@ -95,6 +105,23 @@ class RecordingError(OSError):
                 "error": self.why, "safe_messages": str(self.safe_messages),
                 "safe_until_ns": str(self.safe_until_ns if self.safe_until_ns is not None else ""),
                 "lost_messages": str(self.lost_messages)}
+
+
+def discard_unrecorded(err: RecordingError) -> bool:
+    """Remove the file of ``err`` if it holds nothing recorded (:attr:`RecordingError.unrecorded`),
+    so that it does not block a retry; True if it was removed (the error then says so)."""
+    if err.removed:
+        return True
+    if not err.unrecorded:
+        return False
+    try:
+        err.path.unlink()
+    except FileNotFoundError:
+        pass
+    except OSError:
+        return False
+    err.removed = True
+    return True
 
 
 def start_records(profile: str) -> bytes:

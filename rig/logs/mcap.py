@@ -15,6 +15,7 @@ recorded in segments reads as one (:mod:`rig.logs.segments`).
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -86,9 +87,13 @@ class LogFile:
         self.rejected: Counter[str] = Counter()   # messages that cannot be logged, by topic
         try:
             self._writer.start(profile=PROFILE, library="pts-rig")
-        except OSError:
+        except OSError as exc:     # (a full disk, a size limit): the header is not in the file
+            try:
+                os.ftruncate(self._file.fd, 0)      # no torn magic: nothing of the log is in it
+            except OSError:
+                pass
             self._file.close()
-            raise
+            raise RecordingError(self.path, exc, 0, 0, None, 0) from None
 
     @property
     def safe_bytes(self) -> int:

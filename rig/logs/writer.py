@@ -86,21 +86,30 @@ class ProcessRecorder(Recorder):
         """Take in the child's reports (``block``: until its last one, at the end)."""
         try:
             while not self._done and (block or self._in.poll()):
-                kind, body = self._in.recv()
-                if kind == "safe":
-                    self._counts.update(body)
-                elif kind == "error":
-                    self._error = _error_from(self.path, body)
-                elif kind == "done":
-                    self._counts.update(body["counts"])
-                    if body["error"] is not None:
-                        self._error = _error_from(self.path, body["error"])
-                    self._done = True
+                self._take(*self._in.recv())
         except (EOFError, OSError):
             self._died()
 
+    def _take(self, kind: str, body) -> None:
+        if kind == "safe":
+            self._counts.update(body)
+        elif kind == "error":
+            self._error = _error_from(self.path, body)
+        elif kind == "done":
+            self._counts.update(body["counts"])
+            if body["error"] is not None:
+                self._error = _error_from(self.path, body["error"])
+            self._done = True
+
     def _died(self) -> None:
         """The child ended without its last report: seal the file at its last complete chunk."""
+        # What it reported before it ended comes first (a broken pipe on a put can overtake its
+        # last report, e.g. the header that did not fit on a full disk).
+        try:
+            while not self._done and self._in.poll():
+                self._take(*self._in.recv())
+        except (EOFError, OSError):
+            pass
         if self._done:
             return
         self._done = True
@@ -111,8 +120,17 @@ class ProcessRecorder(Recorder):
         if self._error is None:
             if safe_bytes == 0:             # (it died before its header): the file starts with one
                 start = start_records(PROFILE)
-                os.pwrite(self._fd, start, 0)
-                safe_bytes = len(start)
+                try:
+                    os.pwrite(self._fd, start, 0)
+                    safe_bytes = len(start)
+                except OSError:             # (nor can this process write it: nothing is in the file)
+                    try:
+                        os.ftruncate(self._fd, 0)
+                    except OSError:
+                        pass
+                    self._error = RecordingError(self.path, OSError(0, f"the log writer process ended ({why})"),
+                                                 0, 0, None, self._sent)
+                    return
             err = RecordingError(self.path, OSError(0, f"the log writer process ended ({why})"), safe_bytes,
                                  safe_messages, until, self._sent - safe_messages)
             seal(self.path, safe_bytes, err.note(), fd=self._fd)
@@ -212,9 +230,8 @@ def main(argv: list[str]) -> int:
 
     try:
         log_file = LogFile(path, compression, flush_ns, offset_ns, fd=file_fd, on_safe=safe)
-    except OSError as exc:     # the header could not be written
-        err = RecordingError(Path(path), exc, 0, 0, None, 0)
-        seal(Path(path), 0, err.note())
+    except OSError as exc:     # the header could not be written: nothing is in the file
+        err = exc if isinstance(exc, RecordingError) else RecordingError(Path(path), exc, 0, 0, None, 0)
         tell("done", {"counts": NO_COUNTS, "error": _report_error(err)})
         return 1
     safe()                 # the header: what the caller keeps if this process dies before a chunk

@@ -29,6 +29,7 @@ from rig.core.config import ConfigError, TrialConfig, as_dict
 from rig.core.faultplan import FaultSchedule, misplaced
 from rig.core.provenance import git_revision, package_version
 from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
+from rig.logs.durable import RecordingError, discard_unrecorded
 from rig.logs.plot import PlotDeriver
 from rig.logs.writer import open_recorder
 from rig.nodes.design import RigDesign, design
@@ -164,7 +165,11 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     judge = TrialJudge()
     payloads: list[tuple[str, int, bytes]] | None = [] if keep_payloads else None
     start_ns = time.time_ns()
-    recorder = open_recorder(writer, out, cfg.log.compression, start_ns) if out is not None else None
+    try:
+        recorder = open_recorder(writer, out, cfg.log.compression, start_ns) if out is not None else None
+    except RecordingError as exc:       # (the header did not fit: a full disk)
+        discard_unrecorded(exc)
+        raise
     plots = PlotDeriver(cfg.log.plot_rate_hz) if recorder is not None or live is not None else None
     if live is not None:
         live.declare(ALL + PLOT)
@@ -238,7 +243,13 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
         if live is not None:
             live.finish(sched.t_ns)
         if recorder is not None:
-            recorder.close()
+            try:
+                recorder.close()
+            finally:
+                # A log the file system refused from its start holds nothing: it must not block a
+                # retry (one with recorded messages is always kept).
+                if isinstance(recorder.error, RecordingError):
+                    discard_unrecorded(recorder.error)
         close_s = time.perf_counter() - t_close
     wall = time.perf_counter() - t_wall
     timing = {}
