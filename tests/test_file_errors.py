@@ -1,7 +1,8 @@
-"""File-system problems on the command line: one line ``rig: error: ...``, exit 2, no traceback.
+"""File-system problems on the command line: one line ``rig: error: ...``, no traceback.
 
-A full disk, a read-only folder and the file size limit (``ulimit -f``) mid-trial stop the
-in-process trial at once; the log is sealed at its last complete chunk and reads back. The full
+A full disk and the file size limit (``ulimit -f``) mid-trial stop the in-process trial at once:
+exit 3 and an aborted verdict (the trial did not do what it was asked); the log is sealed at its
+last complete chunk and reads back. A read-only folder is refused before anything runs (exit 2). The full
 and read-only file systems are tmpfs mounts the test makes (root only; skipped elsewhere).
 """
 
@@ -30,6 +31,14 @@ def rig(*argv, limit_fsize: int | None = None, timeout: float = 600) -> subproce
                           timeout=timeout, preexec_fn=limits)
 
 
+def stopped_mid_trial(p: subprocess.CompletedProcess) -> str:
+    """A trial stopped by its log: one error line, and the aborted verdict as its last line."""
+    assert p.returncode == 3, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr and p.stderr.startswith("rig: error: ") and p.stderr.count("\n") == 1, p.stderr
+    assert p.stdout.splitlines()[-1].startswith("verdict: aborted: the log could not be written ("), p.stdout
+    return p.stderr
+
+
 def one_line_error(p: subprocess.CompletedProcess) -> str:
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "Traceback" not in p.stderr and p.stderr.startswith("rig: error: ") and p.stderr.count("\n") == 1, p.stderr
@@ -54,7 +63,7 @@ def tmpfs(path: Path, size: str, read_only: bool = False):
 def test_a_full_disk_stops_the_trial_at_once_and_keeps_everything_before_it(tmp_path):
     with tmpfs(tmp_path / "full", "400k") as d:
         p = rig("trial", *TRIAL, "--out", d / "t.mcap")
-        err = one_line_error(p)
+        err = stopped_mid_trial(p)
         assert "the trial stopped" in err and "No space left on device" in err and "safe in it" in err
         safe = int(re.search(r"(\d+) messages up to log time", err).group(1))
         log = read_messages(d / "t.mcap", derived=True)     # (the plot channels too)
@@ -67,7 +76,7 @@ def test_a_full_disk_stops_the_trial_at_once_and_keeps_everything_before_it(tmp_
 
 def test_the_file_size_limit_stops_the_trial_at_once(tmp_path):
     out = tmp_path / "t.mcap"
-    err = one_line_error(rig("trial", *TRIAL, "--out", out, limit_fsize=300_000))
+    err = stopped_mid_trial(rig("trial", *TRIAL, "--out", out, limit_fsize=300_000))
     assert "File too large" in err
     assert read_messages(out).count("controller/velocity_cmd") > 100
 

@@ -83,7 +83,7 @@ def test_a_trial_whose_writer_process_dies_stops_with_one_line_and_a_sealed_log(
     p, out = rig_trial()
     _running(p, out).kill()
     _, err = p.communicate(timeout=PATIENCE_S)
-    assert p.returncode == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert p.returncode == 3 and err.count("\n") == 1 and "Traceback" not in err, err
     assert "the log writer process ended (signal 9)" in err and "safe in it" in err, err
     log = read_messages(out)
     assert "the log writer process ended" in log.warning, log.warning

@@ -146,7 +146,11 @@ def cmd_trial(args: argparse.Namespace) -> int:
     try:
         res = run_trial(prep, out, show, live=live, writer="process")
     except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
-        raise ConfigError(f"the trial stopped: {exc}") from None
+        if exc.removed:             # nothing recorded: as if nothing ran (free the space, run it again)
+            raise ConfigError(f"the trial stopped: {exc}") from None
+        print(f"rig: error: the trial stopped: {exc}", file=sys.stderr)
+        print(f"verdict: aborted: the log could not be written ({exc.why}); what it holds is complete up to there")
+        return EXIT_ABORTED
     finally:
         if bar is not None:
             bar.close()
@@ -333,7 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 "FATAL fault\n(the bench's limit switch: the mirror reached bench.safe_angle; an e-stop), "
                                 f"when the drive at\nthe motor has been cut for {CUT_ABORT_S:g} s without a break, or when a "
                                 "node raises;\nwith --distributed also when a service is lost (its liveliness token goes; "
-                                "the recorder\nalone may restart) or a recording cannot be written.\n\nexit status: 0 completed (faults ridden through are listed with their "
+                                "the recorder\nalone may restart); and when its log cannot be written (a disk that fills: "
+                                "what the\nlog holds up to there stays complete; a disk full from the start: exit 2, "
+                                "no file left).\n\nexit status: 0 completed (faults ridden through are listed with their "
                                 f"effect), 2 a user\nmistake (nothing run), {EXIT_ABORTED} aborted (the last line names "
                                 "what, where, when and the\nactive faults), "
                                 f"{EXIT_DATA_LOST} (--distributed) completed but its log is not whole (the\nrecorder "

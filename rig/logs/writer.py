@@ -91,14 +91,16 @@ class ProcessRecorder(Recorder):
             self._died()
 
     def _take(self, kind: str, body) -> None:
+        # The first error stays the error: the caller may be raising it already (its put), and what
+        # the trial does with it (a file that holds nothing is removed, and says so) is done to it.
         if kind == "safe":
             self._counts.update(body)
         elif kind == "error":
-            self._error = _error_from(self.path, body)
+            self._error = self._error or _error_from(self.path, body)
         elif kind == "done":
             self._counts.update(body["counts"])
             if body["error"] is not None:
-                self._error = _error_from(self.path, body["error"])
+                self._error = self._error or _error_from(self.path, body["error"])
             self._done = True
 
     def _died(self) -> None:
