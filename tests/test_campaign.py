@@ -175,6 +175,9 @@ def test_a_failing_criterion_exits_1_and_names_the_trial(finished, tmp_path, cap
     ("criterion matching nothing", SMALL + '\n[[criteria]]\ncontroller = "dual"\nmetric = "rms_urad"\nmax = 1\n',
      "matches no trial"),
     ("bad metric", SMALL + '\n[[criteria]]\nmetric = "speed"\nmax = 1\n', "metric must be one of"),
+    ("empty controllers", SMALL.replace('controllers = ["sp", "dccc"]', "controllers = []"), "controllers: empty list"),
+    ("empty seeds", SMALL.replace('controllers = ["sp", "dccc"]', 'controllers = ["sp", "dccc"]\nseeds = []'),
+     "seeds: empty list"),
 ])
 def test_a_bad_campaign_file_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys, mistake, text, message):
     src = write(tmp_path, text)

@@ -420,6 +420,9 @@ def _expand_group(g: dict, gi: int, base: dict, seen: set[str], montecarlo: dict
         raise ConfigError(f"{where}: duplicate group name {gname!r}")
     seen.add(gname)
     where = f"group {gname!r}"
+    for key in ("controllers", "seeds"):
+        if g.get(key) == []:      # (left out, the default applies; an empty list is a mistake)
+            raise ConfigError(f"{where}.{key}: empty list (leave the key out for the default)")
     controllers = _list(g.get("controllers", g.get("controller")), f"{where}.controllers")
     if not controllers:
         controllers = [base.get("controller", {}).get("kind", "dccc")]
