@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import can
 
@@ -103,18 +104,23 @@ def host(ctx: ServiceContext, node_or_core: Node | HostCore, links: dict[str, Li
                        peers=peers)
 
 
-def attachable(ctx: ServiceContext, h: ServiceHost, rebuild: bool = True) -> ServiceHost:
+def attachable(ctx: ServiceContext, h: ServiceHost, rebuild: bool = True,
+               unready: Callable[[], str | None] = lambda: None) -> ServiceHost:
     """Let a trial attached to this standing service set what the rig graph says it may
     (:func:`rig.nodes.graph.config_changes`): ``{"config": {...}, "apply": bool}`` -> ``{"ok": ...,
     "changes": [...]}`` or ``{"ok": False, "error": "..."}`` naming what it cannot change. With
     ``rebuild`` the service's node is rebuilt from the new config's design (its state starts
-    afresh, as at a trial's start)."""
+    afresh, as at a trial's start). ``unready()``: why the service cannot run a trial now (the
+    servo's latched e-stop), or None; such an answer also says ``"unready": true``."""
     from rig.core.config import ConfigError as _CE
     from rig.core.config import TrialConfig, as_dict, build
     from rig.nodes.design import design
     from rig.nodes.graph import config_changes, service_node
 
     def configure(req: dict) -> dict:
+        why = unready()
+        if why:
+            return {"ok": False, "unready": True, "error": f"{ctx.name}: {why}"}
         wanted = req.get("config")
         if not isinstance(wanted, dict):
             return {"ok": False, "error": "no config given"}

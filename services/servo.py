@@ -90,4 +90,6 @@ def build(ctx: ServiceContext) -> ServiceHost:
                                     "faults": dict(node.faults.counts), "can_rejected": dict(port.codec.rejected),
                                     "timed_out": node.timed_out, "estopped": node.estopped,
                                     "gyro_repeats": gyro.repeated, "motor_resent": drive.resent})
-    return attachable(ctx, host(ctx, c, links, clock=clock, probes=probes, peers=peers), rebuild=False)
+    return attachable(ctx, host(ctx, c, links, clock=clock, probes=probes, peers=peers), rebuild=False,
+                      unready=lambda: ("its e-stop is latched (release it deliberately: rig estop --reset)"
+                                       if node.estopped else None))

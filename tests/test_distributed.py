@@ -634,6 +634,86 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
         assert abs(ea - eb) < 0.1, f"{ax}: attached {ea:.3f} vs ad hoc {eb:.3f} dB"
 
 
+def test_a_latched_estop_refuses_attached_trials_and_one_latched_during_a_trial_aborts_it(tmp_path, capsys):
+    """A rig whose e-stop is latched runs no trial (one line naming it, exit 2) until it is released;
+    an e-stop latched while a trial runs aborts it (exit 3), the e-stop in its verdict and its log.
+    The e-stop latched mid-trial is the rig's second: every one is published, not the first only."""
+    import threading
+
+    from rig.cli.main import main
+
+    base = free_base_port()
+    rig = ["--rig", "standing", "--set", f"services.base_port={base}"]
+    rec = tmp_path / "rec"
+    trial = ["trial", "--distributed", "--attach", *rig, "--camera", "ideal", "--frames", "none", "--quiet"]
+    with standing_rig(tmp_path, base, rec):
+        assert main(["estop", *rig, "--timeout", "20"]) == 0
+        capsys.readouterr()
+        assert main([*trial, "--duration", "2", "--out", str(tmp_path / "refused.mcap")]) == 2
+        err = capsys.readouterr().err
+        assert "rig 'standing' cannot run a trial now: servo: its e-stop is latched" in err, err
+        assert err.count("rig: error:") == 1 and "Traceback" not in err and not list(rec.glob("refused*"))
+        assert main(["estop", "--reset", *rig, "--timeout", "20"]) == 0
+
+        def latch_once_recording() -> None:
+            # Once the trial records (its file in the recorder's folder), from another "terminal".
+            deadline = time.monotonic() + 600
+            while not list(rec.glob("latched*.mcap")) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            main(["estop", *rig, "--timeout", "20"])
+
+        operator = threading.Thread(target=latch_once_recording)
+        operator.start()
+        rc = main([*trial, "--duration", "60", "--out", str(tmp_path / "latched.mcap")])   # (aborted long before)
+        operator.join(60)
+        out = capsys.readouterr().out
+        assert rc == 3 and "verdict: aborted: servo.estop" in out, out
+        log = read_messages(next(rec.glob("latched*.mcap")))
+        assert any(f.code == "estop" and f.severity == m.Severity.FATAL for f in log.messages["rig/faults"])
+        main(["estop", "--reset", *rig, "--timeout", "20"])
+
+
+def test_a_recorder_killed_during_an_attached_trial_is_ridden_through_and_its_segment_closed(tmp_path, capsys):
+    """`rig up` restarts a recorder killed (SIGKILL) mid-trial; the attached trial rides through it
+    (exit 4, log not whole, the loss listed), the restarted recorder finishes the trial's second
+    segment at the trial's end (its TRIAL_STOP in it), and records nothing after."""
+    import threading
+
+    import psutil
+
+    from rig.cli.main import main
+
+    base = free_base_port()
+    rig = ["--rig", "standing", "--set", f"services.base_port={base}"]
+    rec = tmp_path / "rec"
+    with standing_rig(tmp_path, base, rec) as up:
+        def kill_recorder_once_recording() -> None:
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                files = list(rec.glob("killed*.mcap"))
+                if files and files[0].stat().st_size > 100_000:
+                    break
+                time.sleep(0.1)
+            for child in psutil.Process(up.pid).children(recursive=True):
+                if "serve recorder" in " ".join(child.cmdline()):
+                    child.kill()
+
+        operator = threading.Thread(target=kill_recorder_once_recording)
+        operator.start()
+        # Long enough for the recorder to be back (a new interpreter) well before the end.
+        rc = main(["trial", "--distributed", "--attach", *rig, "--duration", "12", "--camera", "ideal", "--frames",
+                   "none", "--quiet", "--out", str(tmp_path / "killed.mcap")])
+        operator.join(60)
+        out, err = capsys.readouterr()
+        assert rc == 4, out + err
+        assert "rode through: recorder lost at t = " in out and "Traceback" not in err
+        log = read_messages(next(rec.glob("killed.mcap")))
+        assert [p.name for p in log.segments] == ["killed.mcap", "killed.seg2.mcap"]
+        assert any(e.kind == m.EventKind.TRIAL_STOP for e in log.messages["trial/events"])
+        assert main(["status", *rig, "--timeout", "5"]) == 0
+        assert "recorder: recording" not in capsys.readouterr().out      # the segment was closed
+
+
 def test_an_attached_trial_with_no_rig_up_says_what_to_check_in_one_line(tmp_path, capsys, monkeypatch):
     """--attach to a rig that is not running: a one-line error after the wait that names the
     rig and how to start it (the wait shortened here: it is a bound, not what is under test)."""

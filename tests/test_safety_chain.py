@@ -413,3 +413,14 @@ def test_a_servo_on_standby_lets_the_controller_reacquire_so_its_tracking_comman
         return []
     cmds = cmds_of(run_controller(c, every_frame(1000 * MS), 700 * MS, servo))
     assert all(cmd.state == m.CommandState.TRACKING for t, cmd in cmds if t >= 520 * MS)
+
+
+def test_every_fatal_fault_is_published_not_only_the_first_of_its_code():
+    """A stream of rejections is thinned (the first, then each power of ten); a FATAL fault ends a
+    trial, so a rig's second e-stop is published as its first was."""
+    from rig.core import messages as m
+
+    fc = FaultCounter("servo")
+    published = [fc.record(k, "estop", "latched", m.Severity.FATAL) is not None for k in range(3)]
+    thinned = [fc.record(k, "velocity_cmd_not_finite", "rejected", m.Severity.ERROR) is not None for k in range(3)]
+    assert published == [True, True, True] and thinned == [True, False, False]

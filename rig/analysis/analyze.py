@@ -768,7 +768,13 @@ def _timing(log: LogContents) -> Timing:
 
 
 def sequence_gaps(log: LogContents) -> tuple[dict[str, int], dict[str, int]]:
-    """Missing header sequence numbers per topic and source (stride: the smallest step seen)."""
+    """Missing header sequence numbers per topic and source (stride: the smallest step seen).
+
+    The sequence numbers are taken in arrival (log) order and split into runs: one that goes back
+    to or below where its run began starts a new run (a restarted publisher counts again from 0,
+    under the same source name), and gaps are counted within each run only. One that goes back
+    less (a late or repeated message) stays in its run and fills its gap; it, like every step
+    back, is counted in ``reordered``."""
     dropped: dict[str, int] = {}
     reordered: dict[str, int] = {}
     for topic, msgs in log.messages.items():
@@ -780,20 +786,34 @@ def sequence_gaps(log: LogContents) -> tuple[dict[str, int], dict[str, int]]:
         for src, seqs in by_src.items():
             if len(seqs) < 2:
                 continue
-            raw = np.diff(np.asarray(seqs, np.int64))
-            s = np.diff(np.sort(np.asarray(seqs, np.int64)))
-            pos = s[s > 0]
+            key = f"{topic}[{src}]"
+            arr = np.asarray(seqs, np.int64)
+            raw = np.diff(arr)
+            bad = int(np.sum(raw <= 0))
+            if bad:
+                reordered[key] = bad
+            steps = [np.diff(np.unique(run)) for run in _seq_runs(arr, raw)]
+            pos = np.concatenate(steps)
+            pos = pos[pos > 0]
             if pos.size == 0:
                 continue
             stride = int(pos.min())
             missing = int(np.sum(pos // stride - 1))
-            key = f"{topic}[{src}]"
             if missing:
                 dropped[key] = missing
-            bad = int(np.sum(raw <= 0))
-            if bad:
-                reordered[key] = bad
     return dropped, reordered
+
+
+def _seq_runs(seqs: np.ndarray, steps: np.ndarray) -> list[np.ndarray]:
+    """``seqs`` (in arrival order) cut where one goes back to or below its run's first: the runs
+    of one publisher each (see :func:`sequence_gaps`)."""
+    cuts = []
+    first = seqs[0]
+    for i in np.flatnonzero(steps <= 0) + 1:   # only the steps back can start a run (few)
+        if seqs[i] <= first:
+            cuts.append(i)
+            first = seqs[i]
+    return np.split(seqs, cuts) if cuts else [seqs]
 
 
 def fault_counts(log: LogContents) -> dict[str, int]:

@@ -66,6 +66,26 @@ def parse_speed(text: str, option: str = "--speed") -> float | None:
     return speed
 
 
+def check_rig_id(value: str, option: str = "--rig") -> str:
+    """``value`` as a rig id, or one line: the rule is the config's own (``rig_id``, one Zenoh key
+    segment), applied by building a config with it, so that it lives in one place. An id that is
+    a wildcard ('*') would reach every rig's keys: another rig's servo, its e-stop."""
+    from rig.core.config import load_config
+
+    try:
+        load_config(cli={"rig_id": value}, environ={})
+    except ConfigError as exc:
+        raise ConfigError(f"{option}: {exc}") from None
+    return value
+
+
+def check_timeout(value: float, option: str = "--timeout") -> float:
+    """``value`` as a number of seconds to wait: > 0 and finite, or one line."""
+    if not (value > 0 and value != float("inf")):
+        raise ConfigError(f"{option} must be a finite number of seconds > 0, got {value:g}")
+    return value
+
+
 def add_live_options(p: argparse.ArgumentParser, when: str = "") -> None:
     """The options of the Foxglove WebSocket server (rig live, rig trial --live, rig up --live)."""
     p.add_argument("--live-host", default="127.0.0.1", metavar="ADDR",

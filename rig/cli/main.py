@@ -217,8 +217,15 @@ def _distributed_trial(args, prep, out, show) -> int:
         raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
     if out.exists():
         out.unlink()  # --force was given (checked above)
-    res = run_distributed(prep, out, attach=args.attach, zenoh_config=args.zenoh_config,
-                          log_dir=Path(args.log_dir) if args.log_dir else None, progress=show)
+    try:
+        res = run_distributed(prep, out, attach=args.attach, zenoh_config=args.zenoh_config,
+                              log_dir=Path(args.log_dir) if args.log_dir else None, progress=show)
+    except KeyboardInterrupt:
+        # run_distributed has stopped the services and finished the log (its verdict: aborted:
+        # interrupted); the verdict is the last line here too, as for every trial.
+        print("rig: trial aborted: interrupted", file=sys.stderr)
+        print("verdict: aborted: interrupted", flush=True)
+        return 130
     cfg = prep.cfg
     rec = res.recorder
     s = cfg.services

@@ -15,12 +15,16 @@ import sys
 import time
 from pathlib import Path
 
-from rig.cli.common import Bar, check_live_options, parse_speed
+from rig.cli.common import Bar, check_live_options, check_rig_id, check_timeout, parse_speed
 from rig.core.config import ConfigError, load_config, parse_set
 from rig.nodes.graph import NAMES as SERVICE_NAMES
 
 
 def _cfg(args):
+    """The config of a command on a rig, its --rig (every such command has one) checked first, in
+    one line: a wildcard or a path would reach other rigs' keys (their servo, its e-stop)."""
+    if getattr(args, "rig", None) is not None:
+        check_rig_id(args.rig)
     return load_config(args.config, parse_set(args.set or []))
 
 
@@ -163,6 +167,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     from rig.core.topics import STATUS, key, liveliness_key, service_of_token
     from rig.hosts.session import access_of, client_config, open_session
 
+    check_timeout(args.timeout)
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     conf = client_config(args.zenoh_config, cfg.services.base_port)
@@ -248,6 +253,7 @@ def cmd_estop(args: argparse.Namespace) -> int:
     from rig.core.topics import ESTOP, STATUS, key
     from rig.hosts.session import client_config, open_session
 
+    check_timeout(args.timeout)
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     want = not args.reset
@@ -292,6 +298,7 @@ def cmd_down(args: argparse.Namespace) -> int:
     import os
     import signal
 
+    check_timeout(args.timeout)
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     pidfile = _pidfile(args, rig_id)

@@ -1,8 +1,9 @@
 """Counted, logged rejections: every node counts what it refuses and reports it as a Fault.
 
 A fault is published the first time a code fires and then at each power of ten, so a stream of
-bad input is visible in the log without flooding it; :meth:`FaultCounter.summary` publishes the
-final count of every code when the node finishes.
+bad input is visible in the log without flooding it; a FATAL one (an e-stop, the limit switch)
+every time: each ends a trial, a rig's second e-stop as much as its first.
+:meth:`FaultCounter.summary` publishes the final count of every code when the node finishes.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ class FaultCounter:
     def record(self, t_ns: int, code: str, text: str, severity: m.Severity = m.Severity.WARNING) -> Out | None:
         self.counts[code] += 1
         n = self.counts[code]
-        if n == 1 or _is_power_of_ten(n):
+        if n == 1 or severity >= m.Severity.FATAL or _is_power_of_ten(n):
             return self._msg(t_ns, code, text, severity)
         return None
 

@@ -200,8 +200,9 @@ def _on_status(data: bytes, reports: dict[str, list[dict]]) -> None:
 
 
 def _reach_recorder(session: zenoh.Session, rig_id: str, sup, bound_s: float = 600.0) -> bool:
-    """Until the (restarted) recorder answers this session, as long as its process runs (the bound
-    only keeps a hung one from hanging the runner); False: it is gone."""
+    """Until the (restarted) recorder answers this session, as long as its process runs (``sup``;
+    None: a standing rig's, restarted by `rig up`'s own supervisor); the bound only keeps a hung or
+    unsupervised one from hanging the runner. False: it is gone."""
     deadline = time.monotonic() + bound_s
     while time.monotonic() < deadline:
         try:
@@ -209,7 +210,7 @@ def _reach_recorder(session: zenoh.Session, rig_id: str, sup, bound_s: float = 6
             recorder_call(session, rig_id, "info", timeout=2.0)
             return True
         except ConfigError:
-            if not sup.running("recorder"):
+            if sup is not None and not sup.running("recorder"):
                 return False
             time.sleep(0.2)
     return False
@@ -308,11 +309,13 @@ def configure_attached(session: zenoh.Session, rig_id: str, names: list[str], cf
 
     wanted = as_dict(cfg)
     for apply in (False, True):
-        refused = []
+        refused, unready = [], []
         for name in names:
             answer = service_call(session, rig_id, f"{name}/config", {"config": wanted, "apply": apply})
             if not answer.get("ok"):
-                refused.append(answer.get("error", f"{name}: no answer"))
+                (unready if answer.get("unready") else refused).append(answer.get("error", f"{name}: no answer"))
+        if unready:
+            raise ConfigError(f"rig '{rig_id}' cannot run a trial now: " + "; ".join(unready))
         if refused:
             raise ConfigError("the running rig cannot run this trial: " + "; ".join(refused)
                               + " (run it ad hoc, without --attach, or restart the rig with that config)")
@@ -462,8 +465,9 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         pub.put(data)
         seq = 1
         t_run = time.perf_counter()
-        watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9),
-                           restartable=frozenset({"recorder"}) if sup is not None else frozenset(),
+        # The recorder is restarted by its supervisor (this trial's, or a standing rig's `rig up`):
+        # its loss is ridden through, the trial's log then in segments (exit 4).
+        watch = TrialWatch(names, origin, int(cfg.duration_s * 1e9), restartable=frozenset({"recorder"}),
                            hold_limit_ns=round(run_cfg.services.hold_limit_s * 1e9))
         next_report = time.monotonic()
         while True:
@@ -493,11 +497,14 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         verdict = "completed" if watch.reason is None else "aborted"
         t_stop = min(clock.now() or watch.stop_ns, watch.stop_ns)
         recorder_gone = sup is not None and not sup.running("recorder")
-        if watch.rode and sup is not None and not recorder_gone:
+        if watch.rode and not recorder_gone:
             # A restarted recorder still starting, or not yet reached again by this session (a peer
             # that went away is reconnected to after a while): it must hear the stop event and
             # finish the trial's last segment. A query answered proves the link.
-            recorder_gone = not _reach_recorder(session, rig_id, sup)
+            recorder_gone = not _reach_recorder(session, rig_id, sup, 600.0 if sup is not None else ATTACH_WAIT_S)
+            if recorder_gone and sup is None:
+                watch.rode.append(f"the recorder of rig '{rig_id}' did not come back within {ATTACH_WAIT_S:g} s: "
+                                  "its file stays as it left it")
         for action in plan.finish():
             seq = _do_fault(action, sup, hosts, pub, seq, t_stop, origin, injected)
         _, data = _event(m.EventKind.TRIAL_STOP, seq, "trial stop" if verdict == "completed" else "trial aborted",
@@ -512,10 +519,12 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
             sup.stop(only=[n for n in names if n != "recorder"])
         else:
             time.sleep(0.3)   # in-flight frames (one frame delay) and blocks land before the file closes
-        if recorder_gone:   # killed for good: its file stays as it left it (the tools salvage it)
-            summary = {}
-        else:
-            summary = recorder_call(session, rig_id, "stop")
+        summary = {}        # killed for good: its file stays as it left it (the tools salvage it)
+        if not recorder_gone:
+            try:
+                summary = recorder_call(session, rig_id, "stop")
+            except ConfigError as exc:      # (gone since): the trial's verdict stands, its log is not whole
+                watch.rode.append(f"{exc}: its file stays as it left it")
         recording = False
     finally:
         if hosts is not None:
