@@ -714,6 +714,32 @@ def test_a_recorder_killed_during_an_attached_trial_is_ridden_through_and_its_se
         assert "recorder: recording" not in capsys.readouterr().out      # the segment was closed
 
 
+def test_an_ad_hoc_trial_says_how_to_estop_its_rig_and_that_command_aborts_it(tmp_path):
+    """A trial's own rig is on free ports: the trial prints the one `rig estop` that reaches it, and
+    that command, from another terminal, aborts the trial (exit 3, the e-stop in its verdict)."""
+    out = tmp_path / "adhoc.mcap"
+    trial = subprocess.Popen([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--duration", "60",
+                              "--camera", "ideal", "--frames", "none", "--quiet", "--out", str(out),
+                              "--log-dir", str(tmp_path / "logs")],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        command = None
+        for line in trial.stderr:          # (until the rig is live and the line is printed)
+            if "to e-stop it: " in line:
+                command = line.split("to e-stop it: ")[1].split()
+                break
+        assert command and command[:3] == ["rig", "estop", "--rig"], command
+        estop = subprocess.run([sys.executable, "-m", "rig.cli", *command[1:], "--timeout", "20"],
+                               capture_output=True, text=True, timeout=600)
+        assert estop.returncode == 0 and "latched (confirmed by the servo)" in estop.stdout, estop.stderr
+        stdout, _ = trial.communicate(timeout=600)
+    finally:
+        if trial.poll() is None:
+            trial.kill()
+            trial.wait()
+    assert trial.returncode == 3 and "verdict: aborted: servo.estop" in stdout, stdout
+
+
 def test_an_attached_trial_with_no_rig_up_says_what_to_check_in_one_line(tmp_path, capsys, monkeypatch):
     """--attach to a rig that is not running: a one-line error after the wait that names the
     rig and how to start it (the wait shortened here: it is a bound, not what is under test)."""

@@ -217,9 +217,13 @@ def _distributed_trial(args, prep, out, show) -> int:
         raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
     if out.exists():
         out.unlink()  # --force was given (checked above)
+    def on_rig(rig_id: str, base_port: int) -> None:
+        print(f"rig: this trial runs on a rig of its own, '{rig_id}'; to e-stop it: rig estop --rig {rig_id} "
+              f"--set services.base_port={base_port}", file=sys.stderr, flush=True)
+
     try:
         res = run_distributed(prep, out, attach=args.attach, zenoh_config=args.zenoh_config,
-                              log_dir=Path(args.log_dir) if args.log_dir else None, progress=show)
+                              log_dir=Path(args.log_dir) if args.log_dir else None, progress=show, on_rig=on_rig)
     except KeyboardInterrupt:
         # run_distributed has stopped the services and finished the log (its verdict: aborted:
         # interrupted); the verdict is the last line here too, as for every trial.

@@ -358,14 +358,16 @@ def ad_hoc_rig(cfg, own_ports: bool = True):
 
 def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_config: str | None = None,
                     log_dir: Path | None = None, progress: Callable[[float, float], None] | None = None,
-                    during: Callable[[float, object], None] | None = None) -> DistributedResult:
+                    during: Callable[[float, object], None] | None = None,
+                    on_rig: Callable[[str, int], None] | None = None) -> DistributedResult:
     """Run ``prep`` across the services: start them (their own rig, unless ``attach``) or use
     running ones, record, run the trial's duration on the rig's clock, and say how it ended.
 
     A service that loses its liveliness token or gives up ends the trial: the rig goes safe on its
     own rules, the log gets a TRIAL_STOP with the verdict ``aborted`` and the reason, and the
     result says so (``rig trial`` exits 3). ``during(t, supervisor)`` is called every 0.1 s (tests
-    use it to inject service faults)."""
+    use it to inject service faults). ``on_rig(rig_id, base_port)`` is called once the services of
+    a trial's own loopback rig are live (what an operator needs to reach it: ``rig estop``)."""
     from rig.hosts.supervisor import Supervisor
 
     cfg = prep.cfg
@@ -426,6 +428,8 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         wait_live(session, rig_id, names, timeout=600.0 if sup is not None else ATTACH_WAIT_S, sup=sup,
                   hint="" if sup is not None else f" (attaching to rig '{rig_id}': is it up? `rig up` starts it, "
                                                   f"`rig status --rig {rig_id}` lists what is live)")
+        if on_rig is not None and not attach and zenoh_config is None:
+            on_rig(rig_id, run_cfg.services.base_port)
         lost: list[str] = []
         transport.watch(lambda service, alive: None if alive else lost.append(service))
         fatal: list = []
