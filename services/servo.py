@@ -72,6 +72,7 @@ def build(ctx: ServiceContext) -> ServiceHost:
     peers = service_peers(ctx)
     if exact:
         barrier = CommandBarrier(round(1e9 / cfg.controller.rate_hz), peers)
+        barrier.resync_with(clock)      # stopped past the lease: commands in flight then are gone
         c = core(node, barrier, trigger=LINK_GYRO.name, urgent=(ESTOP.name,),
                  time_of=counter_instant(clock, round(1e9 / cfg.servo.rate_hz)),
                  release={VELOCITY_CMD.name: lambda msg: msg.header.stamp_ns})

@@ -564,29 +564,33 @@ class RigUp:
 
 
 @contextmanager
-def standing_rig(tmp_path: Path, base: int, out_dir: Path, *sets: str):
-    """``rig up`` of the rig "standing" (ideal camera, ``sets`` as --set KEY=VALUE, its recorder
-    writing to ``out_dir``), every service live before the body runs; a rig the body left running
-    is taken down (``rig down``, then killed)."""
+def standing_rig(tmp_path: Path, base: int, out_dir: Path, *sets: str, rig: str = "standing",
+                 services: list[str] = STANDING, camera: str | None = "ideal"):
+    """``rig up`` of the rig ``rig`` (the ``camera`` backend, ``sets`` as --set KEY=VALUE, its
+    recorder writing to ``out_dir``), every one of ``services`` live before the body runs; a rig
+    the body left running is taken down (``rig down``, then killed: its services get SIGTERM with
+    it, PR_SET_PDEATHSIG)."""
     from rig.cli.main import main
 
-    extra = [a for kv in ("bench.camera.backend=ideal", *sets) for a in ("--set", kv)]
-    up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", "--rig", "standing", "--set",
+    extra = [a for kv in ((f"bench.camera.backend={camera}",) if camera else ()) + sets for a in ("--set", kv)]
+    up = subprocess.Popen([sys.executable, "-m", "rig.cli", "up", "--rig", rig, "--set",
                            f"services.base_port={base}", *extra, "--out-dir", str(out_dir), "--log-dir",
                            str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         session = open_session(client_config(None, base))
         try:
-            wait_live(session, "standing", STANDING, 600.0, sup=RigUp(up))
+            wait_live(session, rig, services, 600.0, sup=RigUp(up))
         finally:
             session.close()
         yield up
     finally:
-        if up.poll() is None:
-            main(["down", "--rig", "standing", "--log-dir", str(tmp_path / "up"), "--timeout", "60"])
-        if up.poll() is None:
-            up.kill()
-        up.wait()
+        try:
+            if up.poll() is None:
+                main(["down", "--rig", rig, "--log-dir", str(tmp_path / "up"), "--timeout", "60"])
+        finally:
+            if up.poll() is None:
+                up.kill()
+            up.wait()
 
 
 def test_a_trial_beside_rig_up_meets_nothing_of_it_and_rig_down_stops_the_rig(tmp_path):

@@ -471,7 +471,16 @@ class FollowedClock:
     lookahead, plus the wall time since the tick came, at most ``max_ahead_ns`` (so a stalled
     bench stops everybody's time a few ms later). It never goes backwards; None until the first
     tick. A tick that jumps (backwards, or more than ``max_jump_ns`` ahead, within one bench
-    epoch) is rejected and counted; a new epoch (a restarted bench) is a new time base."""
+    epoch) is rejected and counted; a new epoch (a restarted bench) is a new time base.
+
+    A jump ahead that the ticks' own sequence numbers explain is no jump: this follower missed
+    the ticks in between (its process was stopped past Zenoh's lease, its links closed and came
+    back, while the rest of the rig ran on without it), and it takes the bench's time up again
+    (counted in ``resyncs``). Rejecting it would reject every later tick as well (each is as far
+    from the last one accepted), and the follower would never step again while its peers, seeing
+    it alive, wait for it: a rig wedged for good. Explained means at most ``max_jump_ns`` per
+    tick sent since the last one accepted (a tick the bench sent moves its time by far less); the
+    frames announced before the gap are forgotten (what was on its way then went with the links)."""
 
     def __init__(self, max_ahead_ns: int = 2_500_000, lookahead_ns: int | None = None, wall=time.time_ns,
                  max_jump_ns: int = 1_000_000_000) -> None:
@@ -485,6 +494,8 @@ class FollowedClock:
         self.ticks = 0
         self.rejected = 0
         self.restarts = 0
+        self.resyncs = 0
+        self._seq: int | None = None                # the sequence number of the tick last accepted
         self.paused_ns = 0
         self.horizon_ns: int | None = None
         self._history = _PauseHistory()
@@ -494,19 +505,25 @@ class FollowedClock:
         self.setpoints: tuple[int, int] | None = None
 
     def on_tick(self, bench_ns: int, paused_ns: int, next_frame: tuple[int, int] | None = None,
-                epoch: int = 0, horizon_ns: int = 0, setpoints_until: int | None = None) -> bool:
+                epoch: int = 0, horizon_ns: int = 0, setpoints_until: int | None = None,
+                seq: int | None = None) -> bool:
         """From the clock subscription (the transport's thread); False: a jump, rejected.
         ``setpoints_until``: the newest target setpoint instant the bench holds (-1: none), if the
-        tick says."""
+        tick says; ``seq``: the tick's sequence number (the bench counts every tick it sends)."""
         with self._lock:
             if self._epoch is not None and epoch != self._epoch:
                 self.restarts += 1             # a new bench: its own time base
                 self._tick, self._last, self.frames_due = None, 0, {}
                 self._history = _PauseHistory()
             elif self._tick is not None and not (0 <= bench_ns - self._tick[0] <= self.max_jump_ns):
-                self.rejected += 1
-                return False
+                if not self._missed_ticks_explain(bench_ns, seq):
+                    self.rejected += 1
+                    return False
+                self.resyncs += 1              # ticks missed (cut off): the bench's time taken up again
+                self.frames_due = {}
             self._epoch = epoch
+            if seq is not None:
+                self._seq = seq
             self._tick = (bench_ns, self.wall())
             if setpoints_until is not None:
                 self.setpoints = (setpoints_until, self._tick[1])
@@ -520,6 +537,14 @@ class FollowedClock:
                 if len(self.frames_due) > 64:     # nobody consumes them (no barrier): stay bounded
                     del self.frames_due[min(self.frames_due)]
             return True
+
+    def _missed_ticks_explain(self, bench_ns: int, seq: int | None) -> bool:
+        """Whether a tick more than ``max_jump_ns`` ahead of the last one accepted comes after
+        ticks this follower missed, enough of them to carry the bench's time that far."""
+        if seq is None or self._seq is None or bench_ns < self._tick[0]:
+            return False
+        gap = seq - self._seq
+        return gap > 1 and bench_ns - self._tick[0] <= gap * self.max_jump_ns
 
     def tick_time(self) -> int | None:
         """The newest bench time known (no lookahead, no extrapolation)."""
@@ -558,7 +583,8 @@ class FollowedClock:
 
     def status(self) -> dict:
         return {"clock": "bench", "clock_ticks": self.ticks,
-                "clock_ticks_rejected": self.rejected, "clock_restarts": self.restarts}
+                "clock_ticks_rejected": self.rejected, "clock_restarts": self.restarts,
+                "clock_resyncs": self.resyncs}
 
     # -- as a follower host's Timebase -------------------------------------------------------
     def attach(self, transport, wake, on_bad) -> None:
@@ -594,7 +620,8 @@ def tick_handler(clock: FollowedClock, on_bad=None, wake: threading.Event | None
             return
         clock.on_tick(tick.header.stamp_ns, tick.paused_ns,
                       (tick.next_frame_seq, tick.next_frame_ns) if tick.next_frame_ns else None,
-                      tick.epoch, tick.horizon_ns, tick.setpoints_until_ns if tick.setpoints_known else None)
+                      tick.epoch, tick.horizon_ns, tick.setpoints_until_ns if tick.setpoints_known else None,
+                      tick.header.seq)
         if wake is not None:
             wake.set()
     return on_tick
@@ -608,7 +635,18 @@ class _Barrier:
     It waits as long as the sender is alive; once the sender's liveliness token is gone
     (``peers``, ``peer``) it lets the node step without it (counted in ``ran_without``): the
     node's own rules then make it safe. Subclasses say what is awaited (:meth:`_awaited`) and
-    note what came (:meth:`on_input`, every input the host decoded)."""
+    note what came (:meth:`on_input`, every input the host decoded, calling :meth:`_flowing` for
+    the awaited stream's messages).
+
+    A rejoin: the sender was lost and is back, or this service's own clock took the bench's time
+    up again after missing ticks (``resync_with``: it was stopped past Zenoh's lease and its links
+    closed). What was on its way over a link that closed is gone for good, and a live sender is
+    never asked for it again: waiting for it would wedge the rig for good (the sender alive, so
+    never given up on). So after a rejoin nothing is waited for until the awaited stream flows
+    again (its first message since: it came over the link as it is now, and what follows it
+    comes the same way, reliably and in order), counted in ``rejoins`` / ``rejoin_steps``.
+    No wall-clock timeout is involved: the rejoin is a fact (a loss, missed ticks), and the wait
+    resumes on the stream's own next message."""
 
     name = "input"
 
@@ -619,6 +657,31 @@ class _Barrier:
         self.waits = 0
         self.wait_ns = 0
         self.ran_without = 0
+        self._resyncs_of = None                   # this service's own clock (its resyncs)
+        self._marks = self._rejoin_marks()
+        self._rejoining = False
+        self.rejoins = 0
+        self.rejoin_steps = 0
+
+    def resync_with(self, clock) -> None:
+        """Also a rejoin when ``clock`` (a :class:`FollowedClock`) resynchronises after missed ticks."""
+        self._resyncs_of = clock
+        self._marks = self._rejoin_marks()
+
+    def _rejoin_marks(self) -> tuple[int, int]:
+        losses = self.peers.lost[self.peer] if self.peers is not None and self.peer is not None else 0
+        return losses, getattr(self._resyncs_of, "resyncs", 0)
+
+    def _check_rejoin(self) -> None:
+        marks = self._rejoin_marks()
+        if marks != self._marks and (self.peers is None or self.peer is None or self.peers.alive(self.peer)):
+            self._marks = marks
+            self._rejoining = True
+            self.rejoins += 1
+
+    def _flowing(self) -> None:
+        """A message of the awaited stream came: after a rejoin, waiting resumes."""
+        self._rejoining = False
 
     def _awaited(self, t_ns: int):
         raise NotImplementedError
@@ -633,6 +696,11 @@ class _Barrier:
         return self.peers is not None and self.peer is not None and not self.peers.awaited(self.peer)
 
     def may_step(self, t_ns: int, wall_ns: int) -> bool:
+        self._check_rejoin()
+        if self._rejoining:
+            self.rejoin_steps += 1
+            self._end_wait(wall_ns)
+            return True
         if self._awaited(t_ns) is None:
             self._end_wait(wall_ns)
             return True
@@ -652,7 +720,8 @@ class _Barrier:
 
     def status(self) -> dict:
         n = self.name
-        return {f"{n}_waits": self.waits, f"{n}_wait_ms": self.wait_ns / 1e6, f"{n}_ran_without": self.ran_without}
+        return {f"{n}_waits": self.waits, f"{n}_wait_ms": self.wait_ns / 1e6, f"{n}_ran_without": self.ran_without,
+                f"{n}_rejoins": self.rejoins, f"{n}_rejoin_steps": self.rejoin_steps}
 
 
 class FrameBarrier(_Barrier):
@@ -667,10 +736,13 @@ class FrameBarrier(_Barrier):
         super().__init__(peers, peer)
         self.clock = clock
         self._seen = -1
+        self.resync_with(clock)
 
     def on_input(self, topic: str, msg) -> None:
-        if topic == "camera/boresight" and msg.frame_seq > self._seen:
-            self._seen = msg.frame_seq
+        if topic == "camera/boresight":
+            self._flowing()
+            if msg.frame_seq > self._seen:
+                self._seen = msg.frame_seq
 
     def _awaited(self, t_ns: int):
         horizon = self.clock.horizon_ns
@@ -700,6 +772,7 @@ class CommandBarrier(_Barrier):
 
     def on_input(self, topic: str, msg) -> None:
         if topic == "controller/velocity_cmd":
+            self._flowing()
             stamp = msg.header.stamp_ns
             if self._first is None:
                 self._first = stamp
