@@ -490,7 +490,7 @@ def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
         time.sleep(0.2)
     sup.children["recorder"].proc.send_signal(signal.SIGTERM)
     assert sup.children["recorder"].proc.wait(15) == 0
-    sup.children["recorder"].restarts = sup.max_restarts
+    sup.children["recorder"].retired = True
     log = read_messages(Path(started["file"]))
     assert not log.truncated and log.warning is None
     assert log.count("servo/motor") > 10 and log.count("bench/truth") > 10

@@ -2,8 +2,8 @@
 
 ``rig up`` and ``rig trial --distributed`` use it: each service is ``python -m rig.cli serve
 NAME ...`` in its own process (its own interpreter, GIL and Zenoh session), restarted with a
-back-off if it dies (at most ``max_restarts`` times), stopped with SIGTERM (SIGKILL after a
-timeout) on Ctrl-C or when the run ends.
+back-off if it dies (at most ``max_restarts`` times in a row: one that ran ``stable_s`` before it
+died starts afresh), stopped with SIGTERM (SIGKILL after a timeout) on Ctrl-C or when the run ends.
 """
 
 from __future__ import annotations
@@ -35,9 +35,10 @@ class Child:
     name: str
     argv: list[str]
     proc: subprocess.Popen | None = None
-    restarts: int = 0
+    restarts: int = 0            # since it last ran for ``Supervisor.stable_s``
     started: float = 0.0
     log: IO | None = None
+    retired: bool = False        # killed on purpose: not restarted
 
 
 @dataclass
@@ -49,6 +50,9 @@ class Supervisor:
     out_dir: Path | None = None
     log_dir: Path | None = None
     max_restarts: int = 3
+    # A service that ran this long before it died starts its restart budget afresh (a standing rig
+    # up for days is not given up on for three crashes a day apart; one crashing at once is).
+    stable_s: float = 60.0
     children: dict[str, Child] = field(default_factory=dict)
     echo: bool = True
     # what a service's command line starts with (``ip netns exec NS`` for a host of its own)
@@ -93,6 +97,8 @@ class Supervisor:
             rc = child.proc.poll() if child.proc else None
             if rc is None:
                 continue
+            if child.restarts and time.monotonic() - child.started >= self.stable_s:
+                child.restarts = 0      # (it had run long: this is a new failure, not the same one)
             if self._gave_up(child, rc):
                 failed.append(child.name)
                 continue
@@ -149,7 +155,7 @@ class Supervisor:
     def _gave_up(self, child: Child, rc: int) -> bool:
         """A child that exited with ``rc`` is not restarted: 0, it stopped on purpose; 2, its
         configuration is wrong (restarting cannot help); or it has had its restarts."""
-        return rc in (0, 2) or child.restarts >= self.max_restarts
+        return rc in (0, 2) or child.retired or child.restarts >= self.max_restarts
 
     def kill(self, name: str, sig: int = signal.SIGKILL, restart: bool = False) -> None:
         """Send ``sig`` to service ``name`` (fault injection: kill, stop/continue); a deliberately
@@ -158,4 +164,4 @@ class Supervisor:
         if p and p.poll() is None:
             p.send_signal(sig)
         if not restart:
-            self.children[name].restarts = self.max_restarts
+            self.children[name].retired = True
