@@ -73,6 +73,12 @@ def test_setting_one_waveform_parameter_keeps_the_others(tmp_path):
 def test_naming_another_waveform_starts_from_its_own_parameters():
     wf = load_config(cli={"waveform": {"name": "chirp", "params": {"f0": "1"}}}, environ={}).waveform
     assert wf.name == "chirp" and dict(wf.params) == {"f0": "1"}
+    # Named alone (a file's [waveform] name = "manoeuvre", RIG_WAVEFORM_NAME): none of the sine's.
+    assert dict(load_config(cli={"waveform": {"name": "manoeuvre"}}, environ={}).waveform.params) == {}
+    from rig.nodes.design import design
+
+    with pytest.raises(ConfigError, match="manoeuvre: missing required parameter"):   # (not "unknown freq")
+        design(load_config(environ={"RIG_WAVEFORM_NAME": "manoeuvre"}))
     # The same waveform named again (any case): its parameters still merge.
     wf = load_config(cli={"waveform": {"name": "Sine", "params": {"freq": "3"}}}, environ={}).waveform
     assert dict(wf.params) == {"amplitude": "1mrad", "freq": "3"}

@@ -94,3 +94,34 @@ def test_resim_refuses_a_log_without_a_trial_config_and_an_existing_output(recor
     assert err.startswith("rig: error:") and "no trial config" in err
     assert main(["resim", str(recorded), "--controller", "sp", "-o", str(recorded)]) == 2
     assert "must differ" in capsys.readouterr().err
+
+
+def test_resim_to_another_waveform_takes_that_waveforms_parameters_only(recorded, tmp_path, capsys):
+    new = tmp_path / "chirp.mcap"
+    assert main(["resim", str(recorded), "--set", "waveform.name=chirp", "--set", "waveform.params.amplitude=1mrad",
+                 "--set", "waveform.params.f0=0.5", "--set", "waveform.params.f1=2", "--set",
+                 "waveform.params.duration=2", "-o", str(new)]) == 0
+    assert config(new)["waveform"] == {"name": "chirp", "params": {"amplitude": "1mrad", "f0": 0.5, "f1": 2,
+                                                                    "duration": 2}}
+
+
+def test_resim_of_another_frequency_names_both(recorded, tmp_path, capsys):
+    assert main(["resim", str(recorded), "--set", "waveform.params.freq=2", "-o", str(tmp_path / "f2.mcap")]) == 0
+    rows = [ln.split() for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("x ")]
+    assert rows[0][1] == "1->2", rows          # x went from 1 Hz to 2 Hz (y stays at its 2 Hz)
+
+
+def test_resim_whose_new_run_aborts_ends_with_its_verdict_and_exit_3(tmp_path, capsys):
+    orig = tmp_path / "orig.mcap"
+    cfg = trial_cfg(duration_s=3.5, settle_s=0.5, bench={"camera": {"backend": "ideal"}}, log={"frames": "none"},
+                    faults=[{"kind": "can_loss", "at": 0.5, "link": "drive"}])
+    run_trial(prepare(cfg), orig)
+    assert main(["resim", str(orig), "-o", str(tmp_path / "again.mcap")]) == 3
+    assert capsys.readouterr().out.splitlines()[-1].startswith("verdict: aborted: bench.drive_cut")
+
+
+def test_resim_of_a_damaged_log_says_its_figures_are_from_what_it_holds(recorded, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(recorded.read_bytes()[:60_000])
+    assert main(["resim", str(cut), "-o", str(tmp_path / "new.mcap")]) == 0
+    assert "warning: the original log: " in capsys.readouterr().out

@@ -189,7 +189,9 @@ def cmd_resim(args: argparse.Namespace) -> int:
     except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
         raise ConfigError(f"the resim stopped: {exc}") from None
     print(resim.format_closed_loop(rep))
-    return 0
+    from rig.runners.verdict import EXIT_ABORTED
+
+    return EXIT_ABORTED if rep.verdict is not None and rep.verdict.aborted else 0
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -265,7 +267,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     "with the controller replaced and any --set overrides, writing a new MCAP. --open-loop: feed "
                     "the recorded boresight errors and model outputs to a fresh Kalman predictor (with --set "
                     "controller.kalman.* overrides) and compare its predictions with the recorded rhat and the "
-                    "true target.")
+                    "true target.",
+        epilog="Exit status: 0 done (closed loop: the new run completed); 2 a user mistake (nothing run); 3 the "
+               "new run aborted (its verdict is the last line).")
     p.add_argument("file", metavar="FILE.mcap", help="recorded trial")
     p.add_argument("--controller", metavar="KIND", choices=CONTROLLERS, help=f"one of {', '.join(CONTROLLERS)}")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (dotted key); repeatable")

@@ -383,7 +383,7 @@ def merge(base: dict, over: Mapping) -> dict:
     parameter, keep the others), unless ``over`` names another waveform: then only its own count."""
     out = dict(base)
     if "name" in over and "params" in out and not _same_name(over["name"], out.get("name")):
-        del out["params"]                  # another waveform's parameters are not this one's
+        out["params"] = {}                 # another waveform's parameters are not this one's
     for k, v in over.items():
         if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
             out[k] = merge(dict(out[k]), v)

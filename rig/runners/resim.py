@@ -25,18 +25,10 @@ import numpy as np
 
 from rig.analysis.analyze import TrialAnalysis, analyze_path
 from rig.core import messages as m
-from rig.core.config import ConfigError, TrialConfig, load_config, parse_set
+from rig.core.config import ConfigError, TrialConfig, load_config, merge, parse_set
 from rig.core.topics import BORESIGHT, TELEMETRY, TRUTH
 from rig.logs.mcap import read_messages
 from rig.signals.metrics import concat_blocks
-
-
-def _deep_merge(base: dict, over: dict) -> dict:
-    # Unlike config.merge, waveform params merge too: --set waveform.params.freq=2 keeps the amplitude.
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def recorded_config(path: str | Path, overrides: list[str] | None = None, controller: str | None = None) -> TrialConfig:
@@ -54,8 +46,10 @@ def recorded_config(path: str | Path, overrides: list[str] | None = None, contro
         raise ConfigError(f"{path}: the trial config in the log's metadata is damaged (not a JSON object)")
     over = parse_set(overrides or [])
     if controller:
-        over = _deep_merge(over, {"controller": {"kind": controller}})
-    return load_config(cli=_deep_merge(data, over), environ={})
+        over = merge(over, {"controller": {"kind": controller}})
+    # (config's layering: a waveform parameter set keeps the others; another waveform named starts
+    # from its own parameters)
+    return load_config(cli=merge(data, over), environ={})
 
 
 @dataclass
@@ -67,6 +61,7 @@ class ClosedLoopReport:
     new: TrialAnalysis
     wall_s: float
     warnings: tuple[str, ...] = ()
+    verdict: object = None               # the new run's (rig.runners.verdict.Verdict)
 
 
 def closed_loop(path: str | Path, out: str | Path, controller: str | None = None,
@@ -76,8 +71,10 @@ def closed_loop(path: str | Path, out: str | Path, controller: str | None = None
     cfg = recorded_config(path, overrides, controller)
     prep = prepare(cfg)
     res = run_trial(prep, out)
-    return ClosedLoopReport(Path(path), Path(out), cfg, analyze_path(path), analyze_path(out), res.wall_s,
-                            prep.warnings)
+    original = analyze_path(path)          # (a damaged log's figures are from what it holds: said so)
+    return ClosedLoopReport(Path(path), Path(out), cfg, original, analyze_path(out), res.wall_s,
+                            tuple(prep.warnings) + tuple(f"the original log: {w}" for w in original.warnings),
+                            res.verdict)
 
 
 def format_closed_loop(rep: ClosedLoopReport) -> str:
@@ -92,10 +89,13 @@ def format_closed_loop(rep: ClosedLoopReport) -> str:
             continue
         pts = list(zip(a.points, b.points)) or [(None, None)]
         for i, (pa, pb) in enumerate(pts):
-            f = f"{pa.freq_hz:6g}" if pa else "     -"
+            f = ("     -" if not pa else f"{pa.freq_hz:6g}" if pa.freq_hz == pb.freq_hz
+                 else f"{pa.freq_hz:g}->{pb.freq_hz:g}")     # (the stimulus changed: both said)
             etf = f"{pa.db:8.2f} -> {pb.db:8.2f}" if pa and pb else f"{'-':>8}    {'-':>8}"
             rms = f"{a.rms * 1e6:10.3f} -> {b.rms * 1e6:10.3f}" if i == 0 else ""
             lines.append(f"  {ax if i == 0 else ' ':4}  {f}  {etf}   {rms}")
+    if rep.verdict is not None:
+        lines.append(rep.verdict.line())     # the new run's, as `rig trial` ends
     return "\n".join(lines)
 
 
