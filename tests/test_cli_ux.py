@@ -388,3 +388,10 @@ def test_analyze_of_an_empty_log_prints_no_empty_table(tmp_path):
     empty.write_bytes(b"")
     r = rig("analyze", str(empty))
     assert r.returncode == 1 and r.stdout.strip() == "" and "nothing readable in this log" in r.stderr
+
+
+def test_campaign_help_names_every_built_in_campaign():
+    from rig.campaigns.campaign import builtin_campaigns
+
+    text = " ".join(rig("campaign", "--help").stdout.split())
+    assert [name for name in builtin_campaigns() if f"{name} (" not in text] == []

@@ -1,6 +1,6 @@
 """CLI commands for campaigns, analysis, reports and re-simulation.
 
-    rig campaign FILE|NAME [-o DIR]     run a campaign (built-in: paper, montecarlo, example, faults) on a Dask cluster
+    rig campaign FILE|NAME [-o DIR]     run a campaign (a file, or a built-in: see its --help) on a Dask cluster
     rig analyze FILE...|DIR [--json]    analyse trial logs (ETF, errors, prediction, timing, drops)
     rig report DIR [-o OUT]             figures and a self-contained HTML page for a campaign dir
     rig resim FILE --controller KIND    re-run a logged trial with another controller (or --open-loop)
@@ -216,9 +216,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     "campaign file or option.",
         epilog="Built-in campaigns: paper (Section VI of the DCCC paper), montecarlo (200 draws of the delay), "
                "example (every key, commented), faults (every in-process fault kind: what the rig did, peak "
-               "error, recovery, verdict; the table is written to DIR/faults.md).")
+               "error, recovery, verdict; the table is written to DIR/faults.md), beyond (the blend controller "
+               "against SP and DCCC, docs/beyond.md), service-faults (every service stopped, killed and "
+               "restarted: needs --distributed).")
     p.add_argument("file", metavar="FILE",
-                   help="campaign TOML file, or the name of a built-in campaign (paper, montecarlo, example, faults)")
+                   help="campaign TOML file, or the name of a built-in campaign (below)")
     p.add_argument("-o", "--out", metavar="DIR", help="output directory (default campaign-<name>/); with "
                    "--scheduler it must be shared storage at the same path on every worker")
     p.add_argument("--workers", type=int, metavar="N", help="worker processes of the local Dask cluster "
