@@ -125,3 +125,10 @@ def test_resim_of_a_damaged_log_says_its_figures_are_from_what_it_holds(recorded
     cut.write_bytes(recorded.read_bytes()[:60_000])
     assert main(["resim", str(cut), "-o", str(tmp_path / "new.mcap")]) == 0
     assert "warning: the original log: " in capsys.readouterr().out
+
+
+def test_open_loop_replay_of_a_log_that_ends_before_settling_has_nothing_to_compare(recorded, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(recorded.read_bytes()[:60_000])
+    assert main(["resim", str(cut), "--open-loop"]) == 1
+    assert "no tick after the settling time to compare" in capsys.readouterr().err

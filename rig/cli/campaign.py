@@ -174,6 +174,9 @@ def cmd_resim(args: argparse.Namespace) -> int:
     if args.open_loop:
         rep = resim.open_loop(src, args.set or [])
         print(resim.format_open_loop(rep))
+        if not any(a.n for a in rep.axes.values()):     # (a log that ends before the trial settled)
+            print(f"rig: error: {src}: no tick after the settling time to compare", file=sys.stderr)
+            return 1
         return 0
     if not args.out:
         raise ConfigError("resim needs -o NEW.mcap (or --open-loop)")
@@ -270,8 +273,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     "the recorded boresight errors and model outputs to a fresh Kalman predictor (with --set "
                     "controller.kalman.* overrides) and compare its predictions with the recorded rhat and the "
                     "true target.",
-        epilog="Exit status: 0 done (closed loop: the new run completed); 2 a user mistake (nothing run); 3 the "
-               "new run aborted (its verdict is the last line).")
+        epilog="Exit status: 0 done (closed loop: the new run completed); 1 (--open-loop) nothing to compare (a "
+               "log that ends before the trial settled); 2 a user mistake (nothing run); 3 the new run aborted (its "
+               "verdict is the last line).")
     p.add_argument("file", metavar="FILE.mcap", help="recorded trial")
     p.add_argument("--controller", metavar="KIND", choices=CONTROLLERS, help=f"one of {', '.join(CONTROLLERS)}")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (dotted key); repeatable")
