@@ -55,6 +55,55 @@ def dashboard_address(text: str | None) -> str | None:
     return f"{host or '127.0.0.1'}:{port}"
 
 
+def check_scheduler(address: str) -> None:
+    """A Dask scheduler answers at ``address``, or a one-line ConfigError, within about
+    CONNECT_TIMEOUT_S + 1 s.
+
+    ``Client(address, timeout=...)`` bounds the TCP connect only: Dask's handshake read after it
+    has no timeout (a server that accepts and says nothing hangs it for ever), and a server that
+    sends other bytes is read as Dask frames (a garbage frame length: a MemoryError or a
+    ValueError of numpy's). So the handshake and an ``identity`` call are tried first, bounded
+    as a whole, on a connection of their own."""
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    from distributed.comm import connect
+    from distributed.comm.core import CommClosedError
+
+    timeout = CONNECT_TIMEOUT_S
+
+    async def identity() -> dict:
+        comm = await connect(address, timeout=timeout)   # (the TCP connect, then the handshake)
+        try:
+            await comm.write({"op": "identity", "n_workers": 0, "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    async def bounded() -> dict:
+        return await asyncio.wait_for(identity(), timeout + 1)
+
+    try:        # (its own thread: an event loop may run in this one)
+        with ThreadPoolExecutor(1, thread_name_prefix="rig-dask-probe") as pool:
+            answer = pool.submit(asyncio.run, bounded()).result()
+    except asyncio.TimeoutError:     # (connect's own timeout is an OSError, 1 s earlier)
+        raise ConfigError(f"no Dask scheduler at {address} (a server there accepted the connection but did not "
+                          f"answer Dask's handshake within {timeout:g} s)") from None
+    except CommClosedError:
+        raise ConfigError(f"no Dask scheduler at {address} (a server there closed the connection during Dask's "
+                          "handshake)") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - whatever Dask makes of another protocol's bytes
+        raise ConfigError(f"no Dask scheduler at {address} (a server there answered, but not in Dask's "
+                          "protocol)") from None
+    kind = answer.get("type") if isinstance(answer, dict) else None
+    if kind != "Scheduler":
+        what = f"a Dask {kind}" if isinstance(kind, str) else "a server"
+        raise ConfigError(f"no Dask scheduler at {address} ({what} answered there, not a scheduler: give the "
+                          "scheduler's address, e.g. tcp://HOST:8786)")
+
+
 # Everything a trial imports, the lazy imports too: scipy.signal (the designs' discretisation) and
 # filterpy (the Kalman filter) are imported when first used, ~1 s of CPU in each worker otherwise.
 WARM_MODULES = ("distributed", "rig.campaigns.tasks", "rig.campaigns.worker_setup", "rig.runners.trial",
@@ -99,6 +148,7 @@ class Cluster:
         self.local = None
         try:
             if spec.scheduler:
+                check_scheduler(spec.scheduler)     # bounded: a silent or non-Dask server is an error, not a hang
                 try:    # bounded: a scheduler that is not there is an error, not a hang
                     self.client = Client(spec.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
                 except (OSError, TimeoutError) as exc:

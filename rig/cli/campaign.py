@@ -60,14 +60,21 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         raise ConfigError(f"--junit {junit}: a directory (give a file name, e.g. {junit / 'junit.xml'})")
     if junit is not None:
         writable_later(junit, "--junit")   # before any trial runs, as -o is
-    out = writable_dir(Path(args.out or f"campaign-{campaign.name}"))     # the last check: it makes the folder
+    out = Path(args.out or f"campaign-{campaign.name}")
+    made = not out.exists()
+    writable_dir(out)     # the last check: it makes the folder
 
     def bar(total_cost: float, n: int):
         return _TrialsBar(total_cost, n)
 
-    result = run_campaign(campaign, out, workers=args.workers, force=args.force,
-                          progress=None if args.quiet else bar, log=say, distributed=args.distributed,
-                          scheduler=scheduler, dashboard=dashboard)
+    try:
+        result = run_campaign(campaign, out, workers=args.workers, force=args.force,
+                              progress=None if args.quiet else bar, log=say, distributed=args.distributed,
+                              scheduler=scheduler, dashboard=dashboard)
+    except ConfigError:
+        if made and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()           # (no cluster to run on: the folder this run made stays nothing's)
+        raise
     print_summary(result)
     if junit is not None:
         from rig.campaigns.junit import write_junit

@@ -293,7 +293,11 @@ def cmd_design(args: argparse.Namespace) -> int:
         print(f"  warning: {w}")
     print("  " + d.velocity_loop.summary())
     loop = lifted_loop(cfg, gains=g)
-    print(f"  sampled loop: spectral radius {loop.spectral_radius:.4f} ({'stable' if loop.stable else 'UNSTABLE'})")
+    rho = loop.spectral_radius      # a normal number, never 120 digits (4 decimals near 1, as before)
+    print(f"  sampled loop: spectral radius {format(rho, '.4f' if rho < 10 else '.4g')} ({'stable' if loop.stable else 'UNSTABLE'})")
+    if not loop.stable:     # an unstable loop has no steady state: no ETF to print
+        print("  no ETF: the sampled loop is unstable (`rig trial` refuses these gains)")
+        return 1
     e = loop.etf(freqs)
     print("  f [Hz]   |E/R| [dB]   phase [deg]")
     for fi, ei in zip(freqs, e):
@@ -392,7 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_trial)
     p = sub.add_parser("design", help="print gains, velocity-loop margins and the analytic ETF of a config",
                        description="Resolve the controller gains (Section V auto-tune), design C_v for the servo "
-                                   "rate and compute the exact ETF of the sampled-data loop.")
+                                   "rate and compute the exact ETF of the sampled-data loop.",
+                       epilog="exit status: 0 designed (the sampled loop is stable, its ETF printed); 1 the sampled "
+                              "loop is unstable (the design figures and the spectral radius are printed, no ETF: "
+                              "`rig trial` refuses these gains); 2 a user mistake.")
     _add_trial_options(p)
     p.add_argument("--freqs-out", default="0.1,0.2,0.5,1,2,5,10", metavar="LIST",
                    help="frequencies to print (default 0.1,0.2,0.5,1,2,5,10)")

@@ -357,6 +357,53 @@ def _refuse_a_second_rig(pidfile: Path, rig_id: str, base_port: int, zenoh_confi
                           "another program): give this one --set services.base_port=PORT")
 
 
+def _log_topics(path: str) -> list[str]:
+    """The replayable topics of the log (no leading slash, no derived plot channels): from its
+    summary, or (a damaged log without one) from the records it still holds."""
+    from rig.core.topics import WIRE
+    from rig.logs.mcap import DERIVED_PREFIX
+
+    names: set[str] = set()
+    try:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 - any damage: the streaming scan below
+        summary = None
+    if summary is not None:
+        names = {ch.topic.lstrip("/") for ch in summary.channels.values()}
+    else:
+        from rig.logs.salvage import ScanReport, log_records
+
+        names = {rec[0] for kind, rec in log_records(path, ScanReport()) if kind == "message"}
+    return sorted(t for t in names if t in WIRE and not t.startswith(DERIVED_PREFIX))
+
+
+def _replay_topics(path: str, text: str) -> set[str]:
+    """``--topics``: names as the log's channels (``/camera/boresight``, as `rig info` and Foxglove
+    show them) or as keys (``camera/boresight``); one the log does not hold is a user mistake."""
+    asked = [t for t in (t.strip().strip("/") for t in text.split(",")) if t]
+    if not asked:
+        raise ConfigError(f"--topics {text!r}: no topic named (e.g. --topics camera/boresight)")
+    have = _log_topics(path)
+    unknown = [t for t in asked if t not in have]
+    if unknown:
+        raise ConfigError(f"--topics: {', '.join(repr(t) for t in unknown)} not in {path} (its topics: "
+                          f"{', '.join(have) or 'none'})")
+    return set(asked)
+
+
+def _any_service_live(session, rig_id: str, timeout: float = 1.0) -> bool:
+    """Whether a service of the rig holds its liveliness token (as `rig status` lists them)."""
+    from rig.core.topics import liveliness_key
+
+    try:
+        return any(r.ok for r in session.liveliness().get(liveliness_key(rig_id), timeout=timeout))
+    except Exception:  # noqa: BLE001 - a warning only: never fail the replay for it
+        return True
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from rig.hosts.replay import check_log, replay
     from rig.hosts.session import client_config, open_session
@@ -365,10 +412,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     rig_id = args.rig or cfg.rig_id
     speed = parse_speed(args.speed)
-    topics = set(args.topics.split(",")) if args.topics else None
+    topics = _replay_topics(args.file, args.topics) if args.topics is not None else None
     session = open_session(client_config(args.zenoh_config, cfg.services.base_port))
     try:
         time.sleep(0.5)   # let the links to the live services come up before the first put
+        if not _any_service_live(session, rig_id):
+            print(f"rig: warning: no service of rig {rig_id!r} is live (`rig status`): nothing may receive the "
+                  "replay", file=sys.stderr)
         bar = None if args.quiet else Bar(0, "msg", "replayed")
         show = None if bar is None else (lambda n, total: bar.to(n, total=total))
         try:
@@ -432,7 +482,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE.mcap")
     _common(p)
     p.add_argument("--speed", default="1", metavar="N|max", help="1 = real time (default), 10 = ten times, max")
-    p.add_argument("--topics", metavar="LIST", help="only these topics (comma-separated, e.g. camera/boresight)")
+    p.add_argument("--topics", metavar="LIST", help="only these topics (comma-separated, e.g. camera/boresight or /camera/boresight, as "
+                        "`rig info` names them); a topic the log does not hold is an error")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_replay)
 
