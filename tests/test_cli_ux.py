@@ -395,3 +395,11 @@ def test_campaign_help_names_every_built_in_campaign():
 
     text = " ".join(rig("campaign", "--help").stdout.split())
     assert [name for name in builtin_campaigns() if f"{name} (" not in text] == []
+
+
+@pytest.mark.parametrize("given,needs", [(["--live-wait"], "--live"), (["--live-port", "9999"], "--live"),
+                                         (["--live-speed", "4"], "--live"), (["--attach"], "--distributed"),
+                                         (["--log-dir", "logs"], "--distributed"), (["--rig", "lab"], "--attach")])
+def test_a_trial_option_given_without_the_one_it_needs_is_one_line_not_ignored(given, needs, tmp_path):
+    r = rig("trial", "--no-log", "--duration", "1", "--camera", "ideal", *given, cwd=tmp_path)
+    assert r.returncode == 2 and f"has no effect without {needs}" in one_error_line(r.stderr)

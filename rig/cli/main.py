@@ -111,9 +111,25 @@ def _fmt(x: float | None, scale: float = 1.0, spec: str = "9.3f") -> str:
     return format(x * scale, spec)
 
 
+# Options that mean something only with another: (option, the one it needs).
+_NEEDS = (("live_wait", "live"), ("live_speed", "live"), ("live_host", "live"), ("live_port", "live"),
+          ("live_crop", "live"), ("attach", "distributed"), ("zenoh_config", "distributed"),
+          ("log_dir", "distributed"), ("rig", "attach"))
+
+
+def _check_needs(args: argparse.Namespace) -> None:
+    """An option given without the one it needs would be ignored in silence: one line instead."""
+    parser = args.trial_parser
+    for dest, needs in _NEEDS:
+        if getattr(args, dest) != parser.get_default(dest) and not getattr(args, needs):
+            option, other = (f"--{d.replace('_', '-')}" for d in (dest, needs))
+            raise ConfigError(f"{option} has no effect without {other}")
+
+
 def cmd_trial(args: argparse.Namespace) -> int:
     from rig.core.faultplan import misplaced
 
+    _check_needs(args)
     cfg = _load_trial_config(args)
     why = misplaced(cfg.faults, args.distributed)
     if why:
@@ -393,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --live: run at N times real time (default 1, so that it can be watched) or 'max'")
     p.add_argument("--live-wait", action="store_true",
                    help="with --live: start the trial only when a viewer has subscribed")
+    p.set_defaults(trial_parser=p)      # (its defaults: an option given without the one it needs)
     p.set_defaults(func=cmd_trial)
     p = sub.add_parser("design", help="print gains, velocity-loop margins and the analytic ETF of a config",
                        description="Resolve the controller gains (Section V auto-tune), design C_v for the servo "
