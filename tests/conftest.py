@@ -17,8 +17,8 @@ import zenoh
 
 from rig.core.config import load_config
 
-ZENOH_FILES = {"test_can_zenoh_bus.py", "test_distributed.py", "test_live.py", "test_lockstep_config.py", "test_service_freeze.py",
-               "test_zenoh_acl.py"}
+ZENOH_FILES = {"test_can_zenoh_bus.py", "test_distributed.py", "test_live.py", "test_lockstep_config.py",
+               "test_operator_cli.py", "test_service_freeze.py", "test_zenoh_acl.py"}
 
 _sessions: list = []
 _real_open = zenoh.open

@@ -117,15 +117,10 @@ def log(tmp_path_factory):
     return out
 
 
-def _free_base_port() -> str:
-    # A rig of its own on loopback (no services: nothing live), away from any other test's rig.
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return str(s.getsockname()[1] // 100 * 100 % 50000 + 10000)
-
-
 def test_replay_takes_the_topic_as_rig_info_names_it_and_warns_when_no_service_is_live(log):
-    port = _free_base_port()
+    from rig.hosts.session import free_port_plan
+
+    port = free_port_plan()     # a rig of its own on loopback, with no service: nothing live
     slash = rig("replay", str(log), "--topics", "/camera/boresight", "--speed", "max", "--rig", "r3x",
                 "--set", f"services.base_port={port}")
     plain = rig("replay", str(log), "--topics", "camera/boresight", "--speed", "max", "--rig", "r3x",
