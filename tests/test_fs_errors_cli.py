@@ -83,7 +83,7 @@ def test_a_campaign_on_a_full_disk_names_the_folder_and_leaves_no_probe_file(tmp
         out = d / "c"
         err = one_line_error(rig("campaign", src, "-o", out, "--workers", "1", "--dashboard", "off", "--quiet"))
         assert str(out) in err and "No space left on device" in err
-        assert not list(out.glob(".rig-probe-*")) and not list(out.iterdir())
+        assert not out.exists()            # no probe file, and the folder this run made is gone
 
 
 def test_schema_on_a_full_disk_names_the_file_and_leaves_no_partial_one(tmp_path):
