@@ -5,7 +5,8 @@ its metadata (trial config, provenance), plus one pass over the small topics for
 integrity figures: dropped messages (header sequence gaps per topic and source), faults (final
 count per source and code) and whether the TRIAL_STOP event is there. The verdict is the one the
 TRIAL_STOP event states (in-process and distributed trials both put it there); a log without one
-says it is unknown. A damaged file (no summary, truncated) is described as far as it reads, with a one-line warning; nothing here raises on one.
+says it is unknown. A damaged file (no summary, truncated) is described as far as it reads, with a
+one-line warning; nothing here raises on one.
 """
 
 from __future__ import annotations

@@ -482,7 +482,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE.mcap")
     _common(p)
     p.add_argument("--speed", default="1", metavar="N|max", help="1 = real time (default), 10 = ten times, max")
-    p.add_argument("--topics", metavar="LIST", help="only these topics (comma-separated, e.g. camera/boresight or /camera/boresight, as "
+    p.add_argument("--topics", metavar="LIST",
+                   help="only these topics (comma-separated, e.g. camera/boresight or /camera/boresight, as "
                         "`rig info` names them); a topic the log does not hold is an error")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_replay)
