@@ -64,7 +64,7 @@ def log_info(path: str | Path) -> LogInfo:
     """Describe the log at ``path`` (raises OSError only if it cannot be opened at all)."""
     path = Path(path)
     info = LogInfo(path, path.stat().st_size)
-    summary = _summary(path)
+    summary = log_summary(path)
     log = read_messages(path, topics=None if summary is None else _small_topics(summary), derived=True)
     info.metadata = log.metadata
     info.warning = log.warning
@@ -94,7 +94,8 @@ def log_info(path: str | Path) -> LogInfo:
     return info
 
 
-def _summary(path: Path):
+def log_summary(path: str | Path):
+    """The MCAP summary section of ``path`` (channels, statistics), or None for a damaged file."""
     from mcap.reader import make_reader
 
     try:

@@ -363,14 +363,9 @@ def _log_topics(path: str) -> list[str]:
     from rig.core.topics import WIRE
     from rig.logs.mcap import DERIVED_PREFIX
 
-    names: set[str] = set()
-    try:
-        from mcap.reader import make_reader
+    from rig.analysis.info import log_summary
 
-        with open(path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
-    except Exception:  # noqa: BLE001 - any damage: the streaming scan below
-        summary = None
+    summary = log_summary(path)
     if summary is not None:
         names = {ch.topic.lstrip("/") for ch in summary.channels.values()}
     else:
