@@ -37,6 +37,14 @@ zenoh.open = _tracked_open   # every session the tests (or the code under test) 
 resource_tracker.ensure_running()
 
 
+def one_error_line(err: str) -> str:
+    """The one line ``rig: error: ...`` a user mistake gives on stderr (no traceback): the line."""
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err
+    assert len(lines) == 1 and lines[0].startswith("rig: error: "), err
+    return lines[0]
+
+
 def trial_cfg(**over):
     """A TrialConfig from nested overrides (``controller={"kind": "sp"}`` ...), env ignored."""
     return load_config(cli=over, environ={})

@@ -11,6 +11,7 @@ import textwrap
 import pytest
 
 from rig.cli.main import main
+from tests.conftest import one_error_line
 
 TINY = """
 [campaign]
@@ -39,13 +40,6 @@ def run(argv, capsys):
     code = main([*map(str, argv)])
     out = capsys.readouterr()
     return code, out.out, out.err
-
-
-def one_error_line(err: str) -> str:
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert "Traceback" not in err
-    assert len(lines) == 1 and lines[0].startswith("rig: error: "), err
-    return lines[0]
 
 
 def index(out_dir):

@@ -15,6 +15,7 @@ import time
 import pytest
 
 from rig.cli.main import main
+from tests.conftest import one_error_line
 
 CAMPAIGN = """
 [campaign]
@@ -34,13 +35,6 @@ waveforms = [{name = "sine", amplitude = "1mrad", freq = 1, duration_s = 1.0}]
 
 def rig(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rig.cli", *argv], capture_output=True, text=True, timeout=timeout)
-
-
-def one_error_line(err: str) -> str:
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert "Traceback" not in err
-    assert len(lines) == 1 and lines[0].startswith("rig: error: "), err
-    return lines[0]
 
 
 # ----------------------------------------------------------------------------- --scheduler at a non-Dask server

@@ -17,6 +17,7 @@ import pytest
 
 from rig.cli.main import main
 from rig.core import messages as m
+from tests.conftest import one_error_line
 
 ROOT = Path(__file__).resolve().parents[1]
 F_SETPIPE_SZ = 1031        # Linux fcntl: set a pipe's capacity
@@ -35,13 +36,6 @@ def chirp_log(tmp_path_factory):
     assert main(["trial", "--waveform", "chirp", "--f0", "0.5", "--f1", "5", "--amplitude", "1mrad", "--camera", "ideal", "--frames", "none",
                  "--duration", "4", "--out", str(out), "--quiet"]) == 0
     return out
-
-
-def one_error_line(err: str) -> str:
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert "Traceback" not in err
-    assert len(lines) == 1 and lines[0].startswith("rig: error: "), err
-    return lines[0]
 
 
 # ----------------------------------------------------------------------------- rig design

@@ -19,7 +19,7 @@ from rig.core.config import to_toml
 from rig.hosts.distributed import wait_live
 from rig.hosts.session import client_config, open_session
 from rig.hosts.supervisor import Supervisor
-from tests.test_cli_ux import one_error_line
+from tests.conftest import one_error_line
 from tests.test_distributed import free_base_port, rig_cfg, statuses
 
 RIG_RULE = "rig_id must be one Zenoh key segment"
