@@ -2,7 +2,7 @@
 wall time goes, and how the result compares with the in-process trial.
 
     python bench/bench_distributed.py [--duration 10] [--camera synthetic|ideal] [--lockstep loop|servo|off]
-                                      [--frame-crop N]
+                                      [--frame-crop N] [--loop-cpus auto|off|CPUS]
 
 Runs the default six-service trial (separate processes, Zenoh on loopback, the velocity loop
 closed at 1 kHz over the CAN-over-Zenoh bus) with `rig trial --distributed`'s own runner, and
@@ -15,7 +15,8 @@ prints from the services' last status and the recorded MCAP:
   frames bench -> camera, boresight camera -> controller, commands controller -> servo;
 * where the wall time goes: each service's CPU during the trial (its start-up left out), the
   machine's (how much the VM's host stole), and how long the bench's clock held for the servo's
-  answers, for the target's setpoints, and through its own process's stalls;
+  answers, for the target's setpoints, and through its own process's stalls; which CPUs the
+  bench and the servo ran on (``services.loop_cpus``, rig/hosts/affinity.py);
 * messages lost, and RMS / ETF against the in-process trial of the same configuration.
 """
 
@@ -48,10 +49,12 @@ def main() -> None:
     ap.add_argument("--lockstep", default="loop", choices=LOCKSTEPS)
     ap.add_argument("--frame-crop", type=int, default=None, metavar="N",
                     help="log.frame_crop (default: the config's, 64; 0: every frame logged whole)")
+    ap.add_argument("--loop-cpus", default="auto", metavar="auto|off|CPUS",
+                    help="services.loop_cpus: where the bench and the servo run (default auto: one CPU)")
     args = ap.parse_args()
     log = {} if args.frame_crop is None else {"frame_crop": args.frame_crop}
     cfg = load_config(cli={"duration_s": args.duration, "bench": {"camera": {"backend": args.camera}},
-                           "services": {"lockstep": args.lockstep}, "log": log,
+                           "services": {"lockstep": args.lockstep, "loop_cpus": args.loop_cpus}, "log": log,
                            "waveform": {"name": "sine", "params": {"amplitude": "1mrad", "freq": args.freq}}},
                       environ={})
     cfg = distributed_defaults(cfg, quiet=True)
@@ -90,6 +93,9 @@ def main() -> None:
           f"{share['system']:.0f} % system, {share['idle']:.0f} % idle, "
           f"{share.get('steal', 0):.0f} % stolen by the VM's host")
     bench = last.get("bench", (None, {}))[1]
+    print(f"CPUs the lockstep's pair ran on (services.loop_cpus = {args.loop_cpus}): "
+          + ", ".join(f"{k} {','.join(map(str, last[k][1].get('cpus') or ['?']))}" for k in ("bench", "servo")
+                      if k in last))
     if "servo_hold_ms" in bench:
         print(f"bench clock held {bench['servo_hold_ms'] / 1e3:.1f} s for the servo's answers, "
               f"{bench.get('target_hold_ms', 0) / 1e3:.1f} s for the target's setpoints; its own process "

@@ -98,12 +98,15 @@ def exact_cfg(base: int):
 def exact_runs(tmp_path_factory):
     """The same seeded trial twice: on the machine as it is, then with both cores kept busy by
     three other processes and the servo, the controller, the camera and the bench each stopped
-    (SIGSTOP, what a VM stall does) for 0.5 s of wall time mid-trial."""
+    (SIGSTOP, what a VM stall does) for 0.5 s of wall time mid-trial, and the bench and the servo
+    left where the scheduler puts them (``services.loop_cpus = "off"``: the first run pins them
+    to one CPU)."""
     d = tmp_path_factory.mktemp("exact")
     first = run_distributed(prepare(exact_cfg(free_base_port())), d / "a.mcap", log_dir=d / "logs-a")
     # One after the other (while a service is stopped, the rig's time waits for it).
     stops = [("servo", 1.0), ("controller", 1.8), ("camera", 2.6), ("bench", 3.2)]
-    cfg = dataclasses.replace(exact_cfg(free_base_port()), faults=parse_faults(
+    cfg = exact_cfg(free_base_port())
+    cfg = dataclasses.replace(cfg, services=dataclasses.replace(cfg.services, loop_cpus="off"), faults=parse_faults(
         [f"stop@{at}s:0.5s,service={name}" for name, at in stops]))
     with busy_cores():
         second = run_distributed(prepare(cfg), d / "b.mcap", log_dir=d / "logs-b")
@@ -152,6 +155,20 @@ def test_distributed_trial_logs_frames_and_telemetry_from_every_service(exact_ru
     assert not [f.code for f in log.messages.get("rig/faults", [])], [f.code for f in log.messages["rig/faults"]]
     meta = log.metadata["distributed"]
     assert meta["lockstep"] == "loop" and meta["rig_id"] == first.rig_id
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="pinning the lockstep's pair needs Linux and two CPUs")
+def test_the_lockstep_pair_runs_on_one_cpu_by_default_and_where_the_scheduler_puts_it_when_told(exact_runs):
+    first, second, _ = exact_runs
+    def cpus(res) -> dict[str, list[int]]:
+        return {st.service: json.loads(st.json)["cpus"] for st in read_messages(res.out).messages["rig/status"]
+                if st.state == "running"}
+    mine = sorted(os.sched_getaffinity(0))
+    pinned, free = cpus(first), cpus(second)
+    assert pinned["bench"] == pinned["servo"] == [mine[-1]], pinned
+    assert all(pinned[s] == mine for s in ("target", "camera", "controller", "recorder")), pinned
+    assert all(c == mine for c in free.values()), free
 
 
 # ----------------------------------------------------------------------------- losing a service

@@ -41,6 +41,7 @@ def _rig_cfg(args, quiet: bool):
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from rig.hosts.affinity import format_cpus, pin
     from rig.hosts.sdnotify import Notifier
     from rig.hosts.session import open_session, service_config
     from services import ServiceContext, build_host
@@ -49,6 +50,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
                         format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     cfg = _rig_cfg(args, quiet=True)
     rig_id = args.rig or cfg.rig_id
+    # Before the session opens: its threads inherit the CPUs (the lockstep's pair on one CPU).
+    cpus = pin(cfg.services, args.name)
+    if cpus is not None:
+        logging.getLogger("rig").info("%s on CPU %s (services.loop_cpus = %s)", args.name, format_cpus(cpus),
+                                      cfg.services.loop_cpus)
     session = open_session(service_config(args.name, args.zenoh_config, cfg.services.base_port))
     try:
         ctx = ServiceContext(args.name, cfg, rig_id, session, args.zenoh_config, Notifier(),

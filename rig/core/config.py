@@ -282,6 +282,13 @@ class ServicesConfig:
     # is alive ends aborted, naming what the bench waits for: a liveness bound, never a timing
     # rule (the world waits for a slow peer as long as this; a lost one is a loss at once).
     hold_limit_s: float = 120.0
+    # Where the lockstep's two ends, the bench and the servo, run (rig serve; Linux CPU affinity,
+    # rig/hosts/affinity.py): they answer each other every servo period, so they run one at a
+    # time and a hop between CPUs only adds a cross-CPU wake-up. "auto": on the bench's clock
+    # with a lockstep, both on the last CPU the service may use (nothing pinned on the wall clock
+    # or on one CPU); "off": where the scheduler puts them; or CPUs as taskset -c takes them
+    # ("3", "2,3", "0-1").
+    loop_cpus: str = "auto"
 
     @property
     def exact(self) -> bool:
@@ -518,6 +525,23 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
     return value
 
 
+def parse_cpu_list(text: str, what: str = "CPU list") -> frozenset[int]:
+    """CPUs as ``taskset -c`` and systemd's ``CPUAffinity=`` write them: ``"3"``, ``"0,2"``,
+    ``"0-3,6"``. A ConfigError names ``what`` for anything else."""
+    cpus: set[int] = set()
+    try:
+        for part in str(text).split(","):
+            lo, sep, hi = part.strip().partition("-")
+            first, last = int(lo), int(hi) if sep else int(lo)
+            if not 0 <= first <= last:
+                raise ValueError
+            cpus.update(range(first, last + 1))
+    except ValueError:
+        raise ConfigError(f"{what} must be 'auto', 'off' or CPUs as taskset -c takes them (e.g. 3, 0,2 or "
+                          f"0-3), got {text!r}") from None
+    return frozenset(cpus)
+
+
 def _positive(obj: Any, where: str, *names: str, allow_zero: bool = False) -> None:
     for n in names:
         v = getattr(obj, n)
@@ -615,6 +639,8 @@ def _validate(obj: Any, where: str) -> None:
         if obj.base_port + PORT_PLAN_SPAN - 1 > 65535:
             raise ConfigError(f"{where}base_port must be at most {65536 - PORT_PLAN_SPAN} (the rig's ports are "
                               f"base_port .. base_port + {PORT_PLAN_SPAN - 1}), got {obj.base_port}")
+        if obj.loop_cpus not in ("auto", "off"):
+            parse_cpu_list(obj.loop_cpus, f"{where}loop_cpus")
         if obj.target_lead_s is not None and obj.target_lead_s * obj.target_can_rate_hz > 100:
             raise ConfigError(f"{where}target_lead_s ({obj.target_lead_s:g} s) must stay under 100 setpoint slots "
                               f"(the slot counter wraps at 256): at most {100 / obj.target_can_rate_hz:g} s")

@@ -54,6 +54,7 @@ from rig.core.topics import (
     liveliness_key,
     service_of_token,
 )
+from rig.hosts.affinity import current_cpus
 from rig.hosts.core import Every, HostCore, WakeGrid
 
 log = logging.getLogger("rig.host")
@@ -415,6 +416,7 @@ class ServiceHost:
                 hops[topic] = lat
         extra["hops_us"] = {t: list(st.p50_p99(q)) for t, q in hops.items() if q}
         extra["cpu_s"] = time.process_time()
+        extra["cpus"] = current_cpus()
         extra["undecodable_by_key"] = dict(st.undecodable)
         extra["overruns"] = (self.grid.overruns if self.grid else 0) + getattr(self.core.plan, "overruns", 0)
         extra["time_rebased"] = getattr(self.core.plan, "rebased", 0)   # a new time base (restarted bench)
