@@ -153,3 +153,18 @@ def test_report_of_a_folder_of_unreadable_logs_only_is_one_line_and_non_zero(tmp
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap at all")
     code, _, err = run(["report", tmp_path, "-o", tmp_path / "rep", "--workers", "1"], capsys)
     assert code == 2 and "junk.mcap" in one_error_line(err)
+
+
+
+@pytest.mark.parametrize(("name", "flags", "marked"), [
+    ("service-faults", [], "(runs with --distributed)"),
+    ("faults", ["--distributed"], "(runs without --distributed)")])
+def test_list_shows_a_campaign_meant_for_the_other_mode_marking_the_trials_it_would_refuse(name, flags, marked,
+                                                                                         tmp_path, capsys):
+    assert main(["campaign", name, "--list", *flags]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].endswith("criteria") and int(out[-1].split()[0]) == len(out) - 1
+    assert any(line.endswith(marked) for line in out[:-1])
+    # Running it so is still refused in one line, naming the mode it needs.
+    assert main(["campaign", name, *flags, "-o", str(tmp_path / "c")]) == 2
+    assert marked.strip("()").replace("runs ", "run the campaign ") in one_error_line(capsys.readouterr().err)

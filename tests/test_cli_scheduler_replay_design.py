@@ -125,6 +125,20 @@ def test_replay_takes_the_topic_as_rig_info_names_it_and_warns_when_no_service_i
     assert "rig: warning: no service of rig 'r3x' is live" in slash.stderr and "Traceback" not in slash.stderr
 
 
+def test_replay_of_a_damaged_log_replays_what_is_readable_and_counts_what_it_read(log, tmp_path):
+    from rig.hosts.session import free_port_plan
+
+    cut = tmp_path / "cut.mcap"
+    data = log.read_bytes()
+    cut.write_bytes(data[:len(data) * 3 // 5])      # a log whose end is lost (a full disk, a kill)
+    r = rig("replay", str(cut), "--speed", "max", "--rig", "r3d", "--set", f"services.base_port={free_port_plan()}")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    sent = int(r.stdout.split()[1])
+    warning = next(ln for ln in r.stderr.splitlines() if "damaged log" in ln)
+    read = int(warning.rsplit("(", 1)[1].split()[0])     # (every topic: the plot channels, not replayed, too)
+    assert read >= sent > 0 and warning.endswith(f"({read} messages read)"), (r.stdout, warning)
+
+
 @pytest.mark.parametrize("topics", ["nosuch", "/camera/boresight,nosuch"])
 def test_replay_refuses_a_topic_the_log_does_not_hold_naming_it_and_the_logs_topics(log, topics):
     r = rig("replay", str(log), "--topics", topics, "--speed", "max")

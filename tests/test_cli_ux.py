@@ -83,6 +83,23 @@ def test_replay_with_a_speed_that_is_no_number_is_one_line_and_exit_2(chirp_log)
     assert "--speed" in one_error_line(r.stderr) and "'fast'" in r.stderr
 
 
+@pytest.mark.parametrize(("text", "speed"), [("max", None), ("0", None), ("0.0", None), ("0x", None), ("1", 1.0),
+                                             ("10x", 10.0), (" 2.5 ", 2.5)])
+def test_a_replay_speed_of_zero_in_any_spelling_means_as_fast_as_it_goes(text, speed):
+    from rig.cli.common import parse_speed
+
+    assert parse_speed(text) == speed
+
+
+@pytest.mark.parametrize("text", ["-1", "inf", "nan", "", "x"])
+def test_a_replay_speed_below_zero_or_not_finite_is_refused(text):
+    from rig.cli.common import parse_speed
+    from rig.core.config import ConfigError
+
+    with pytest.raises(ConfigError, match="--speed must be a number > 0"):
+        parse_speed(text)
+
+
 def test_replay_of_a_missing_file_is_one_line_and_exit_2(tmp_path):
     r = rig("replay", str(tmp_path / "nope.mcap"))
     assert r.returncode == 2 and "no such file" in one_error_line(r.stderr).lower()

@@ -304,18 +304,20 @@ def resolve_source(name_or_path: str) -> Path:
     raise ConfigError(f"campaign file not found: {name_or_path} (built-in campaigns: {names})")
 
 
-def load_campaign(name_or_path: str, distributed: bool = False) -> Campaign:
+def load_campaign(name_or_path: str, distributed: bool = False, placed: bool = True) -> Campaign:
     """Parse, expand and validate a campaign; any mistake raises ConfigError (one line).
 
     ``distributed``: the trials are for the live services, with the distributed defaults
-    (:func:`rig.distributed.distributed_defaults`) applied to each trial's config."""
+    (:func:`rig.distributed.distributed_defaults`) applied to each trial's config. ``placed``:
+    a trial whose faults need the other mode (a process's faults in-process, a node's on the
+    live services) is refused; False (a listing) takes it as it is."""
     path = resolve_source(name_or_path)
     text = read_text_file(path, "campaign")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"campaign {path}: {exc}") from None
-    return build_campaign(data, str(path), text, distributed)
+    return build_campaign(data, str(path), text, distributed, placed)
 
 
 def _unknown(where: str, data: dict, valid: tuple[str, ...]) -> None:
@@ -353,7 +355,8 @@ def _fragment(x: Any, where: str, top: bool = True) -> dict:
     return out
 
 
-def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distributed: bool = False) -> Campaign:
+def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distributed: bool = False,
+                   placed: bool = True) -> Campaign:
     _unknown("campaign file", data, ("campaign", "base", "group", "criteria", "faults"))
     head = _table(data.get("campaign", {}), "[campaign]")
     _unknown("[campaign]", head, ("name", "description"))
@@ -373,7 +376,7 @@ def build_campaign(data: dict, source: str = "<campaign>", text: str = "", distr
     for gi, g in enumerate(groups):
         trials += _expand_group(_table(g, f"group[{gi}]"), gi, base, seen_groups, montecarlo, scenarios)
     _assign_ids(trials)
-    _validate_trials(trials, distributed)
+    _validate_trials(trials, distributed, placed)
     criteria = _parse_criteria(data.get("criteria"))
     for c in criteria:
         if not any(c.matches(t) for t in trials):
@@ -575,7 +578,7 @@ def _assign_ids(trials: list[TrialSpec]) -> None:
 _VERDICTS: dict[str, str | None] = {}
 
 
-def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None:
+def _validate_trials(trials: list[TrialSpec], distributed: bool = False, placed: bool = True) -> None:
     """Build every config and waveform; check gains and stability once per loop configuration."""
     from rig.core.faultplan import misplaced
     from rig.runners.trial import prepare
@@ -590,7 +593,7 @@ def _validate_trials(trials: list[TrialSpec], distributed: bool = False) -> None
         except WaveformError as exc:
             raise ConfigError(f"trial {t.id}: waveform: {exc}") from None
         why = misplaced(cfg.faults, distributed)
-        if why:
+        if why and placed:
             raise ConfigError(f"trial {t.id}: {why}: run the campaign "
                               + ("without --distributed" if distributed else "with --distributed"))
         t.cfg = cfg

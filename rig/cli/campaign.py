@@ -32,14 +32,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         scheduler_address,
     )
 
-    campaign = load_campaign(args.file, distributed=args.distributed)
     if args.list:
-        for t in campaign.trials:
-            extra = " (expected refused)" if t.expect == "refused" else ""
-            print(f"{t.id}  {t.cfg.duration_s:g} s{extra}")
-        print(f"{len(campaign.trials)} trials, {sum(t.cfg.duration_s for t in campaign.trials):g} s simulated, "
-              f"{len(campaign.criteria)} criteria")
-        return 0
+        return _list(load_campaign(args.file, distributed=args.distributed, placed=False), args.distributed)
+    campaign = load_campaign(args.file, distributed=args.distributed)
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
     if args.scheduler and args.workers is not None:
@@ -104,6 +99,22 @@ class _TrialsBar:
 
     def close(self) -> None:
         self.bar.close()
+
+
+def _list(campaign, distributed: bool) -> int:
+    """``--list``: the trials, each one whose faults need the other mode (``--distributed`` or
+    not) marked, rather than the listing refused as the run would be."""
+    from rig.core.faultplan import misplaced
+
+    other = "without --distributed" if distributed else "with --distributed"
+    for t in campaign.trials:
+        extra = " (expected refused)" if t.expect == "refused" else ""
+        if misplaced(t.cfg.faults, distributed):
+            extra += f" (runs {other})"
+        print(f"{t.id}  {t.cfg.duration_s:g} s{extra}")
+    print(f"{len(campaign.trials)} trials, {sum(t.cfg.duration_s for t in campaign.trials):g} s simulated, "
+          f"{len(campaign.criteria)} criteria")
+    return 0
 
 
 def _log_paths(items: list[str]) -> list[Path]:

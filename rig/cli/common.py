@@ -53,16 +53,20 @@ def simulated_progress(total_s: float):
 
 
 def parse_speed(text: str, option: str = "--speed") -> float | None:
-    """``1``, ``10``, ``10x`` -> times real time; ``max`` or ``0`` -> None (as fast as possible)."""
+    """``1``, ``10``, ``10x`` -> times real time; ``max`` or zero (``0``, ``0.0``) -> None (as
+    fast as possible)."""
     t = text.strip().lower()
-    if t in ("max", "0"):
+    if t == "max":
         return None
+    why = f"{option} must be a number > 0 (times real time), or 'max' or 0 (as fast as it goes), got {text!r}"
     try:
         speed = float(t.rstrip("x"))
     except ValueError:
-        raise ConfigError(f"{option} must be a number > 0 (times real time) or 'max', got {text!r}") from None
+        raise ConfigError(why) from None
+    if speed == 0:
+        return None
     if not speed > 0 or speed == float("inf"):
-        raise ConfigError(f"{option} must be a number > 0 (times real time) or 'max', got {text!r}")
+        raise ConfigError(why)
     return speed
 
 

@@ -482,7 +482,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                                    "rig/<rig-id>/<topic>, in log-time order, at 1x, Nx or as fast as possible.")
     p.add_argument("file", metavar="FILE.mcap")
     _common(p)
-    p.add_argument("--speed", default="1", metavar="N|max", help="1 = real time (default), 10 = ten times, max")
+    p.add_argument("--speed", default="1", metavar="N|max", help="1 = real time (default), 10 = ten times, max (or 0) = as fast as it goes")
     p.add_argument("--topics", metavar="LIST",
                    help="only these topics (comma-separated, e.g. camera/boresight or /camera/boresight, as "
                         "`rig info` names them); a topic the log does not hold is an error")

@@ -485,8 +485,8 @@ def _read_messages(path: Path, topics) -> LogContents:
         previous = {"last_ns": report.last_ns, "streams": streams}
     out.truncated = bool(out.losses) or any(n for n in notes)
     if notes:
-        read = sum(map(len, out.messages.values()))
-        out.warning = f"{path}: damaged log: " + "; ".join(notes) + f" ({read} messages read)"
+        # Every message readable in the files, whichever topics this reader decoded.
+        out.warning = f"{path}: damaged log: " + "; ".join(notes) + f" ({out.on_disk} messages read)"
     return out
 
 
