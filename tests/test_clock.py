@@ -46,6 +46,21 @@ def test_bench_clock_holds_while_a_gate_is_closed_and_counts_the_hold_against_it
     assert c.status()["frame_hold_ms"] == 2.0 and c.status()["servo_hold_ms"] == 0.0
 
 
+def test_bench_clock_says_how_long_its_time_has_stood_still_and_which_gate_holds_it():
+    frame = rc.AnswerGate("frame")
+    c = rc.BenchClock(step_ns=1 * MS, gates=(frame,))
+    c.advance(0)
+    c.advance(1 * MS)
+    assert (c.status()["time_held_s"], c.status()["held_by"]) == (0.0, None)
+    frame.sent(1 * MS)
+    for wall in (2, 500, 2500):
+        assert c.advance(wall * MS) == 1 * MS
+    assert (c.status()["time_held_s"], c.status()["held_by"]) == (2.499, "frame")
+    frame.answered()
+    assert c.advance(2501 * MS) == 2 * MS
+    assert (c.status()["time_held_s"], c.status()["held_by"]) == (0.0, None)
+
+
 def test_an_alive_servo_is_waited_for_however_long_and_a_lost_one_not_at_all():
     peers = rc.Peers()
     peers.on_change("servo", True)
@@ -227,3 +242,19 @@ def test_a_peer_lost_before_the_trial_ends_is_a_fault_and_one_lost_at_its_end_is
     assert trial.loss_matters(4999 * MS) and not trial.loss_matters(5000 * MS)
     standing = rc.Peers()                       # a standing rig: no trial's end, every loss counts
     assert standing.loss_matters(10 ** 15)
+
+
+@pytest.mark.parametrize(("held", "by", "note"), [
+    (4.2, "servo", "bench: the rig's time has STOOD STILL for 4.2 s: it waits for the servo's answer to a gyro sample"),
+    (4.2, "target", "bench: the rig's time has STOOD STILL for 4.2 s: it waits for the target's setpoints"),
+    (4.2, None, "bench: the rig's time has STOOD STILL for 4.2 s"),
+    (4.2, "run", None),        # a trial's world before TRIAL_START or after its end: no fault
+    (1.0, "servo", None)])     # shorter than the note's bound (a busy machine's pause)
+def test_rig_status_names_a_held_rig_time_and_its_gate_but_not_a_trial_waiting_to_start(held, by, note):
+    import json
+
+    from rig.cli.services import _status_notes
+
+    st = m.ServiceStatus(service="bench", json=json.dumps({"time_held_s": held, "held_by": by}))
+    held_notes = [n for n in _status_notes({"bench": st}) if "STOOD STILL" in n]
+    assert held_notes == ([note] if note else [])

@@ -499,6 +499,34 @@ def test_rig_status_lists_the_live_services_with_their_figures(open_rig, capsys)
     assert out["servo"]["rate_hz"] > 0 and "latency_p99_us" in out["servo"]
 
 
+def test_rig_status_names_a_rig_whose_time_stands_still_and_what_the_bench_waits_for(open_rig, capsys):
+    """The servo stopped (SIGSTOP, shorter than its Zenoh lease: every token stays) and the rig's
+    time with it; `rig status` says so, with the gate that holds it. Then the rig runs on."""
+    from rig.cli.main import main
+
+    cfg, sup, session, d = open_rig
+    status = ["status", "--rig", cfg.rig_id, "--timeout", "2", "--set", f"services.base_port={cfg.services.base_port}"]
+    servo = sup.children["servo"].proc
+    os.kill(servo.pid, signal.SIGSTOP)
+    try:
+        time.sleep(4.0)
+        rc = main(status)
+    finally:
+        os.kill(servo.pid, signal.SIGCONT)
+    out = capsys.readouterr().out
+    assert rc == 0
+    held = [ln for ln in out.splitlines() if "STOOD STILL" in ln]
+    assert held and held[0].strip().startswith("bench: the rig's time has STOOD STILL for ") \
+        and held[0].endswith("it waits for the servo's answer to a gyro sample"), out
+    deadline = time.monotonic() + 120       # the servo rejoins; the note goes (bounded: a loaded machine)
+    while time.monotonic() < deadline:
+        main(status)
+        if "STOOD STILL" not in capsys.readouterr().out:
+            break
+    else:
+        raise AssertionError("the rig's time did not move again after SIGCONT")
+
+
 def test_sigterm_to_the_recorder_leaves_a_complete_mcap(open_rig):
     cfg, sup, session, d = open_rig
     started = recorder_call(session, cfg.rig_id, "start", {"file": "sigterm.mcap"})

@@ -225,15 +225,26 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+# A rig's time standing still this long (wall seconds, the bench's last wake-up) is named in
+# `rig status`: longer than this VM's stalls, far shorter than a trial's hold limit.
+HELD_NOTE_S = 3.0
+
+
 def _status_notes(latest: dict) -> list[str]:
-    """What an operator looks for beyond the figures: the e-stop, a trial being recorded, the
-    lockstep's waits, faults and lost peers."""
+    """What an operator looks for beyond the figures: the e-stop, a rig whose time stands still,
+    a trial being recorded, the lockstep's waits, faults and lost peers."""
+    from rig.hosts.distributed import GATE_WORDS
+
     notes = []
     for name, st in sorted(latest.items()):
         try:
             extra = json.loads(st.json or "{}")
         except ValueError:
             continue
+        held, by = extra.get("time_held_s") or 0.0, extra.get("held_by")
+        if held >= HELD_NOTE_S and by != "run":      # (a trial's world before its start or after its end)
+            notes.append(f"{name}: the rig's time has STOOD STILL for {held:.1f} s"
+                         + (f": it waits for {GATE_WORDS.get(by, by)}" if by else ""))
         if name == "servo":
             notes.append(f"servo: e-stop {'LATCHED' if extra.get('estopped') else 'released'}")
         if extra.get("recording"):

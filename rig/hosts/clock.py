@@ -345,14 +345,34 @@ class BenchClock:
         self._last_tick_wall = 0
         self._announced: int | None = None
         self._waiting_at_zero = False
+        # Since when (wall) the rig's time has not moved, and the gate that held it last: what
+        # `rig status` shows of a rig whose time stands still while every service is alive.
+        self._moved_wall: int | None = None
+        self._moved_t: int | None = None
+        self._seen_wall: int | None = None
+        self._held_by: str | None = None
 
     def advance(self, wall_ns: int) -> int | None:
+        t = self._advance(wall_ns)
+        if self._moved_wall is None or t != self._moved_t:
+            self._moved_wall, self._moved_t = wall_ns, t
+            if t is not None:
+                self._held_by = None
+        self._seen_wall = wall_ns
+        return t
+
+    def held_ns(self) -> int:
+        """Wall time, as of the last wake-up, since the rig's time last moved (or was first seen)."""
+        return 0 if self._moved_wall is None else self._seen_wall - self._moved_wall
+
+    def _advance(self, wall_ns: int) -> int | None:
         if self._t is None:
             if self.start is not None:
                 # The world begins at 0 once the trial has started and the gates hold for t = 0
                 # (the target's first setpoints are in): its first step has what it needs. Until
                 # then the followers are told t = 0 (the target computes its setpoints from it).
                 if not self.start():
+                    self._held_by = "run"      # (the trial has not started: no hold of its gates)
                     return None
                 if self._holding(0, wall_ns, 0):
                     self._waiting_at_zero = True
@@ -383,6 +403,7 @@ class BenchClock:
             if not gate(t_next, wall_ns):
                 gate.holds += 1
                 gate.hold_ns += dt
+                self._held_by = gate.name
                 return True
         return False
 
@@ -398,7 +419,8 @@ class BenchClock:
         return self._history.to_wall(t_ns)
 
     def status(self) -> dict:
-        out = {"clock": "bench (master)", "stalls": self.stalls, "stall_ms": self.stall_ns / 1e6}
+        out = {"clock": "bench (master)", "stalls": self.stalls, "stall_ms": self.stall_ns / 1e6,
+               "time_held_s": self.held_ns() / 1e9, "held_by": self._held_by}
         if self.step_ns is None:        # (stepped, time starts at 0: wall - t is no pause)
             out["paused_ms"] = self.paused_ns / 1e6
         else:
