@@ -295,10 +295,14 @@ def test_a_restarted_recorder_continues_the_trial_in_a_second_segment_and_the_tr
     config = tmp_path / "rig.toml"
     config.write_text(to_toml(cfg))
     out = tmp_path / "rec.mcap"
+    out.write_bytes(b"an older trial's log")    # --force onto it: kept aside, as this log is not whole
     run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--config", str(config),
-                          "--fault", "restart@1s,service=recorder", "--out", str(out), "--quiet"],
+                          "--fault", "restart@1s,service=recorder", "--out", str(out), "--quiet", "--force"],
                          capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert run.returncode == 4, run.stdout + run.stderr
+    replaced = tmp_path / "rec.mcap.replaced"
+    assert replaced.read_bytes() == b"an older trial's log"
+    assert f"the log --force was to replace is kept as {replaced} (this trial's log is not whole)" in run.stderr
     assert "injected: restart@1s,service=recorder at t = " in run.stdout
     assert "rode through: recorder lost at t = " in run.stdout
     assert "log is not whole" in run.stderr and "the recorder restarted" in run.stderr
@@ -767,9 +771,10 @@ def test_an_ad_hoc_trial_says_how_to_estop_its_rig_and_that_command_aborts_it(tm
     """A trial's own rig is on free ports: the trial prints the one `rig estop` that reaches it, and
     that command, from another terminal, aborts the trial (exit 3, the e-stop in its verdict)."""
     out = tmp_path / "adhoc.mcap"
+    out.write_bytes(b"an older trial's log")    # --force onto it: replaced, as this log is whole
     trial = subprocess.Popen([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--duration", "60",
                               "--camera", "ideal", "--frames", "none", "--quiet", "--out", str(out),
-                              "--log-dir", str(tmp_path / "logs")],
+                              "--log-dir", str(tmp_path / "logs"), "--force"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         command = None
@@ -787,6 +792,7 @@ def test_an_ad_hoc_trial_says_how_to_estop_its_rig_and_that_command_aborts_it(tm
             trial.kill()
             trial.wait()
     assert trial.returncode == 3 and "verdict: aborted: servo.estop" in stdout, stdout
+    assert read_messages(out).count("servo/motor") > 0 and not (tmp_path / "adhoc.mcap.replaced").exists()
 
 
 def test_an_attached_trial_with_no_rig_up_says_what_to_check_in_one_line(tmp_path, capsys, monkeypatch):

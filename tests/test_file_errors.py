@@ -81,6 +81,24 @@ def test_the_file_size_limit_stops_the_trial_at_once(tmp_path):
     assert read_messages(out).count("controller/velocity_cmd") > 100
 
 
+def test_force_onto_a_log_replaces_it_only_once_the_new_log_is_whole(tmp_path):
+    out = tmp_path / "t.mcap"
+    short = ["--duration", "1", "--frames", "none", "--camera", "ideal", "--quiet"]
+    assert rig("trial", *short, "--out", out).returncode == 0
+    old = out.read_bytes()
+    # The new log cannot be written whole (the file size limit): the old one stays as it was,
+    # the new one's part beside it, readable.
+    err = stopped_mid_trial(rig("trial", *TRIAL, "--out", out, "--force", limit_fsize=300_000))
+    assert "File too large" in err and f"{out} (the log --force was to replace) is kept as it was" in err
+    assert out.read_bytes() == old
+    part = tmp_path / "t.mcap.part"
+    assert read_messages(part).count("controller/velocity_cmd") > 100
+    # Written whole, it replaces the old one, and nothing is left beside it.
+    p = rig("trial", *short, "--seed", "7", "--out", out, "--force")
+    assert p.returncode == 0 and f"-> {out}" in p.stdout, p.stderr
+    assert out.read_bytes() != old and sorted(x.name for x in tmp_path.iterdir()) == ["t.mcap"]
+
+
 def test_a_read_only_folder_is_refused_before_the_trial_runs(tmp_path):
     with tmpfs(tmp_path / "ro", "100k", read_only=True) as d:
         assert "Read-only file system" in one_line_error(rig("trial", *TRIAL, "--out", d / "t.mcap"))

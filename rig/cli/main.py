@@ -159,19 +159,31 @@ def cmd_trial(args: argparse.Namespace) -> int:
     from rig.logs.durable import RecordingError
     from rig.runners.verdict import EXIT_ABORTED
 
+    # --force onto a log that is there: the new log is written beside it and replaces it once it
+    # is written whole, so that a disk that fills, a Ctrl-C or a kill never leaves the old log
+    # replaced by a part of the new one.
+    target, out = out, (_part(out) if out is not None and out.exists() else out)
+    kept = f"; {target} (the log --force was to replace) is kept as it was" if out != target else ""
     try:
         res = run_trial(prep, out, show, live=live, writer="process")
     except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
         if exc.removed:             # nothing recorded: as if nothing ran (free the space, run it again)
-            raise ConfigError(f"the trial stopped: {exc}") from None
-        print(f"rig: error: the trial stopped: {exc}", file=sys.stderr)
+            raise ConfigError(f"the trial stopped: {exc}{kept}") from None
+        print(f"rig: error: the trial stopped: {exc}{kept}", file=sys.stderr)
         print(f"verdict: aborted: the log could not be written ({exc.why}); what it holds is complete up to there")
         return EXIT_ABORTED
+    except KeyboardInterrupt:
+        if kept:
+            print(f"rig: this trial's log, up to the interrupt, is {out}{kept}", file=sys.stderr)
+        raise
     finally:
         if bar is not None:
             bar.close()
         if live is not None:
             live.close()
+    if out != target:
+        os.replace(out, target)
+        out = target
     print(f"trial: {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s simulated in "
           f"{res.wall_s:.2f} s ({res.realtime_factor:.1f}x real time), {res.messages} messages"
           + (f" -> {out}" if out else ""))
@@ -181,6 +193,14 @@ def cmd_trial(args: argparse.Namespace) -> int:
     _print_effects(res.verdict.effects)
     print(res.verdict.line())
     return EXIT_ABORTED if res.verdict.aborted else 0
+
+
+def _part(path: Path) -> Path:
+    """Where a log that is to replace ``path`` is written until it is whole (a stale one from an
+    interrupted run is replaced: the log it was meant to replace is still there)."""
+    part = path.with_name(path.name + ".part")
+    part.unlink(missing_ok=True)
+    return part
 
 
 def _print_effects(effects) -> None:
@@ -231,8 +251,21 @@ def _distributed_trial(args, prep, out, show) -> int:
 
     if out is None:
         raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
+    # --force onto a log that is there (checked above): the recorder writes the trial's log where
+    # asked (in segments if it restarts), so the old log is set aside until this one is whole.
+    replaced = None
     if out.exists():
-        out.unlink()  # --force was given (checked above)
+        replaced = out.with_name(out.name + ".replaced")
+        os.replace(out, replaced)
+
+    def keep_replaced(why: str) -> None:
+        if replaced is None:
+            return
+        if not out.exists():                       # nothing recorded: the old log goes back
+            os.replace(replaced, out)
+        else:
+            print(f"rig: the log --force was to replace is kept as {replaced} ({why})", file=sys.stderr)
+
     def on_rig(rig_id: str, base_port: int) -> None:
         print(f"rig: this trial runs on a rig of its own, '{rig_id}'; to e-stop it: rig estop --rig {rig_id} "
               f"--set services.base_port={base_port}", file=sys.stderr, flush=True)
@@ -243,9 +276,17 @@ def _distributed_trial(args, prep, out, show) -> int:
     except KeyboardInterrupt:
         # run_distributed has stopped the services and finished the log (its verdict: aborted:
         # interrupted); the verdict is the last line here too, as for every trial.
+        keep_replaced("this trial was interrupted")
         print("rig: trial aborted: interrupted", file=sys.stderr)
         print("verdict: aborted: interrupted", flush=True)
         return 130
+    except BaseException:
+        keep_replaced("this trial did not finish")
+        raise
+    if res.log_warning or res.rode_through:
+        keep_replaced("this trial's log is not whole")
+    elif replaced is not None:
+        replaced.unlink()
     cfg = prep.cfg
     rec = res.recorder
     s = cfg.services
@@ -380,7 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_trial_options(p)
     p.add_argument("--out", default="trial.mcap", metavar="FILE", help="MCAP output (default trial.mcap), written by a process of its own: a "
                    "killed or interrupted trial leaves a complete log of what it ran")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--force", action="store_true", help="replace an existing output file, once the new log is written whole (until then the new one "
+                        "is written beside it as FILE.part; a distributed trial sets the old one aside as "
+                        "FILE.replaced, kept if the new log is not whole)")
     p.add_argument("--no-log", action="store_true", help="do not write an MCAP (summary only)")
     p.add_argument("--frames", choices=("all", "none"), help="log camera frames (default all)")
     p.add_argument("--frame-decimation", type=int, metavar="N", help="log every Nth frame (default 1)")
