@@ -83,15 +83,21 @@ ALL = ["recorder", "bench", "servo", "target", "camera", "controller"]
 HOLD = "services.hold_limit_s=60"
 
 
+def rig_id(base: int) -> str:
+    """The test's rig: an id of its own (its ports' base in it), so that the processes it stops
+    are its own, not those of another test run on the same machine."""
+    return f"frozen{base}"
+
+
 def rig_up(tmp_path: Path, base: int):
-    """`rig up` of the rig "frozen" with every service (the synthetic camera), all live before the
-    body runs; taken down afterwards."""
+    """`rig up` of the rig ``rig_id(base)`` with every service (the synthetic camera), all live
+    before the body runs; taken down afterwards."""
     from tests.test_distributed import standing_rig
 
-    return standing_rig(tmp_path, base, tmp_path / "rec", HOLD, rig="frozen", services=ALL, camera=None)
+    return standing_rig(tmp_path, base, tmp_path / "rec", HOLD, rig=rig_id(base), services=ALL, camera=None)
 
 
-def service_pid(name: str, rig: str = "frozen") -> int:
+def service_pid(name: str, rig: str) -> int:
     """The pid of ``rig serve NAME --rig RIG`` (a child of the test's `rig up`)."""
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -120,7 +126,7 @@ def wait_token(session, rig_id: str, service: str, alive: bool, bound_s: float) 
 
 
 @pytest.mark.zenoh
-@pytest.mark.parametrize("service", ["controller", "servo"])
+@pytest.mark.parametrize("service", ["controller", "servo", "target", "camera", "bench"])
 def test_a_service_stopped_past_the_lease_rejoins_and_an_attached_trial_then_completes(tmp_path, service):
     """The reviewer's case: SIGSTOP a service of `rig up` until its token is gone (Zenoh's lease
     expired: the peers closed their links), SIGCONT it, then an attached trial completes. The
@@ -128,31 +134,33 @@ def test_a_service_stopped_past_the_lease_rejoins_and_an_attached_trial_then_com
     from rig.hosts.session import client_config, free_port_plan, open_session
 
     base = free_port_plan()
+    rig = rig_id(base)
     with rig_up(tmp_path, base):
-        pid = service_pid(service)
+        pid = service_pid(service, rig)
         session = open_session(client_config(None, base))
         try:
             ticks = rc.FollowedClock(max_ahead_ns=0, lookahead_ns=0)      # the rig's time, as a tool sees it
-            ZenohTransport(session, "frozen").subscribe(CLOCK.name, rc.tick_handler(ticks))
+            ZenohTransport(session, rig).subscribe(CLOCK.name, rc.tick_handler(ticks))
             os.kill(pid, signal.SIGSTOP)
             try:
-                wait_token(session, "frozen", service, alive=False, bound_s=120.0)
+                wait_token(session, rig, service, alive=False, bound_s=120.0)
                 # The rest of the rig runs on without it, for more of the rig's time than a tick may
                 # jump (what the continued service then sees): the reviewer's 12 s stop did that.
+                # (Without the bench the rig has no time: it stands still until the bench is back.)
                 lost_at = ticks.tick_time()
                 deadline = time.monotonic() + 120.0
-                while ticks.tick_time() - lost_at < 2 * S:
+                while service != "bench" and ticks.tick_time() - lost_at < 2 * S:
                     assert time.monotonic() < deadline, "the rig's time did not run on without " + service
                     time.sleep(0.1)
             finally:
                 os.kill(pid, signal.SIGCONT)
-            wait_token(session, "frozen", service, alive=True, bound_s=120.0)
+            wait_token(session, rig, service, alive=True, bound_s=120.0)
         finally:
             session.close()
-        run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--attach", "--rig", "frozen",
+        run = subprocess.run([sys.executable, "-m", "rig.cli", "trial", "--distributed", "--attach", "--rig", rig,
                               "--set", f"services.base_port={base}", "--set", HOLD,
                               "--duration", "2", "--quiet", "--out", str(tmp_path / "after.mcap")],
                              capture_output=True, text=True, timeout=400)
         assert run.returncode == 0, (run.stdout[-2000:], run.stderr[-2000:])
         assert "verdict: completed" in run.stdout
-        assert service_pid(service) == pid                # it recovered, it was not restarted
+        assert service_pid(service, rig) == pid                # it recovered, it was not restarted
