@@ -27,7 +27,7 @@ def test_cpu_lists_are_read_as_taskset_writes_them(text, cpus):
     assert parse_cpu_list(text) == cpus
 
 
-@pytest.mark.parametrize("text", ["", "x", "3-1", "-1", "1,", "1-", "0x1"])
+@pytest.mark.parametrize("text", ["", "x", "3-1", "-1", "1,", "1-", "0x1", "1_0", "+1", "\u0663", "0-99999999999"])
 def test_a_bad_cpu_list_is_refused_by_the_config_naming_the_key(text):
     with pytest.raises(ConfigError, match=r"services\.loop_cpus must be 'auto', 'off' or CPUs"):
         services(loop_cpus=text)

@@ -61,6 +61,19 @@ def test_bench_clock_says_how_long_its_time_has_stood_still_and_which_gate_holds
     assert (c.status()["time_held_s"], c.status()["held_by"]) == (0.0, None)
 
 
+def test_a_trials_wait_for_its_start_is_no_hold_and_a_hold_after_it_counts_from_the_start():
+    run, frame = rc.RunGate(), rc.AnswerGate("frame")
+    c = rc.BenchClock(gates=(run, frame), step_ns=1 * MS, start=run.started.is_set)
+    assert c.advance(0) is None and c.advance(30_000 * MS) is None     # 30 s before TRIAL_START
+    assert (c.status()["time_held_s"], c.status()["held_by"]) == (30.0, "run")
+    run.start()
+    frame.sent(0)                                                       # t = 0 waits for its answer
+    assert c.advance(30_050 * MS) is None
+    assert (c.status()["time_held_s"], c.status()["held_by"]) == (0.0, "frame")
+    assert c.advance(32_050 * MS) is None
+    assert (c.status()["time_held_s"], c.status()["held_by"]) == (2.0, "frame")
+
+
 def test_an_alive_servo_is_waited_for_however_long_and_a_lost_one_not_at_all():
     peers = rc.Peers()
     peers.on_change("servo", True)

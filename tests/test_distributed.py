@@ -513,7 +513,7 @@ def test_rig_status_names_a_rig_whose_time_stands_still_and_what_the_bench_waits
     servo = sup.children["servo"].proc
     os.kill(servo.pid, signal.SIGSTOP)
     try:
-        time.sleep(4.0)
+        time.sleep(5.0)          # (the note from 3 s on; the lease, 10 s, keeps every token)
         rc = main(status)
     finally:
         os.kill(servo.pid, signal.SIGCONT)

@@ -99,6 +99,60 @@ def test_force_onto_a_log_replaces_it_only_once_the_new_log_is_whole(tmp_path):
     assert out.read_bytes() != old and sorted(x.name for x in tmp_path.iterdir()) == ["t.mcap"]
 
 
+def test_force_through_a_link_replaces_the_log_it_points_to_and_keeps_the_link(tmp_path):
+    (tmp_path / "runs").mkdir()
+    log, link = tmp_path / "runs" / "a.mcap", tmp_path / "latest.mcap"
+    short = ["--duration", "1", "--frames", "none", "--camera", "ideal", "--quiet"]
+    assert rig("trial", *short, "--out", log).returncode == 0
+    old = log.read_bytes()
+    link.symlink_to(log)
+    assert rig("trial", *short, "--seed", "7", "--out", link, "--force").returncode == 0
+    assert link.is_symlink() and link.resolve() == log and log.read_bytes() != old
+    assert sorted(p.name for p in log.parent.iterdir()) == ["a.mcap"]
+
+
+def test_force_onto_a_fifo_or_a_device_is_refused_in_one_line(tmp_path):
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    short = ["--duration", "1", "--frames", "none", "--camera", "ideal", "--quiet"]
+    assert "is not a regular file" in one_line_error(rig("trial", *short, "--out", fifo, "--force"))
+    assert "is not a regular file" in one_line_error(rig("trial", *short, "--out", "/dev/null", "--force"))
+    assert os.path.exists("/dev/null") and fifo.exists() and not fifo.is_file()
+
+
+def test_a_log_that_cannot_replace_the_old_one_keeps_the_verdict_and_says_where_it_is(tmp_path, monkeypatch, capsys):
+    import errno
+    import importlib
+
+    cli = importlib.import_module("rig.cli.main")
+    out = tmp_path / "t.mcap"
+    out.write_bytes(b"an older trial's log")
+    real = os.replace
+
+    def busy(src, dst):            # what a bind-mounted file gives (Device or resource busy)
+        if Path(dst) == out:
+            raise OSError(errno.EBUSY, os.strerror(errno.EBUSY), str(src))
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", busy)
+    rc = cli.main(["trial", "--duration", "1", "--frames", "none", "--camera", "ideal", "--quiet", "--out", str(out),
+                   "--force"])
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert rc == 5 and last.startswith(f"verdict: completed, not as asked: {out} could not be replaced ("), last
+    assert last.endswith(f"this trial's log is {out}.part")
+    assert out.read_bytes() == b"an older trial's log" and read_messages(Path(f"{out}.part")).count("servo/motor") > 0
+
+
+def test_free_name_never_takes_a_name_in_use(tmp_path):
+    from rig.cli.main import _free_name
+
+    kept = tmp_path / "t.mcap.replaced"
+    assert _free_name(kept) == kept
+    kept.write_bytes(b"kept before")
+    (tmp_path / "t.mcap.replaced.1").symlink_to(tmp_path / "nowhere")       # a dangling link is in use too
+    assert _free_name(kept) == tmp_path / "t.mcap.replaced.2"
+
+
 def test_a_read_only_folder_is_refused_before_the_trial_runs(tmp_path):
     with tmpfs(tmp_path / "ro", "100k", read_only=True) as d:
         assert "Read-only file system" in one_line_error(rig("trial", *TRIAL, "--out", d / "t.mcap"))

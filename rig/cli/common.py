@@ -144,6 +144,8 @@ def writable_file(path: Path, force: bool) -> Path:
         raise ConfigError(f"{path} is a directory (give a file name, e.g. {path / 'trial.mcap'})")
     if path.exists() and not force:
         raise ConfigError(f"{path} exists (use --force to overwrite)")
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path} is not a regular file (a device, a FIFO or a socket): give a log file's name")
     writable_dir(path.parent)
     return path
 

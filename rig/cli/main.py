@@ -157,13 +157,15 @@ def cmd_trial(args: argparse.Namespace) -> int:
             if bar is not None:
                 bar.close()
     from rig.logs.durable import RecordingError
-    from rig.runners.verdict import EXIT_ABORTED
+    from rig.runners.verdict import EXIT_ABORTED, EXIT_DEVIATED
 
     # --force onto a log that is there: the new log is written beside it and replaces it once it
     # is written whole, so that a disk that fills, a Ctrl-C or a kill never leaves the old log
     # replaced by a part of the new one.
     target, out = out, (_part(out) if out is not None and out.exists() else out)
     kept = f"; {target} (the log --force was to replace) is kept as it was" if out != target else ""
+    if out != target:
+        target = target.resolve()      # (a link to the log: the log it points to is replaced, the link kept)
     try:
         res = run_trial(prep, out, show, live=live, writer="process")
     except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
@@ -181,9 +183,13 @@ def cmd_trial(args: argparse.Namespace) -> int:
             bar.close()
         if live is not None:
             live.close()
+    not_replaced = None
     if out != target:
-        os.replace(out, target)
-        out = target
+        try:
+            os.replace(out, target)
+            out = target
+        except OSError as exc:          # (a bind-mounted file, another user's in a sticky folder)
+            not_replaced = f"{target} could not be replaced ({exc.strerror}): this trial's log is {out}"
     print(f"trial: {cfg.controller.kind}, {cfg.waveform.name}, {cfg.duration_s:g} s simulated in "
           f"{res.wall_s:.2f} s ({res.realtime_factor:.1f}x real time), {res.messages} messages"
           + (f" -> {out}" if out else ""))
@@ -191,16 +197,35 @@ def cmd_trial(args: argparse.Namespace) -> int:
     if res.faults:
         print("  faults: " + ", ".join(f"{k}={v}" for k, v in sorted(res.faults.items())))
     _print_effects(res.verdict.effects)
+    if not_replaced and not res.verdict.aborted:
+        print(f"rig: trial completed, but not as asked: {not_replaced}", file=sys.stderr)
+        print(f"verdict: completed, not as asked: {not_replaced}")
+        return EXIT_DEVIATED
+    if not_replaced:
+        print(f"rig: {not_replaced}", file=sys.stderr)
     print(res.verdict.line())
     return EXIT_ABORTED if res.verdict.aborted else 0
 
 
 def _part(path: Path) -> Path:
-    """Where a log that is to replace ``path`` is written until it is whole (a stale one from an
-    interrupted run is replaced: the log it was meant to replace is still there)."""
+    """Where a log that is to replace ``path`` (through a link: the file it points to) is written
+    until it is whole; a stale one from an interrupted run is replaced (the log it was meant to
+    replace is still there)."""
+    path = path.resolve()
     part = path.with_name(path.name + ".part")
+    if part.is_dir() and not part.is_symlink():
+        raise ConfigError(f"{part} is a directory: the log that replaces {path} is written there first")
     part.unlink(missing_ok=True)
     return part
+
+
+def _free_name(path: Path) -> Path:
+    """``path``, or ``path.1``, ``path.2`` ...: the first name that is not taken."""
+    n, free = 0, path
+    while free.exists() or free.is_symlink():
+        n += 1
+        free = path.with_name(f"{path.name}.{n}")
+    return free
 
 
 def _print_effects(effects) -> None:
@@ -255,14 +280,15 @@ def _distributed_trial(args, prep, out, show) -> int:
     # asked (in segments if it restarts), so the old log is set aside until this one is whole.
     replaced = None
     if out.exists():
-        replaced = out.with_name(out.name + ".replaced")
-        os.replace(out, replaced)
+        old = out.resolve()            # (a link to the log: the log it points to is set aside)
+        replaced = _free_name(old.with_name(old.name + ".replaced"))   # (never over one kept before)
+        os.replace(old, replaced)
 
     def keep_replaced(why: str) -> None:
         if replaced is None:
             return
         if not out.exists():                       # nothing recorded: the old log goes back
-            os.replace(replaced, out)
+            os.replace(replaced, old)
         else:
             print(f"rig: the log --force was to replace is kept as {replaced} ({why})", file=sys.stderr)
 

@@ -14,6 +14,7 @@ import collections.abc
 import dataclasses
 import math
 import os
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -525,20 +526,21 @@ def _coerce(hint: Any, value: Any, key: str) -> Any:
     return value
 
 
+MAX_CPUS = 8192     # Linux's largest CPU count (NR_CPUS): a CPU list names CPUs below it
+
+
 def parse_cpu_list(text: str, what: str = "CPU list") -> frozenset[int]:
     """CPUs as ``taskset -c`` and systemd's ``CPUAffinity=`` write them: ``"3"``, ``"0,2"``,
     ``"0-3,6"``. A ConfigError names ``what`` for anything else."""
     cpus: set[int] = set()
-    try:
-        for part in str(text).split(","):
-            lo, sep, hi = part.strip().partition("-")
-            first, last = int(lo), int(hi) if sep else int(lo)
-            if not 0 <= first <= last:
-                raise ValueError
-            cpus.update(range(first, last + 1))
-    except ValueError:
-        raise ConfigError(f"{what} must be 'auto', 'off' or CPUs as taskset -c takes them (e.g. 3, 0,2 or "
-                          f"0-3), got {text!r}") from None
+    for part in str(text).split(","):
+        m = re.fullmatch(r"\s*([0-9]+)\s*(?:-\s*([0-9]+)\s*)?", part)
+        first = int(m.group(1)) if m else -1
+        last = int(m.group(2) or m.group(1)) if m else -1
+        if not 0 <= first <= last < MAX_CPUS:
+            raise ConfigError(f"{what} must be 'auto', 'off' or CPUs as taskset -c takes them (e.g. 3, 0,2 or "
+                              f"0-3; CPUs 0 to {MAX_CPUS - 1}), got {text!r}")
+        cpus.update(range(first, last + 1))
     return frozenset(cpus)
 
 

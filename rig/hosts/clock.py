@@ -363,7 +363,7 @@ class BenchClock:
 
     def held_ns(self) -> int:
         """Wall time, as of the last wake-up, since the rig's time last moved (or was first seen)."""
-        return 0 if self._moved_wall is None else self._seen_wall - self._moved_wall
+        return 0 if self._moved_wall is None else max(0, self._seen_wall - self._moved_wall)
 
     def _advance(self, wall_ns: int) -> int | None:
         if self._t is None:
@@ -374,6 +374,8 @@ class BenchClock:
                 if not self.start():
                     self._held_by = "run"      # (the trial has not started: no hold of its gates)
                     return None
+                if self._held_by == "run":     # the world opens now: a hold is counted from here
+                    self._held_by, self._moved_wall = None, wall_ns
                 if self._holding(0, wall_ns, 0):
                     self._waiting_at_zero = True
                     return None
