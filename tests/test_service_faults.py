@@ -162,6 +162,20 @@ def test_a_failed_write_is_a_fatal_fault_and_the_trial_file_is_closed(tmp_path):
     assert reply[1]["failure"] is None or "No space" in reply[1]["failure"]
 
 
+def test_the_recorder_says_how_long_ago_it_last_heard_each_service(tmp_path):
+    """Whom the recorder hears (a status of each, by this node's time), asked before an attached
+    trial starts: a service cut off from the recorder alone would be missing from its log."""
+    from rig.core.topics import STATUS, key
+
+    node = RecorderNode("r1", tmp_path)
+    status = lambda svc: (key("r1", STATUS, svc), m.ServiceStatus(header=m.header(0, 0, svc), service=svc)
+                          .SerializeToString(), 0)
+    node.step(1_000_000_000, inbox(raw=[status("bench"), status("servo")]))
+    node.step(3_500_000_000, inbox(raw=[status("servo")]))
+    (reply,) = [o.msg for o in node.step(4_000_000_000, inbox(control=[("info", {}, "q")])) if o.topic == CONTROL]
+    assert reply[1]["heard_s"] == {"bench": 3.0, "servo": 0.5}
+
+
 def test_only_a_recent_journal_of_this_rig_is_continued(tmp_path):
     path = journal_path(tmp_path, "r1")
     path.write_text(json.dumps({"rig_id": "r1", "first": "x.mcap", "segment": 1, "metadata": {}}))

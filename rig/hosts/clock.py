@@ -405,7 +405,7 @@ class BenchClock:
             if not gate(t_next, wall_ns):
                 gate.holds += 1
                 gate.hold_ns += dt
-                self._held_by = gate.name
+                self._held_by = getattr(gate, "name", None)
                 return True
         return False
 

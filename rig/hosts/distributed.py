@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 import sys
 import tempfile
@@ -283,6 +284,27 @@ def wait_clock(clock, rig_id: str, timeout: float) -> None:
         time.sleep(0.05)
 
 
+HEARD_WITHIN_S = 3.0    # a service heard by the recorder: a status of it within this long (one a second)
+
+
+def wait_heard(session: zenoh.Session, rig_id: str, names: list[str], timeout: float) -> None:
+    """Until the recorder hears each of ``names`` (a status from it within ``HEARD_WITHIN_S``). A
+    token this session sees says nothing of the recorder's own links: after a service was stopped
+    past Zenoh's lease, its link to the recorder may come back later than its link to here, and a
+    trial started then would record nothing of it. One line naming those it does not hear."""
+    deadline = time.monotonic() + timeout
+    while True:
+        heard = recorder_call(session, rig_id, "info", timeout=2.0).get("heard_s") or {}
+        deaf = [n for n in names if n != "recorder" and heard.get(n, math.inf) > HEARD_WITHIN_S]
+        if not deaf:
+            return
+        if time.monotonic() >= deadline:
+            raise ConfigError(f"the recorder of rig '{rig_id}' does not hear {', '.join(deaf)} (no status of it "
+                              f"in the last {HEARD_WITHIN_S:g} s): a trial would record nothing of it; "
+                              f"`rig status --rig {rig_id}` lists what is live")
+        time.sleep(0.25)
+
+
 def recorder_call(session: zenoh.Session, rig_id: str, cmd: str, payload: dict | None = None,
                   timeout: float = 10.0) -> dict:
     replies = session.get(f"{key(rig_id, RECORDER_CONTROL)}?cmd={cmd}",
@@ -439,6 +461,7 @@ def run_distributed(prep: PreparedTrial, out: Path, attach: bool = False, zenoh_
         if not exact:       # in exact lockstep the bench's time begins at TRIAL_START
             wait_clock(clock, rig_id, timeout=120.0)
         if attach:
+            wait_heard(session, rig_id, names, ATTACH_WAIT_S)
             configure_attached(session, rig_id, names, cfg)
         meta = trial_metadata(prep)
         meta["trial"]["mode"] = "distributed"

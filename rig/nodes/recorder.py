@@ -69,6 +69,10 @@ class RecorderNode:
         self.segment = 1
         self.trials = 0
         self.faults = FaultCounter("recorder")
+        # When (this node's time) a status of each service last arrived: whom the recorder hears,
+        # asked by a trial before it starts on a standing rig (rig.hosts.distributed.wait_heard).
+        self.heard: dict[str, int] = {}
+        self._now = 0
         self._reset()
         self._pending = self._resume(resume) if resume else []
 
@@ -145,6 +149,8 @@ class RecorderNode:
             self.undecodable[key] += 1
             return []
         outs: list[Out] = []
+        if topic is STATUS:
+            self.heard[msg.service] = self._now
         if topic is EVENTS:
             if msg.kind == m.EventKind.TRIAL_START and self.path is None:
                 meta = json_object(msg.json)
@@ -167,6 +173,7 @@ class RecorderNode:
 
     def step(self, t_ns: int, inbox: dict[str, list]) -> list[Out]:
         outs, self._pending = self._pending, []
+        self._now = t_ns
         for failure in inbox.get(MCAP, ()):
             outs += self._failed(t_ns, failure)
         # Samples first: a stop query must not cut off what arrived with it.
@@ -185,7 +192,9 @@ class RecorderNode:
                 outs += self._stop(t_ns)
                 outs.append(Out(CONTROL, (token, {"ok": True, **info})))
             elif cmd == "info":
-                outs.append(Out(CONTROL, (token, {"ok": True, "recording": self.path is not None, **self.summary()})))
+                heard = {svc: (t_ns - t) / 1e9 for svc, t in sorted(self.heard.items())}
+                outs.append(Out(CONTROL, (token, {"ok": True, "recording": self.path is not None, "heard_s": heard,
+                                                  **self.summary()})))
             else:
                 outs.append(Out(CONTROL, (token, {"ok": False, "error": f"unknown command {cmd!r}"})))
         return outs
