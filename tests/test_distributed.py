@@ -670,10 +670,15 @@ def test_an_attached_trial_configures_the_standing_rig_and_matches_the_ad_hoc_tr
     rig = ["--rig", "standing", "--set", f"services.base_port={base}"]
     trial = ["--duration", "4", "--freq", "0.5", "--controller", "dccc", "--camera", "ideal", "--frames", "none",
              "--quiet"]
+    (tmp_path / "att.mcap").write_bytes(b"an older trial's log")
     with standing_rig(tmp_path, base, tmp_path / "rec", "controller.kind=sp"):
-        assert main(["trial", "--distributed", "--attach", *rig, *trial, "--out", str(tmp_path / "att.mcap")]) == 0
+        assert main(["trial", "--distributed", "--attach", *rig, *trial, "--out", str(tmp_path / "att.mcap"),
+                     "--force"]) == 0
         attached = Path(capsys.readouterr().out.split("-> ")[1].split()[0])
         assert attached.parent == (tmp_path / "rec").resolve()          # the recorder's folder, said so
+        # ... so the file --force named is left as it was (nothing replaced it)
+        assert (tmp_path / "att.mcap").read_bytes() == b"an older trial's log"
+        assert not (tmp_path / "att.mcap.replaced").exists()
         rc = main(["trial", "--distributed", "--attach", *rig, *trial, "--delay", "0.03",
                    "--out", str(tmp_path / "refused.mcap")])
         err = capsys.readouterr().err

@@ -309,7 +309,8 @@ def _distributed_trial(args, prep, out, show) -> int:
     except BaseException:
         keep_replaced("this trial did not finish")
         raise
-    if res.log_warning or res.rode_through:
+    if res.log_warning or res.rode_through or not out.exists():
+        # (not out: an attached trial's log is in the recorder's folder; the old one goes back)
         keep_replaced("this trial's log is not whole")
     elif replaced is not None:
         replaced.unlink()
