@@ -162,10 +162,12 @@ def cmd_trial(args: argparse.Namespace) -> int:
     # --force onto a log that is there: the new log is written beside it and replaces it once it
     # is written whole, so that a disk that fills, a Ctrl-C or a kill never leaves the old log
     # replaced by a part of the new one.
-    target, out = out, (_part(out) if out is not None and out.exists() else out)
-    kept = f"; {target} (the log --force was to replace) is kept as it was" if out != target else ""
-    if out != target:
-        target = target.resolve()      # (a link to the log: the log it points to is replaced, the link kept)
+    target = out
+    kept = ""
+    if out is not None and out.exists():
+        kept = f"; {out} (the log --force was to replace) is kept as it was"
+        target = out.resolve()         # (a link to the log: the log it points to is replaced, the link kept)
+        out = _part(target)
     try:
         res = run_trial(prep, out, show, live=live, writer="process")
     except RecordingError as exc:   # disk full, read-only, ulimit -f: stopped at once, the log sealed
@@ -208,10 +210,8 @@ def cmd_trial(args: argparse.Namespace) -> int:
 
 
 def _part(path: Path) -> Path:
-    """Where a log that is to replace ``path`` (through a link: the file it points to) is written
-    until it is whole; a stale one from an interrupted run is replaced (the log it was meant to
-    replace is still there)."""
-    path = path.resolve()
+    """Where a log that is to replace ``path`` is written until it is whole; a stale one from an
+    interrupted run is replaced (the log it was meant to replace is still there)."""
     part = path.with_name(path.name + ".part")
     if part.is_dir() and not part.is_symlink():
         raise ConfigError(f"{part} is a directory: the log that replaces {path} is written there first")
@@ -278,7 +278,7 @@ def _distributed_trial(args, prep, out, show) -> int:
         raise ConfigError("--distributed needs an MCAP: the recorder service writes it (drop --no-log)")
     # --force onto a log that is there (checked above): the recorder writes the trial's log where
     # asked (in segments if it restarts), so the old log is set aside until this one is whole.
-    replaced = None
+    replaced = old = None
     if out.exists():
         old = out.resolve()            # (a link to the log: the log it points to is set aside)
         replaced = _free_name(old.with_name(old.name + ".replaced"))   # (never over one kept before)
