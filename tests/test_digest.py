@@ -7,12 +7,29 @@ Issue 10 (verdicts, fault injection) added fields and nothing else: the drive ap
 in every bench/truth block (drive_x, drive_y), the verdict in the TRIAL_STOP event's JSON, and the
 fault and verdict columns of the index. The LEGACY digests are the ones recorded before: with those
 fields taken out again, the same trial and campaign still give them, byte for byte.
+
+The bytes depend on the machine in one way: OpenBLAS picks its kernels by CPU (or by
+``OPENBLAS_CORETYPE``), and the kernels round the design's small matrix products (the plant's
+``expm``, the Kalman filter's updates) differently in the last bit. So the digests are pinned per
+kernel family, each run in a process of its own with ``OPENBLAS_CORETYPE`` set: SkylakeX (the
+AVX-512 kernels, which the digests above were recorded with) and Haswell (AVX2 + FMA: every
+x86-64 CPU of the last decade, recorded 2026-12-25 on an AMD EPYC whose environment sets
+``OPENBLAS_CORETYPE=Haswell``). A family the CPU cannot run is skipped, saying so.
 """
 
 from __future__ import annotations
 
+import ctypes
+import glob
 import hashlib
 import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
 
 from rig.campaigns.campaign import build_campaign, run_campaign
 from rig.core import messages as m
@@ -23,6 +40,19 @@ TRIAL_DIGEST = "6d6bdcd3613c6fd8621dcbd9baccc20cb5698aa908f75ccf5178c23a6f7c3973
 INDEX_DIGEST = "2cff3052f683d3c85a72768f51a6439bef5a21a82d75a6f95d5fb0fbd9bc6cc2"
 LEGACY_TRIAL_DIGEST = "26772d4567cbf90a666952dd10faf180abdcddcd16a98101f798d20c6d317e63"
 LEGACY_INDEX_DIGEST = "39b00e23ea2012ebd9aac1d80157f01acb9c8edd3e2055877569d993d266ec97"
+
+# OpenBLAS kernel family: (the CPU flags it needs, trial digests, index digests). The legacy digests
+# were recorded with the SkylakeX kernels only (before issue 10): the Haswell family pins its own
+# digests of the same payloads, with the same legacy rule applied.
+KERNELS = {
+    "SkylakeX": ({"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"},
+                 (TRIAL_DIGEST, LEGACY_TRIAL_DIGEST), (INDEX_DIGEST, LEGACY_INDEX_DIGEST)),
+    "Haswell": ({"avx2", "fma"},
+                ("03d3043aae405c3b590309aa2e95d273a0b2d3016deac0bcd4b441e853e16536",
+                 "5d08cd1617e2b1c1ee3877396598c01a3ba3ca3fb8bf0ac18a5c24391e15b5b4"),
+                ("93f8ff6354e562c7085074ade02f514187d1d0e063d3a718026c5a454b2d3745",
+                 "e7bc6b2d885f0d5b3a816e09f331e306237b2fc7483143f1b568487155504c5d")),
+}
 
 CAMPAIGN = """
 [campaign]
@@ -93,9 +123,66 @@ def index_digests(tmp_path) -> tuple[str, str]:
     return now, hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()
 
 
-def test_a_fixed_in_process_trial_logs_the_recorded_payload_digest():
-    assert trial_digests() == (TRIAL_DIGEST, LEGACY_TRIAL_DIGEST)
+def blas_cores() -> list[str]:
+    """The kernel family of each OpenBLAS this process loaded (numpy's and scipy's wheels each
+    bundle one); empty where numpy and scipy are built on another BLAS."""
+    import numpy
+    import scipy
+
+    cores = []
+    for pkg in (numpy, scipy):
+        for lib in glob.glob(str(Path(pkg.__file__).parent.parent / f"{pkg.__name__}.libs" / "libscipy_openblas*.so")):
+            dll = ctypes.CDLL(lib)
+            name = getattr(dll, "scipy_openblas_get_corename64_", None) or getattr(dll, "scipy_openblas_get_corename")
+            name.restype = ctypes.c_char_p
+            cores.append(name().decode())
+    return cores
 
 
-def test_a_fixed_campaign_writes_the_recorded_index_digest(tmp_path):
-    assert index_digests(tmp_path) == (INDEX_DIGEST, LEGACY_INDEX_DIGEST)
+def cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+@pytest.fixture(scope="module", params=sorted(KERNELS))
+def digests_with(request):
+    """(kernel family, {"trial": ..., "index": ...}) computed in a process with that family's kernels."""
+    family = request.param
+    needs = KERNELS[family][0]
+    if not needs <= cpu_flags():
+        pytest.skip(f"this CPU cannot run OpenBLAS's {family} kernels (no {' '.join(sorted(needs - cpu_flags()))})")
+    env = {**os.environ, "OPENBLAS_CORETYPE": family}
+    run = subprocess.run([sys.executable, "-m", "tests.test_digest"], env=env, capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    if not got["cores"]:
+        pytest.skip("numpy and scipy are not on OpenBLAS here: the digests are pinned for OpenBLAS's kernels")
+    assert {c.lower() for c in got["cores"]} == {family.lower()}, f"OPENBLAS_CORETYPE={family} gave {got['cores']}"
+    return family, got
+
+
+def test_a_fixed_in_process_trial_logs_the_recorded_payload_digest(digests_with):
+    family, got = digests_with
+    assert tuple(got["trial"]) == KERNELS[family][1]
+
+
+def test_a_fixed_campaign_writes_the_recorded_index_digest(digests_with):
+    family, got = digests_with
+    assert tuple(got["index"]) == KERNELS[family][2]
+
+
+def test_the_same_trial_gives_the_same_bytes_in_this_process_whatever_the_kernels():
+    """Whatever kernels this process has (the environment's, not set by the test), a rerun is
+    byte-identical."""
+    assert trial_digests() == trial_digests()
+
+
+if __name__ == "__main__":      # the fixture's child: the digests with this process's kernels
+    with tempfile.TemporaryDirectory() as folder:
+        print(json.dumps({"cores": blas_cores(), "trial": trial_digests(), "index": index_digests(Path(folder))}))
