@@ -47,6 +47,34 @@ def test_a_jump_the_missed_ticks_explain_is_taken_up_and_a_forged_one_is_still_r
     assert not c.on_tick(9000 * MS, 0, epoch=1)
 
 
+def test_in_every_mesh_the_rig_builds_one_side_of_each_pair_dials_and_nothing_gossips(tmp_path):
+    """Two links a pair (both ends dialing, or gossip's autoconnect dialing back) let a lease that
+    expires on one side only leave the pair split for good (eclipse-zenoh/zenoh#2806): the
+    loopback meshes, the CAN bus's and the two-host configs of a partition each have one dialer a pair."""
+    import json
+
+    from rig.hosts.netns import TwoHosts
+    from rig.hosts.session import can_bus_config, endpoint, service_config
+    from rig.nodes.graph import CAN_MEMBERS, NAMES
+
+    def pairs(connects: dict[str, list[str]], where: dict[str, str]) -> list[frozenset]:
+        found = [frozenset((s, where[e])) for s, eps in connects.items() for e in eps]
+        assert len(found) == len(set(found)), "a pair dialed from both ends"
+        return found
+
+    for members, conf, base in ((NAMES, service_config, 7447), (CAN_MEMBERS, can_bus_config, 7467)):
+        where = {endpoint(s, base): s for s in members}
+        connects = {s: json.loads(conf(s).get_json("connect/endpoints")) for s in members}
+        assert len(pairs(connects, where)) == len(members) * (len(members) - 1) // 2    # every pair, once
+        assert all(json.loads(conf(s).get_json("scouting/gossip/enabled")) is False for s in members)
+    two = TwoHosts(NAMES, 7447)                 # its configs only: no namespace is made until up()
+    folder = two.configs(tmp_path)
+    files = {s: json.loads((folder / f"{s}.json5").read_text()) for s in NAMES}
+    where = {two.endpoint(s): s for s in NAMES}
+    assert len(pairs({s: f["connect"]["endpoints"] for s, f in files.items()}, where)) == 15
+    assert all(f["scouting"]["gossip"]["enabled"] is False for f in files.values())
+
+
 def test_after_a_rejoin_a_barrier_waits_again_only_once_its_stream_flows():
     """The servo's command barrier: the controller lost and back (or the servo's own clock
     resynchronised): the command sent into the closed link is not waited for; the first command
@@ -126,11 +154,11 @@ def wait_token(session, rig_id: str, service: str, alive: bool, bound_s: float) 
 
 
 @pytest.mark.zenoh
-# Not the target: its CAN-over-Zenoh link to the bench did not come back in one of four runs on a
-# loaded machine (the target sent its setpoints again and again, the bench never had them; the
-# attached trial then ended at the hold limit naming the target's setpoints, and `rig status`
-# says the rig's time stands still for them): a known defect, not yet fixed (the closing note).
-@pytest.mark.parametrize("service", ["controller", "servo", "camera", "bench"])
+# The target too: while both ends of each pair dialed, its CAN-over-Zenoh link to the bench did not
+# come back in one of four runs on a loaded machine (the bench never had its setpoints again; the
+# trial held until the hold limit): eclipse-zenoh/zenoh#2806, avoided by one link a pair
+# (rig.hosts.session.dials).
+@pytest.mark.parametrize("service", ["controller", "servo", "camera", "bench", "target"])
 def test_a_service_stopped_past_the_lease_rejoins_and_an_attached_trial_then_completes(tmp_path, service):
     """The reviewer's case: SIGSTOP a service of `rig up` until its token is gone (Zenoh's lease
     expired: the peers closed their links), SIGCONT it, then an attached trial completes. The

@@ -4,8 +4,8 @@ The lab splits a rig over two machines (``deploy/systemd/pts-rig-host-*.target``
 members (bench, servo, target) on host A, the rest on host B. :class:`TwoHosts` makes that on one
 machine: host A is a network namespace of its own, joined to this one (host B, where the trial
 runner, camera, controller and recorder stay) by a veth pair; every service gets a Zenoh config
-with explicit endpoints on the pair's addresses (no multicast, peer mode, a full mesh as on
-loopback), and the CAN bus stays inside host A on its loopback. A partition takes the link down
+with explicit endpoints on the pair's addresses (no multicast, peer mode, a full mesh dialed as on
+loopback: one link a pair), and the CAN bus stays inside host A on its loopback. A partition takes the link down
 and brings it back up. Needs root and iproute2 (``ip``); :func:`why_not` says why not elsewhere.
 """
 
@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Sequence
 
 from rig.core.config import ConfigError
-from rig.hosts.session import OPERATOR
+from rig.hosts.session import OPERATOR, default_setting, dials
 from rig.nodes.graph import CAN_MEMBERS
 
 
@@ -81,14 +81,17 @@ class TwoHosts:
         """``folder/<service>.json5`` for every service and ``operator.json5`` for the runner."""
         folder.mkdir(parents=True, exist_ok=True)
         for s in self.services:
-            self._write(folder / f"{s}.json5", [self.endpoint(s)], [self.endpoint(o) for o in self.services if o != s])
+            self._write(folder / f"{s}.json5", [self.endpoint(s)], [self.endpoint(o) for o in dials(s, self.services)])
         self._write(folder / f"{OPERATOR}.json5", [], [self.endpoint(s) for s in self.services])
         return folder
 
     @staticmethod
     def _write(path: Path, listen: list[str], connect: list[str]) -> None:
-        path.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
-                                    "listen": {"endpoints": listen}, "connect": {"endpoints": connect},
+        # As the loopback default (rig/zenoh/default.json5): one link a pair, no gossip, a quick retry.
+        path.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False},
+                                                                 "gossip": {"enabled": False}},
+                                    "listen": {"endpoints": listen},
+                                    "connect": {"endpoints": connect, "retry": default_setting("connect/retry")},
                                     "timestamping": {"enabled": {"router": True, "peer": True, "client": True}}},
                                    indent=1))
 

@@ -2,9 +2,17 @@
 
 The shipped default (``rig/zenoh/default.json5``) is peer mode with multicast scouting disabled.
 On one machine each service listens on its own loopback port of a fixed plan
-(``base_port + index``) and connects to every other service's port, so the services form a full
-mesh of direct peer links with explicit endpoints (no router hop, no scouting). A lab deployment
-passes its own file (``--zenoh-config``, e.g. ``deploy/zenoh/host-a.json5``).
+(``base_port + index``) and dials the ports of the services before it in the list
+(:func:`dials`), so the services form a full mesh of direct peer links with explicit endpoints
+(no router hop, no scouting, no gossip), one link a pair. A lab deployment passes its own file
+(``--zenoh-config``, e.g. ``deploy/zenoh/host-a.json5``).
+
+Why one side of each pair dials: when both do, a pair's transport carries two links, and a peer
+stopped past the lease (SIGSTOP, a VM paused) can leave it split for good: one side's lease
+expires, the other's link it dialed is still inside its lease, the reconnect is merged into the
+stale transport and its declarations are never sent again (eclipse-zenoh/zenoh#2806; seen here as
+the target's CAN link to the bench that never came back). With one link a pair, a lost link
+closes the whole transport on both sides, and the dialer's reconnect opens a new one.
 """
 
 from __future__ import annotations
@@ -115,6 +123,12 @@ def make_config(path: str | Path | None = None, *, mode: str | None = None, list
     return conf
 
 
+def default_setting(key: str):
+    """One setting of the shipped default config (e.g. ``connect/retry``), for configs the rig
+    writes itself (rig.hosts.netns), so that they say what the default says."""
+    return json.loads(make_config(None).get_json(key))
+
+
 OPERATOR = "operator"   # the user of the tools' sessions (rig status, estop, trial) in a deployment
 
 
@@ -134,13 +148,21 @@ def config_path(path: str | Path | None, user: str) -> Path | None:
     return p
 
 
+def dials(service: str, peers: Iterable[str]) -> list[str]:
+    """The members of a mesh ``service`` connects to: those before it in ``peers`` (the others
+    connect to it). One rule for every mesh the rig builds (the loopback meshes here, the
+    two-host configs of rig.hosts.netns), so that each pair has one link (see the module's note)."""
+    peers = list(peers)
+    return peers[:peers.index(service)] if service in peers else peers
+
+
 def service_config(service: str, path: str | Path | None = None, base_port: int = BASE_PORT,
                    peers: Iterable[str] = SERVICES, overrides: Iterable[str] = ()) -> zenoh.Config:
     """The config of one service: the file (or the service's file in a folder) if given, else
     the default mesh on loopback."""
     if path is not None:
         return make_config(config_path(path, service), overrides=overrides)
-    others = [endpoint(s, base_port) for s in peers if s != service]
+    others = [endpoint(s, base_port) for s in dials(service, peers)]
     listen = [endpoint(service, base_port)] if service in SERVICES else []
     return make_config(None, listen=listen, connect=others, overrides=overrides)
 
