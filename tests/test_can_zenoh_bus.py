@@ -330,6 +330,13 @@ def test_default_config_disables_multicast_and_listens_on_loopback_only() -> Non
         default_zenoh_config(connect=["127.0.0.1:7447"])
 
 
+def test_of_two_peers_that_gossip_finds_only_one_dials_the_other() -> None:
+    """One link a pair (two, one dialed from each end, can stay split after a one-sided lease
+    expiry: eclipse-zenoh/zenoh#2806)."""
+    strategy = json.loads(default_zenoh_config().get_json("scouting/gossip/autoconnect_strategy"))
+    assert strategy["peer"]["to_peer"] == "greater-zid"
+
+
 def test_a_passed_config_has_multicast_scouting_forced_off(tmp_path) -> None:
     # Checked on the config transform only: no session is ever opened with multicast switched on.
     from drivers.can.zenoh_bus import _disable_multicast, _load_config

@@ -136,6 +136,11 @@ def default_zenoh_config(
         # open() would otherwise sometimes sit out the whole scouting delay (500 ms) although
         # connected; readiness is what wait_for_peers() checks.
         config.insert_json5("scouting/delay", "0")
+        # Of two peers that learn of each other through gossip, only the one with the greater id
+        # dials: one link a pair. With both dialing, a lease that expires on one side only can
+        # leave the pair split for good (eclipse-zenoh/zenoh#2806; rig.hosts.session says more).
+        config.insert_json5("scouting/gossip/autoconnect_strategy",
+                            json.dumps({"peer": {"to_router": "always", "to_peer": "greater-zid"}}))
     _apply_endpoints(config, connect, listen)
     _disable_multicast(config)
     return config
