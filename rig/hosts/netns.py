@@ -5,8 +5,9 @@ members (bench, servo, target) on host A, the rest on host B. :class:`TwoHosts` 
 machine: host A is a network namespace of its own, joined to this one (host B, where the trial
 runner, camera, controller and recorder stay) by a veth pair; every service gets a Zenoh config
 with explicit endpoints on the pair's addresses (no multicast, peer mode, a full mesh dialed as on
-loopback: one link a pair), and the CAN bus stays inside host A on its loopback. A partition takes the link down
-and brings it back up. Needs root and iproute2 (``ip``); :func:`why_not` says why not elsewhere.
+loopback: one link a pair), and the CAN bus stays inside host A on its loopback. A partition takes
+the link down and brings it back up. Needs root and iproute2 (``ip``); :func:`why_not` says why
+not elsewhere.
 """
 
 from __future__ import annotations
