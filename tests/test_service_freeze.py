@@ -193,6 +193,10 @@ def test_a_service_stopped_past_the_lease_rejoins_and_an_attached_trial_then_com
                               "--set", f"services.base_port={base}", "--set", HOLD,
                               "--duration", "2", "--quiet", "--out", str(tmp_path / "after.mcap")],
                              capture_output=True, text=True, timeout=400)
-        assert run.returncode == 0, (run.stdout[-2000:], run.stderr[-2000:])
+        if run.returncode != 0:   # what the rig says of itself then: the evidence a rare failure needs
+            status = subprocess.run([sys.executable, "-m", "rig.cli", "status", "--rig", rig, "--set",
+                                     f"services.base_port={base}", "--json"], capture_output=True, text=True,
+                                    timeout=120)
+            raise AssertionError((run.stdout[-2000:], run.stderr[-2000:], status.stdout[-6000:]))
         assert "verdict: completed" in run.stdout
         assert service_pid(service, rig) == pid                # it recovered, it was not restarted
