@@ -19,8 +19,6 @@ x86-64 CPU of the last decade, recorded 2026-12-25 on an AMD EPYC whose environm
 
 from __future__ import annotations
 
-import ctypes
-import glob
 import hashlib
 import json
 import os
@@ -33,6 +31,7 @@ import pytest
 
 from rig.campaigns.campaign import build_campaign, run_campaign
 from rig.core import messages as m
+from rig.core.provenance import blas_kernels
 from rig.runners.trial import prepare, run_trial
 from tests.conftest import trial_cfg
 
@@ -123,22 +122,6 @@ def index_digests(tmp_path) -> tuple[str, str]:
     return now, hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()
 
 
-def blas_cores() -> list[str]:
-    """The kernel family of each OpenBLAS this process loaded (numpy's and scipy's wheels each
-    bundle one); empty where numpy and scipy are built on another BLAS."""
-    import numpy
-    import scipy
-
-    cores = []
-    for pkg in (numpy, scipy):
-        for lib in glob.glob(str(Path(pkg.__file__).parent.parent / f"{pkg.__name__}.libs" / "libscipy_openblas*.so")):
-            dll = ctypes.CDLL(lib)
-            name = getattr(dll, "scipy_openblas_get_corename64_", None) or getattr(dll, "scipy_openblas_get_corename")
-            name.restype = ctypes.c_char_p
-            cores.append(name().decode())
-    return cores
-
-
 def cpu_flags() -> set[str]:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -163,7 +146,8 @@ def digests_with(request):
     got = json.loads(run.stdout.strip().splitlines()[-1])
     if not got["cores"]:
         pytest.skip("numpy and scipy are not on OpenBLAS here: the digests are pinned for OpenBLAS's kernels")
-    assert {c.lower() for c in got["cores"]} == {family.lower()}, f"OPENBLAS_CORETYPE={family} gave {got['cores']}"
+    cores = {c.partition(":")[2].lower() for c in got["cores"].split()}
+    assert cores == {family.lower()}, f"OPENBLAS_CORETYPE={family} gave {got['cores']}"
     return family, got
 
 
@@ -185,4 +169,5 @@ def test_the_same_trial_gives_the_same_bytes_in_this_process_whatever_the_kernel
 
 if __name__ == "__main__":      # the fixture's child: the digests with this process's kernels
     with tempfile.TemporaryDirectory() as folder:
-        print(json.dumps({"cores": blas_cores(), "trial": trial_digests(), "index": index_digests(Path(folder))}))
+        digests = {"trial": trial_digests(), "index": index_digests(Path(folder))}
+        print(json.dumps({**digests, "cores": blas_kernels()}))     # (after the trial: scipy is loaded then)

@@ -61,6 +61,11 @@ def test_trial_log_records_config_seed_version_and_git_revision(trial_log):
     assert cfg["controller"]["kind"] == "dccc" and md["trial"]["seed"] == "1"
     assert md["provenance"]["version"] and md["provenance"]["git_revision"]
     assert json.loads(md["trial"]["stimulus_hz"]) == [1.0]
+    # ... and the BLAS kernels that rounded its design (this machine's: the same environment)
+    import scipy.linalg  # noqa: F401  (loaded, as in the trial: its OpenBLAS is named too)
+
+    from rig.core.provenance import blas_kernels
+    assert md["provenance"]["blas"] == blas_kernels()
 
 
 def test_trial_prints_rms_peak_and_etf_per_axis(tmp_path, capsys):

@@ -6,6 +6,8 @@ figure can always be traced to the code and the machine that made it.
 
 from __future__ import annotations
 
+import ctypes
+import glob
 import platform
 import socket
 import subprocess
@@ -36,6 +38,29 @@ def git_revision() -> str:
         return "unknown"
 
 
+def blas_kernels() -> str:
+    """The kernel family each OpenBLAS loaded here runs, e.g. ``numpy:Haswell scipy:Haswell``
+    (numpy's and scipy's wheels each bundle one; empty when they are built on another BLAS).
+
+    Why a log says it: OpenBLAS picks its kernels by CPU (or by ``OPENBLAS_CORETYPE``), and the
+    AVX-512 and AVX2 kernels round the design's small matrix products differently in the last
+    bit, so the same trial on two machines can differ in the last bits of its payloads."""
+    out = []
+    for name in ("numpy", "scipy"):
+        pkg = sys.modules.get(name)
+        if pkg is None or not getattr(pkg, "__file__", None):
+            continue
+        for lib in sorted(glob.glob(str(Path(pkg.__file__).parent.parent / f"{name}.libs" / "libscipy_openblas*.so"))):
+            try:
+                dll = ctypes.CDLL(lib)
+                get = getattr(dll, "scipy_openblas_get_corename64_", None) or getattr(dll, "scipy_openblas_get_corename")
+            except (OSError, AttributeError):
+                continue
+            get.restype = ctypes.c_char_p
+            out.append(f"{name}:{get().decode()}")
+    return " ".join(out)
+
+
 def identification() -> dict[str, str]:
     """Software and hardware identification of this run, as strings."""
     import numpy as np
@@ -46,6 +71,7 @@ def identification() -> dict[str, str]:
         "git_revision": git_revision(),
         "python": sys.version.split()[0],
         "numpy": np.__version__,
+        "blas": blas_kernels(),
         "host": socket.gethostname(),
         "platform": platform.platform(),
         "machine": platform.machine(),

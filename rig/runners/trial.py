@@ -27,7 +27,7 @@ from rig.control.sampled import analytic_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict
 from rig.core.faultplan import FaultSchedule, misplaced
-from rig.core.provenance import git_revision, package_version
+from rig.core.provenance import blas_kernels, git_revision, package_version
 from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
 from rig.logs.durable import RecordingError, discard_unrecorded
 from rig.logs.plot import PlotDeriver
@@ -115,6 +115,7 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
             "git_revision": git_revision(),
             "python": sys.version.split()[0],
             "numpy": np.__version__,
+            "blas": blas_kernels(),
         },
         "design": {
             "cp": f"{gains.cp:.12g}",
