@@ -136,9 +136,9 @@ def cpu_flags() -> set[str]:
 def digests_with(request):
     """(kernel family, {"trial": ..., "index": ...}) computed in a process with that family's kernels."""
     family = request.param
-    needs = KERNELS[family][0]
-    if not needs <= cpu_flags():
-        pytest.skip(f"this CPU cannot run OpenBLAS's {family} kernels (no {' '.join(sorted(needs - cpu_flags()))})")
+    missing = KERNELS[family][0] - cpu_flags()
+    if missing:
+        pytest.skip(f"this CPU cannot run OpenBLAS's {family} kernels (no {' '.join(sorted(missing))})")
     env = {**os.environ, "OPENBLAS_CORETYPE": family}
     run = subprocess.run([sys.executable, "-m", "tests.test_digest"], env=env, capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1], timeout=600)

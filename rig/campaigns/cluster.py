@@ -256,7 +256,7 @@ class Cluster:
 
 
 def _version() -> str:
-    from rig.runners.trial import git_revision, package_version
+    from rig.core.provenance import git_revision, package_version
 
     return f"{package_version()} ({git_revision()})"
 

@@ -61,8 +61,9 @@ def blas_kernels() -> str:
     return " ".join(out)
 
 
-def identification() -> dict[str, str]:
-    """Software and hardware identification of this run, as strings."""
+def software() -> dict[str, str]:
+    """What software made a result, as strings: what a trial's log records (its bytes do not name
+    the machine, so two machines' logs of one trial can be compared)."""
     import numpy as np
 
     return {
@@ -72,6 +73,13 @@ def identification() -> dict[str, str]:
         "python": sys.version.split()[0],
         "numpy": np.__version__,
         "blas": blas_kernels(),
+    }
+
+
+def identification() -> dict[str, str]:
+    """Software and hardware identification of this run, as strings (campaign indexes, JUnit)."""
+    return {
+        **software(),
         "host": socket.gethostname(),
         "platform": platform.platform(),
         "machine": platform.machine(),

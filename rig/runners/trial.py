@@ -14,20 +14,17 @@ judge aborts it, or when a node raises, and the TRIAL_STOP event says why.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
-
-import numpy as np
 
 from rig.analysis.effects import fault_effects
 from rig.control.sampled import analytic_loop
 from rig.core import messages as m
 from rig.core.config import ConfigError, TrialConfig, as_dict
 from rig.core.faultplan import FaultSchedule, misplaced
-from rig.core.provenance import blas_kernels, git_revision, package_version
+from rig.core.provenance import software
 from rig.core.topics import ALL, BY_NAME, EVENTS, FAULTS, MOTOR, PLOT, TRUTH
 from rig.logs.durable import RecordingError, discard_unrecorded
 from rig.logs.plot import PlotDeriver
@@ -109,14 +106,7 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
             "settle_s": str(cfg.settle_s),
             "mode": "in-process",
         },
-        "provenance": {
-            "package": "pts-rig",
-            "version": package_version(),
-            "git_revision": git_revision(),
-            "python": sys.version.split()[0],
-            "numpy": np.__version__,
-            "blas": blas_kernels(),
-        },
+        "provenance": software(),
         "design": {
             "cp": f"{gains.cp:.12g}",
             "ff_T_s": "" if gains.ff_T_s is None else f"{gains.ff_T_s:.12g}",
