@@ -37,6 +37,8 @@ def main() -> None:
     ap.add_argument("--no-log", action="store_true", help="run without writing an MCAP")
     ap.add_argument("--no-fuse", action="store_true",
                     help="step the bench and the servo one by one, not as one fused loop (to compare)")
+    ap.add_argument("--no-spans", action="store_true",
+                    help="fused, but never as lifted spans of the velocity loop (to compare)")
     ap.add_argument("--writer", default="process", choices=WRITERS,
                     help="the MCAP writer: its own process (rig trial's) or a thread of the trial's")
     ap.add_argument("--cases", action="store_true", help="run the acceptance cases and print their table")
@@ -47,18 +49,20 @@ def main() -> None:
     one(args, verbose=True)
 
 
-# (label, crop, whole frame every S, log, fused, goal): issue 13's acceptance cases, and one to
-# compare the fused velocity loop with
-CASES = [("default: 64x64 crops + a whole frame every 1 s", 64, 1.0, True, True, None),
-         ("64x64 crops, every frame", 64, 0.0, True, True, 30.0),
-         ("every frame whole", 0, 0.0, True, True, 12.0),
-         ("logging off", 64, 1.0, False, True, 45.0),
-         ("logging off, bench and servo stepped one by one", 64, 1.0, False, False, None)]
+# (label, crop, whole frame every S, log, fused, spans, goal): issue 13's acceptance cases, and two
+# to compare the lifted spans and the fused velocity loop with
+CASES = [("default: 64x64 crops + a whole frame every 1 s", 64, 1.0, True, True, True, None),
+         ("64x64 crops, every frame", 64, 0.0, True, True, True, 30.0),
+         ("every frame whole", 0, 0.0, True, True, True, 12.0),
+         ("logging off", 64, 1.0, False, True, True, 45.0),
+         ("logging off, fused but no lifted spans", 64, 1.0, False, True, False, None),
+         ("logging off, bench and servo stepped one by one", 64, 1.0, False, False, False, None)]
 
 
 def cases(args) -> None:
-    for label, crop, whole, log, fused, goal in CASES:
-        args.crop, args.full_frame_every, args.no_log, args.no_fuse = crop, whole, not log, not fused
+    for label, crop, whole, log, fused, spans, goal in CASES:
+        args.crop, args.full_frame_every, args.no_log, args.no_fuse, args.no_spans = (
+            crop, whole, not log, not fused, not spans)
         rtf, size = one(args, verbose=False)
         print(f"  {label:48} {rtf:5.1f}x  {size / 1e6:7.1f} MB" + (f"  (goal >= {goal:g}x)" if goal else ""),
               flush=True)
@@ -105,6 +109,7 @@ def _run_one(args, verbose: bool, planned_s, pixels_s) -> tuple[float, int]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
         res = run_trial(prep, None if args.no_log else out, profile=verbose, fuse=not args.no_fuse,
+                        spans=not args.no_spans,
                         writer=args.writer)
         size = 0 if args.no_log else out.stat().st_size
     if not verbose:
@@ -112,6 +117,7 @@ def _run_one(args, verbose: bool, planned_s, pixels_s) -> tuple[float, int]:
     t = res.timing
     steps = {k[5:]: v for k, v in t.items() if k.startswith("step:")}
     rows = [
+        ("velocity loop spans (bench + servo, lifted)", steps.get("loop span", 0.0)),
         ("physics (bench, less rendering)", steps.get("bench", 0.0) - planned_s[0]),
         ("rendering (synthetic frames)", planned_s[0] + pixels_s[0]),
         ("centroiding (camera node)", steps.get("camera", 0.0) - pixels_s[0]),

@@ -45,6 +45,22 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+def recorded_schedulers(monkeypatch) -> list:
+    """The schedulers rig.runners.trial makes from now on (a test reads their counters)."""
+    import rig.runners.trial as trial_mod
+    from rig.runners.scheduler import Scheduler
+
+    made: list = []
+
+    class Recording(Scheduler):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(trial_mod, "Scheduler", Recording)
+    return made
+
+
 def trial_cfg(**over):
     """A TrialConfig from nested overrides (``controller={"kind": "sp"}`` ...), env ignored."""
     return load_config(cli=over, environ={})

@@ -1,7 +1,9 @@
 """The fused velocity loop (rig.runners.scheduler.fuse): in-process, the bench and the servo step
 as one loop between the ticks where anything else is due. It is only a faster way of stepping
 them: every message is the one the nodes stepped one by one give, also when a fault, a limit or a
-frame falls inside a fused span (each case below makes sure its event really happens)."""
+frame falls inside a fused span (each case below makes sure its event really happens). The lifted
+spans, which fuse further with arithmetic of their own, are tests/test_loop_span.py's: here they
+are off."""
 
 from __future__ import annotations
 
@@ -12,10 +14,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import rig.runners.trial as trial_mod
 from rig.runners.scheduler import Scheduler
 from rig.runners.trial import prepare, run_trial
-from tests.conftest import trial_cfg
+from tests.conftest import recorded_schedulers, trial_cfg
 
 NOISY = {"gyro_noise": 1e-4, "frame_jitter_s": 0.001, "gyro_lsb": 1e-6}
 
@@ -37,15 +38,9 @@ CASES = {
 
 def _run(over: dict, fuse: bool, monkeypatch) -> tuple[list, dict, int]:
     """(payloads, faults, fused ticks) of a 1.2 s trial with or without the fused loop."""
-    made: list[Scheduler] = []
-
-    class Recording(Scheduler):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            made.append(self)
-
-    monkeypatch.setattr(trial_mod, "Scheduler", Recording)
-    res = run_trial(prepare(trial_cfg(duration_s=1.2, settle_s=0.2, seed=3, **over)), keep_payloads=True, fuse=fuse)
+    made = recorded_schedulers(monkeypatch)
+    res = run_trial(prepare(trial_cfg(duration_s=1.2, settle_s=0.2, seed=3, **over)), keep_payloads=True, fuse=fuse,
+                    spans=False)
     return res.payloads, res.faults, made[0].fused_ticks
 
 

@@ -422,6 +422,26 @@ class BlockBuilder:
             return self.flush()
         return None
 
+    def extend(self, t0_ns: int, rows: list) -> list[tuple[int, Message]]:
+        """Add the samples ``rows`` (each a sequence of the signals' values), the first at ``t0_ns``
+        and the next on the block's time grid: what :meth:`add` of each in turn does, in one call.
+        Returns ``(index of the sample that completed it, block)`` for each block completed."""
+        have = self._rows
+        if have and t0_ns != self._t0 + len(have) * self.dt_ns:   # off the grid: one by one
+            done = ((k, self.add(t0_ns + k * self.dt_ns, *row)) for k, row in enumerate(rows))
+            return [(k, b) for k, b in done if b is not None]
+        done = []
+        i, n = 0, len(rows)
+        while i < n:
+            if not self._rows:
+                self._t0 = t0_ns + i * self.dt_ns
+            take = min(self.length - len(self._rows), n - i)
+            self._rows.extend(rows[i:i + take])
+            i += take
+            if len(self._rows) >= self.length:
+                done.append((i - 1, self.flush()))
+        return done
+
     def flush(self) -> Message | None:
         if not self._rows:
             return None

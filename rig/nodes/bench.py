@@ -66,6 +66,7 @@ class Bench:
         # Every tick steps four systems and reads six outputs: one generated function does it all
         # (the same arithmetic as the systems' own functions, without the calls between them).
         target_c = tuple(float(v) for v in tm.C[0])
+        self.output_rows = {"angle": angle_c, "rate": rate_c, "target": target_c}   # (rig.nodes.loop_span)
         assert not tm.D.any() and not plant.D.any()     # (the outputs have no feedthrough)
         self._tick = compile_tick(self.plant + self.target, [(2, target_c), (3, target_c), (0, angle_c), (1, angle_c),
                                                              (0, rate_c), (1, rate_c)])

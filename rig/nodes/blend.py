@@ -46,6 +46,10 @@ _BRANCHES = 3      # virtual models of the inputs cp r, c1, c2
 class BlendController(Controller):
     """The ``blend`` kind (both axes). Inputs: boresight errors. Outputs: velocity commands."""
 
+    # Its law keeps state of its own that Controller.span_state does not capture: in-process it
+    # steps tick by tick, never ahead over a lifted span (rig.runners.scheduler).
+    span_state = None
+
     def __init__(self, cfg: ControllerConfig, bench: BenchConfig, log: LogConfig, gains: Gains | None = None,
                  source: str = "controller", trial: TrialConfig | None = None) -> None:
         super().__init__(cfg, bench, log, gains, source)

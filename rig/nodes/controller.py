@@ -267,6 +267,28 @@ class Controller:
             outs.append(Out(TELEMETRY.name, block))
         return outs
 
+    def span_state(self) -> tuple:
+        """What a step with an empty inbox changes, to put back with :meth:`restore_span_state`: the
+        in-process scheduler steps the controller ahead over a span of the velocity loop, and
+        undoes those steps when the span is not taken (rig.runners.scheduler). With no frame and no
+        servo state, a step changes only these: the model, its history, the feedforward filter's
+        state, the loss of the target (its ramp), the command's sequence, the telemetry block and
+        the fault counts; the Kalman predictor is only read."""
+        tel, faults = self.telemetry, self.faults
+        return (self.stale, self.lost_ns, list(self.u_at_loss), list(self.e_held), list(self.u_last), list(self.ym),
+                [deque(h, maxlen=h.maxlen) for h in self.hist],
+                None if self.ff is None else [f.x for f in self.ff], self.saturated, self.seq,
+                list(tel._rows), tel._t0, tel.seq, faults.counts.copy(), faults._seq)
+
+    def restore_span_state(self, state: tuple) -> None:
+        (self.stale, self.lost_ns, self.u_at_loss, self.e_held, self.u_last, self.ym, self.hist, ff, self.saturated,
+         self.seq, rows, t0, tel_seq, counts, fault_seq) = state
+        if ff is not None:
+            for f, x in zip(self.ff, ff):
+                f.x = x
+        self.telemetry._rows, self.telemetry._t0, self.telemetry.seq = rows, t0, tel_seq
+        self.faults.counts, self.faults._seq = counts, fault_seq
+
     def finish(self, t_ns: int) -> list[Out]:
         outs = []
         block = self.telemetry.flush()

@@ -12,6 +12,17 @@ nothing is in flight, the scheduler calls their quiet steps back to back and han
 over directly, instead of routing two messages a tick. Each node says when its tick is the usual
 one (``quiet``) and its ``quiet_step`` does exactly what its ``step`` would, so the messages are
 the same either way (tests/test_fused_loop.py compares them).
+
+A fused pair may also run whole spans in one call (``fuse(..., span=...)``): a kernel that knows
+both nodes computes every tick of a span at once (rig.nodes.loop_span: the velocity loop as a
+lifted linear map). A span runs from a tick where both nodes are on their usual path to the next
+instant anything else can happen (a delivery, another node due, the end of the run), and may
+hold the ticks of *feeders*: nodes whose input nothing in the span can change (the controller,
+between frames), which are stepped first, ahead of the span, their commands to the pair handed
+to the kernel. The kernel checks that every tick of the span is a usual one; where it is not, the
+feeders' steps are undone (``span_state`` / ``restore_span_state``) and the ticks are stepped as
+above. The messages are those of the ticks stepped one by one, in the same order, with the
+kernel's own arithmetic (tests/test_loop_span.py).
 """
 
 from __future__ import annotations
@@ -58,6 +69,22 @@ class _Fused:
     forward: str
     back: str
     runs: list[int]
+    kernel: Any = None                  # the pair's span kernel, if it has one
+    feeders: tuple[_Slot, ...] = ()     # nodes that may be stepped ahead of a span
+    span_runs: list[int] = field(default_factory=list)   # ticks from cycle tick k that a span may hold
+    retry_tick: int = 0                 # no span is tried before this tick (one was just refused)
+
+
+def _runs(fusable: list[bool]) -> list[int]:
+    """For each tick k of a cycle: how many ticks from k on are ``fusable`` (runs that wrap the
+    cycle included; the whole cycle's length when every tick is)."""
+    n = len(fusable)
+    if all(fusable):
+        return [n] * n
+    runs = [0] * n
+    for k in range(2 * n - 1, -1, -1):        # twice round: runs that wrap the cycle
+        runs[k % n] = runs[(k + 1) % n] + 1 if fusable[k % n] else 0
+    return runs
 
 
 class Scheduler:
@@ -75,8 +102,11 @@ class Scheduler:
         self._routes: dict[str, tuple[tuple[Tap, ...], tuple[list[Any], ...]]] = {}
         self._cycle: list[tuple[_Slot, ...]] | None = None
         self._fuse: tuple[str, str, str, str] | None = None
+        self._span: Callable[[Node, Node], Any] | None = None
         self._fused: _Fused | None = None
         self.fused_ticks = 0     # ticks run fused (for benchmarks and tests)
+        self.span_ticks = 0      # of which in spans
+        self.spans_refused = 0   # spans computed and not taken (a limit acted in them)
         self.t_ns = 0
         self.tick = 0
         self.step_seconds: dict[str, float] | None = None   # per-node CPU time, when profiling
@@ -98,12 +128,15 @@ class Scheduler:
         self._routes.clear()
         self._cycle = None
 
-    def fuse(self, first: str, second: str, forward: str, back: str) -> None:
+    def fuse(self, first: str, second: str, forward: str, back: str,
+             span: Callable[[Node, Node], Any] | None = None) -> None:
         """Run the nodes ``first`` and ``second`` as one loop wherever they can be: see the module's
         docstring. It applies only where it cannot change a message: both step at every base tick
         and have quiet steps (a node wrapped by fault injection has none), ``forward`` is heard by
-        ``second`` alone and ``back`` by ``first`` alone, and no tap observes either."""
+        ``second`` alone and ``back`` by ``first`` alone, and no tap observes either. ``span``:
+        makes the pair's span kernel from the two nodes (None where they cannot have one)."""
         self._fuse = (first, second, forward, back)
+        self._span = span
         self._cycle = None
 
     def _fusion(self, table: list[tuple[_Slot, ...]] | None) -> _Fused | None:
@@ -118,15 +151,14 @@ class Scheduler:
                 or self._subs.get(forward) != [b] or self._subs.get(back) != [a]
                 or self._route(forward)[0] or self._route(back)[0]):
             return None
-        fusable = [all(s in (a, b) or s.every == 0 for s in slots) for slots in table]
-        n = len(table)
-        runs = [0] * n
-        if all(fusable):
-            runs = [n] * n
-        else:
-            for k in range(2 * n - 1, -1, -1):        # twice round: runs that wrap the cycle
-                runs[k % n] = runs[(k + 1) % n] + 1 if fusable[k % n] else 0
-        return _Fused(a, b, forward, back, runs)
+        fused = _Fused(a, b, forward, back, _runs([all(s in (a, b) or s.every == 0 for s in slots) for slots in table]))
+        kernel = self._span(a.node, b.node) if self._span is not None else None
+        if kernel is not None:
+            feeders = tuple(s for s in self._slots if s.every and s not in (a, b)
+                            and callable(getattr(type(s.node), "span_state", None)))
+            fused.kernel, fused.feeders = kernel, feeders
+            fused.span_runs = _runs([all(s in (a, b) or s.every == 0 or s in feeders for s in slots) for slots in table])
+        return fused
 
     def tap(self, fn: Tap, topics: Iterable[str] | None = None) -> None:
         """Observe every delivered message (the recorder): ``fn(t_ns, topic, msg)``, optionally
@@ -245,6 +277,71 @@ class Scheduler:
         drives[0] = drive            # (for the next tick, as the second one's step would have)
         return done
 
+    def _run_span(self, f: _Fused, t: int, tick: int, n: int) -> int:
+        """Up to ``n`` ticks from ``t`` (the scheduler's tick ``tick``) as one span of the fused
+        pair's kernel, with its feeders stepped ahead (the module's docstring): the ticks done, 0
+        where the span is not taken (nothing changed; the ticks are then stepped as usual)."""
+        a, b, kernel = f.first, f.second, f.kernel
+        drives = a.inbox[f.back]
+        if len(drives) != 1 or any(lst for s in self._slots for lst in s.lists if lst is not drives):
+            return 0
+        n = kernel.bound(t, n, drives[0])
+        if not n:
+            return 0
+        base, timing = self.base_period_ns, self.step_seconds
+        due = sorted((k, self._slots.index(s), s) for s in f.feeders for k in range(-tick % s.every, n, s.every))
+        saved = [(s, s.node.span_state()) for s in f.feeders]
+        commands: list[tuple[int, float, float]] = []
+        fed: list[tuple[int, int, list[Out]]] = []
+        command_inbox = b.inbox.get(kernel.command_topic)
+        taken = True
+        for k, order, slot in due:
+            tk = t + k * base
+            try:
+                t0 = time.perf_counter() if timing is not None else 0.0
+                outs = slot.node.step(tk, slot.inbox) or []
+                if timing is not None:
+                    timing[slot.node.name] += time.perf_counter() - t0
+            except Exception:          # (stepped again as usual, it raises there, at its tick)
+                taken = False
+                break
+            for topic, msg, deliver_ns in outs:
+                inboxes = self._route(topic)[1]
+                if topic == kernel.command_topic and inboxes == (command_inbox,) and deliver_ns is None:
+                    cmd = kernel.command(msg)
+                    if cmd is None:
+                        taken = False
+                        break
+                    commands.append((k, *cmd))
+                elif inboxes:              # it would reach a node in the span: not a span
+                    taken = False
+                    break
+            if not taken:
+                break
+            fed.append((k, order, outs))
+        t0 = time.perf_counter() if timing is not None else 0.0
+        span = kernel.advance(t, n, commands) if taken else None
+        if span is None:
+            for slot, state in saved:
+                slot.node.restore_span_state(state)
+            f.retry_tick = tick + n
+            self.spans_refused += 1
+            return 0
+        events, drive = kernel.commit(span)
+        if timing is not None:
+            timing["loop span"] = timing.get("loop span", 0.0) + time.perf_counter() - t0
+        # What the span published, in the order its ticks would have: by tick, then by node.
+        ia, ib = self._slots.index(a), self._slots.index(b)
+        merged = sorted([(k, ia, outs) for k, outs, _ in events] + [(k, ib, outs) for k, _, outs in events] + fed,
+                        key=lambda e: (e[0], e[1]))
+        for k, _, outs in merged:
+            if outs:
+                self._publish(t + k * base, outs)
+        if command_inbox is not None:
+            command_inbox.clear()          # (the kernel took the commands)
+        drives[0] = drive
+        return n
+
     def _timed(self, name: str, fn: Callable) -> Callable:
         """``fn`` with its time added to ``name``'s step time (profiling)."""
         timing = self.step_seconds
@@ -274,11 +371,20 @@ class Scheduler:
                 _, _, topic, msg = heapq.heappop(pending)
                 self._deliver(t, topic, msg)
             tick = self.tick
-            if fused is not None and fused.runs[tick % cycle]:
-                n = min(fused.runs[tick % cycle], -(-(end_ns - t) // base))
+            if fused is not None:
+                k = tick % cycle
+                most = -(-(end_ns - t) // base)
                 if progress is not None and progress_every:
-                    n = min(n, progress_every - tick % progress_every)
-                done = self._run_fused(fused, t, n, table[tick % cycle])
+                    most = min(most, progress_every - tick % progress_every)
+                done = 0
+                if fused.kernel is not None and fused.span_runs[k] and tick >= fused.retry_tick:
+                    n = min(fused.span_runs[k], most)
+                    if pending:
+                        n = min(n, -(-(pending[0][0] - t) // base))
+                    done = self._run_span(fused, t, tick, n)
+                    self.span_ticks += done
+                if not done and fused.runs[k]:
+                    done = self._run_fused(fused, t, min(fused.runs[k], most), table[k])
                 if done:
                     self.fused_ticks += done
                     self.tick = tick = tick + done

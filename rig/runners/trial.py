@@ -32,6 +32,7 @@ from rig.logs.writer import open_recorder
 from rig.nodes.design import RigDesign, design
 from rig.nodes.graph import FUSED_LOOP, in_process_nodes
 from rig.nodes.inject import FaultAnnouncer, inject
+from rig.nodes.loop_span import lifted
 from rig.runners.scheduler import NodeError, Scheduler
 from rig.runners.verdict import TrialJudge, Verdict
 from rig.signals.metrics import Signals, TrialMetrics, concat_blocks, trial_metrics
@@ -121,7 +122,7 @@ def trial_metadata(prep: PreparedTrial) -> dict[str, dict[str, str]]:
 def run_trial(prep: PreparedTrial, out: str | Path | None = None,
               progress: Callable[[float, float], None] | None = None,
               keep_payloads: bool = False, profile: bool = False, live=None, fuse: bool = True,
-              writer: str = "thread") -> TrialResult:
+              spans: bool = True, writer: str = "thread") -> TrialResult:
     """Run a prepared trial; log to ``out`` if given. Always finishes the MCAP.
 
     The MCAP's log times start at the trial's real start time (the simulated time plus that
@@ -129,7 +130,9 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     channels (``log.plot_rate_hz``). ``live`` (a :class:`rig.logs.live.LiveView`) gets every
     message too, and paces the simulation (``live.pace(t_ns)``, every 10 ms simulated).
     ``profile`` records where the time goes (per node, encoding, logging) in ``result.timing``.
-    ``fuse=False`` steps the bench and the servo one by one (the same messages, slower: to compare).
+    ``fuse=False`` steps the bench and the servo one by one (the same messages, slower: to compare);
+    ``spans=False`` keeps them fused but never as lifted spans (rig.nodes.loop_span: the same
+    messages to the last bits, slower).
     ``writer``: the MCAP writer, ``thread`` (in this process) or ``process`` (its own, off this
     process's GIL: rig.logs.writer; the same log).
     """
@@ -146,7 +149,7 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     for node in nodes:
         sched.add(node)
     if fuse:
-        sched.fuse(*FUSED_LOOP)
+        sched.fuse(*FUSED_LOOP, span=lifted if spans else None)
     if profile:
         sched.profile()
     encode_s = 0.0

@@ -1,0 +1,318 @@
+"""The velocity loop over a span of physics ticks in one matrix product (the in-process fast path).
+
+Between two instants where anything but the velocity loop can happen (a frame reaching the
+camera, a target-mirror block, the motor driver's status frame, the end of a judge's slice), the
+bench's physics and the servo's velocity loop are, tick after tick, one linear time-invariant
+system per axis: the tracking mirror (ZOH), the target mirror, C_v, the servo's rate observer and
+its low-passed innovation, driven by the servo's velocity command and the target-mirror setpoints.
+Over n ticks its state, and every sample the log records of it, are one matrix product with the
+state at the span's start and the span's inputs: the lifted map, computed once per span length
+(:meth:`LoopSpan._lifted`). The in-process scheduler (rig.runners.scheduler) runs a span so, with
+the controller's commands of the span stepped first (the controller hears nothing of the loop
+between frames).
+
+It stands in for the nodes' own ticks only where they would take their usual path: the samples
+it computes are checked against every limit the nodes apply (the servo's drive clamp, rate and
+angle limits and rate residual, the motor driver's drive limit, the limit switch, the mechanical
+stops); where one would act, the span is not taken and the nodes step it one tick at a time. The
+same holds for a gyro with noise, bias or quantisation (random draws a tick, a rounding), which
+this map does not model: such a bench always steps tick by tick.
+
+The arithmetic is not the nodes' own (a matrix product sums in another order), so the samples
+agree with the tick-by-tick ones to the last few bits, not bit for bit: tests/test_loop_span.py
+holds them to 1e-9 of the signals' range and the ETF to 0.001 dB.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from rig.core.config import MIRROR_STOP_RAD
+from rig.core.node import Out
+from rig.core import messages as m
+from rig.core.topics import GYRO, MOTOR, TRUTH, VELOCITY_CMD
+from rig.nodes.motor import STATUS_PERIOD_NS, MotorState
+
+# The samples of each tick the map yields (one row each, per axis), in this order.
+OUTPUTS = ("target", "mirror", "rate", "drive", "residual", "observed_angle", "mirror_state_angle")
+_TGT, _ANG, _RATE, _DRIVE, _RES, _OBS, _STOP = range(len(OUTPUTS))
+_LOST = int(m.CommandState.LOST)
+MIN_TICKS = 4          # a shorter span is stepped tick by tick (the product would not pay)
+
+
+def unsupported(bench, servo) -> str | None:
+    """Why the bench and the servo cannot run as lifted spans, or None."""
+    if bench._noisy_gyro:
+        return "the gyro has noise, bias or quantisation"
+    if servo.observer is None:
+        return "the servo has no rate observer"
+    if servo.period_ns != bench.period_ns:
+        return "the servo does not run at the physics rate"
+    return None
+
+
+def lifted(bench, servo) -> "LoopSpan | None":
+    """The lifted spans of ``bench`` and ``servo``, or None where they cannot have them."""
+    return None if unsupported(bench, servo) else LoopSpan(bench, servo)
+
+
+@dataclass
+class Span:
+    """A computed span, not yet committed: ``t_ns`` its first tick, ``n`` ticks, ``y`` the samples
+    (n, len(OUTPUTS), 2 axes), ``final`` the state after it (per axis), ``v`` the servo's velocity
+    command of each tick (n, 2), ``commands`` (tick index, vx, vy) where it took a new one."""
+
+    t_ns: int
+    n: int
+    y: np.ndarray
+    final: list[list[float]]
+    v: np.ndarray
+    commands: list[tuple[int, float, float]]
+    setpoint: tuple[float, float]
+
+
+class LoopSpan:
+    """The bench and the servo of one in-process trial as a lifted linear map (see the module).
+
+    The scheduler's side of it: :meth:`bound` (how far a span may go), :meth:`command` (a message
+    the controller sent the servo, as the servo takes it), :meth:`advance` (the span computed, or
+    None) and :meth:`commit` (the nodes' state and outputs)."""
+
+    command_topic = VELOCITY_CMD.name
+
+    def __init__(self, bench, servo) -> None:
+        why = unsupported(bench, servo)
+        if why:
+            raise ValueError(why)
+        self.bench, self.servo = bench, servo
+        self.base_ns = bench.period_ns
+        rows = bench.output_rows
+        plant_A, plant_B = bench.plant[0].coefficients
+        target_A, target_B = bench.target[0].coefficients
+        cv_A, cv_B = servo.cv[0].coefficients
+        cv = servo.design.controller
+        obs = servo.observer
+        self._sizes = (len(plant_A), len(target_A), len(cv_A))
+        self._one = _one_tick(plant_A, plant_B, rows["angle"], rows["rate"], target_A, target_B, rows["target"],
+                              cv_A, cv_B, tuple(float(v) for v in cv.C[0]) if cv.n else (), float(cv.D[0, 0]),
+                              obs.A, obs.B, obs.C, obs.L, servo.residual_alpha)
+        self.S = self._one[0].shape[0]
+        self._lifted = functools.lru_cache(maxsize=8)(self._lift)
+        cfg = servo.cfg
+        self.drive_limit = min(cfg.drive_limit, bench.motor.limit)
+
+    # -- the map ------------------------------------------------------------------------
+    def _lift(self, n: int) -> np.ndarray:
+        """The lifted map of n ticks: rows (n x OUTPUTS, tick-major, then the final state) over
+        the columns [state at the start, the n ticks' velocity commands, their setpoints]."""
+        F, Gv, Gs, H, Jv, Js = self._one
+        S, r = self.S, len(OUTPUTS)
+        Z = np.zeros((S, S + 2 * n))
+        Z[:, :S] = np.eye(S)
+        M = np.empty((n * r + S, S + 2 * n))
+        for k in range(n):
+            Y = H @ Z
+            Y[:, S + k] += Jv
+            Y[:, S + n + k] += Js
+            M[k * r:(k + 1) * r] = Y
+            Z = F @ Z
+            Z[:, S + k] += Gv
+            Z[:, S + n + k] += Gs
+        M[n * r:] = Z
+        return M
+
+    def _state(self, axis: int) -> list[float]:
+        b, s = self.bench, self.servo
+        return (b.plant[axis].x + b.target[axis].x + s.cv[axis].x + s.obs_x[axis]
+                + [s.residual[axis], s.last_drive[axis], b.target_cmd[axis]])
+
+    # -- what the scheduler asks ---------------------------------------------------------
+    def bound(self, t_ns: int, n: int, drive) -> int:
+        """How many ticks from ``t_ns`` (at most ``n``) may run as one span, given the drive frame
+        in the bench's inbox: 0 when the nodes are not on their usual path at ``t_ns``. The span
+        ends before the motor driver's next status frame, the end of the target-mirror buffer and a
+        frame whose delivery would fall inside it (rig.nodes.bench.delivery_horizon)."""
+        b, s, base = self.bench, self.servo, self.base_ns
+        if drive != s.last_drive or not (b.quiet(t_ns, drive) and s.quiet(t_ns)):
+            return 0
+        motor = b.motor
+        if motor.state is not MotorState.FOLLOWING:
+            return 0
+        n = min(n, -(-(motor._status_ns + STATUS_PERIOD_NS - t_ns) // base))
+        sp = b._setpoints
+        if sp is not None:
+            t0, dts, xs, _ = sp
+            n = min(n, -(-(t0 + len(xs) * dts - t_ns) // base))
+        end = t_ns + n * base
+        frame = -(-t_ns // b.frame_ns) * b.frame_ns          # the first frame instant in the span
+        while frame < end:
+            if b.jitter_ns or b.delivery_horizon(frame - 1) < end:
+                n = (frame - t_ns) // base
+                break
+            frame += b.frame_ns
+        return n if n >= MIN_TICKS else 0
+
+    def command(self, msg) -> tuple[float, float] | None:
+        """``msg`` (a VelocityCommand for the servo) as the servo's usual path takes it: its
+        velocities, or None where the servo would do more (reject it, or hold for a lost target)."""
+        if msg.state == _LOST or msg.header.stamp_ns < self.servo.first_ns or not m.all_finite(msg.vx, msg.vy):
+            return None
+        return msg.vx, msg.vy
+
+    def advance(self, t_ns: int, n: int, commands: list[tuple[int, float, float]]) -> Span | None:
+        """The span of ``n`` ticks from ``t_ns`` (:meth:`bound` allowed it), the servo taking the
+        velocity command ``(vx, vy)`` at tick index k for each ``(k, vx, vy)`` of ``commands``;
+        None where the nodes would leave their usual path in it. Changes no node's state."""
+        b, s, base = self.bench, self.servo, self.base_ns
+        cfg = s.cfg
+        rl = cfg.rate_limit
+        v = np.empty((n, 2))
+        last, (vx, vy) = 0, s.vcmd
+        cmd_ns = s.cmd_ns           # (None: no command yet, no timeout)
+        for k, cx, cy in commands + [(n, None, None)]:
+            # The command held until tick k: within the rate limit and not timed out at its last tick.
+            if not (-rl <= vx <= rl and -rl <= vy <= rl) or (
+                    cmd_ns is not None and t_ns + (k - 1) * base - cmd_ns > s.timeout_ns):
+                return None                  # (False for NaN too)
+            v[last:k] = (vx, vy)
+            last, vx, vy, cmd_ns = k, cx, cy, t_ns + k * base
+        v[last:] = (vx, vy)
+        sp = b._setpoints
+        S = self.S
+        w = np.empty((S + 2 * n, 2))
+        w[:S, 0] = self._state(0)
+        w[:S, 1] = self._state(1)
+        w[S:S + n] = v
+        if sp is None:
+            w[S + n:] = b.target_cmd
+            setpoint = b.target_cmd
+        else:
+            t0, dts, xs, ys = sp
+            if dts == base:
+                i = (t_ns - t0) // dts
+                w[S + n:, 0] = xs[i:i + n]
+                w[S + n:, 1] = ys[i:i + n]
+            else:
+                idx = [(t_ns + k * base - t0) // dts for k in range(n)]
+                w[S + n:, 0] = [xs[i] for i in idx]
+                w[S + n:, 1] = [ys[i] for i in idx]
+            setpoint = (float(w[-1, 0]), float(w[-1, 1]))
+        r = len(OUTPUTS)
+        out = self._lifted(n) @ w
+        y = out[:n * r].reshape(n, r, 2)
+        peak = np.abs(y).max(axis=(0, 2)).tolist()
+        # Every limit the nodes apply, on the span's samples (each comparison False for NaN):
+        if not (peak[_DRIVE] <= self.drive_limit                        # the servo's clamp, the motor's limit
+                and peak[_RES] <= s.residual_limit                       # the gyro agrees with the drive
+                and peak[_OBS] < cfg.angle_limit                         # the servo's soft angle limit
+                and peak[_STOP] <= MIRROR_STOP_RAD                       # the mechanical stops
+                and peak[_ANG] < b.motor.safe_angle):                    # the limit switch
+            return None
+        return Span(t_ns, n, y, out[n * r:].T.tolist(), v, commands, setpoint)
+
+    def commit(self, span: Span) -> tuple[list[tuple[int, list[Out], list[Out]]], tuple[float, float]]:
+        """Make ``span`` the nodes' state, as their ticks would have left it. Returns what each
+        node publishes in it, by tick: ``(tick index, the bench's outputs, the servo's outputs)``
+        for the ticks where either publishes (a block completed, a frame exposed), in tick order;
+        and the drive frame the servo sent at the last tick (for the bench's next tick)."""
+        b, s, base = self.bench, self.servo, self.base_ns
+        t, n, y = span.t_ns, span.n, span.y
+        d0 = s.last_drive
+        drives = y[:, _DRIVE, :]
+        # The logged samples, as the nodes' blocks hold them (rig.core.messages.BlockBuilder).
+        truth = np.empty((n, 6))
+        truth[:, 0:2] = y[:, _TGT, :]
+        truth[:, 2:4] = y[:, _ANG, :]
+        truth[0, 4:6] = d0
+        truth[1:, 4:6] = drives[:-1]
+        motor = np.empty((n, 4))
+        motor[:, 0:2] = drives
+        motor[:, 2:4] = span.v
+        outs: dict[int, tuple[list[Out], list[Out]]] = {}
+
+        def at(k: int) -> tuple[list[Out], list[Out]]:
+            return outs.setdefault(k, ([], []))
+
+        for k, block in b.truth.extend(t, truth.tolist()):
+            at(k)[0].append(Out(TRUTH.name, block))
+        # The exposure's ticks (the frame instant, and the ticks before it an exposure averages).
+        frame_ns, window = b.frame_ns, b.frame_ns - b.exposure_ticks * base
+        for k in range(n):
+            tk = t + k * base
+            phase = tk % frame_ns
+            if phase == 0 or phase > window:
+                tgt, ang = y[k, _TGT], y[k, _ANG]
+                b._expose(tk, float(tgt[0] - ang[0]), float(tgt[1] - ang[1]), at(k)[0])
+        for k, block in s.gyro_block.extend(t, y[:, _RATE, :].tolist()):
+            at(k)[1].append(Out(GYRO.name, block))
+        for k, block in s.motor_block.extend(t, motor.tolist()):
+            at(k)[1].append(Out(MOTOR.name, block))
+        # The state after the last tick.
+        t_last = t + (n - 1) * base
+        p, nt, nc = self._sizes
+        for axis, z in enumerate(span.final):
+            b.plant[axis].x = z[:p]
+            b.target[axis].x = z[p:p + nt]
+            s.cv[axis].x = z[p + nt:p + nt + nc]
+            o = z[p + nt + nc:p + nt + nc + 3]
+            s.obs_x[axis] = o
+            s.angle[axis] = o[1]
+            s.residual[axis] = z[p + nt + nc + 3]
+        last = y[-1]
+        applied = (float(truth[-1, 4]), float(truth[-1, 5]))
+        b.drive = applied
+        b.target_cmd = span.setpoint
+        b.motor.last_valid_ns = t_last
+        b.motor.command = applied
+        b.motor.limited = False
+        s.last_drive = (float(last[_DRIVE, 0]), float(last[_DRIVE, 1]))
+        s.rate = (float(last[_RATE, 0]), float(last[_RATE, 1]))
+        s.last_gyro_ns = s.last_cycle_ns = t_last
+        s.limited = s.clamped = False
+        if span.commands:
+            k, vx, vy = span.commands[-1]
+            s.vcmd = [vx, vy]
+            s.cmd_ns = t + k * base
+            s.timed_out = False
+            s.ramp = 1.0
+        return sorted((k, a, c) for k, (a, c) in outs.items()), s.last_drive
+
+
+def _one_tick(plant_A, plant_B, angle_c, rate_c, target_A, target_B, target_c, cv_A, cv_B, cv_C, cv_D,
+              obs_A, obs_B, obs_C, obs_L, alpha) -> tuple[np.ndarray, ...]:
+    """One tick of one axis (the bench's physics tick, then the servo's cycle) as matrices over
+    the state z = [plant, target mirror, C_v, observer, residual, drive, setpoint] and the tick's
+    inputs v (velocity command) and s (setpoint): z' = F z + Gv v + Gs s, y = H z + Jv v + Js s
+    with y the samples of :data:`OUTPUTS`. Each line below is one line of the nodes' tick
+    (rig.nodes.bench._advance and quiet_step, rig.nodes.servo._control)."""
+    p, nt, nc = len(plant_A), len(target_A), len(cv_A)
+    S = p + nt + nc + 3 + 3
+    width = S + 2
+    unit = np.eye(width)
+    z = list(unit[:S])
+    v, s = unit[S], unit[S + 1]
+    plant, target, cv = z[:p], z[p:p + nt], z[p + nt:p + nt + nc]
+    observer = z[p + nt + nc:p + nt + nc + 3]
+    residual, drive, setpoint = z[S - 3], z[S - 2], z[S - 1]
+
+    def lin(coef, xs):
+        return sum((c * x for c, x in zip(coef, xs)), np.zeros(width))
+
+    # The bench: the mirror and the target mirror over the tick, the drive and setpoint held.
+    plant_new = [lin(plant_A[i], plant) + plant_B[i] * drive for i in range(p)]
+    target_new = [lin(target_A[i], target) + target_B[i] * setpoint for i in range(nt)]
+    tgt, ang, rate = lin(target_c, target_new), lin(angle_c, plant_new), lin(rate_c, plant_new)
+    # The servo: the observer on the drive it sent and the gyro rate, then C_v on the rate error.
+    pred = [lin(obs_A[i], observer) + obs_B[i] * drive for i in range(3)]
+    innov = rate - lin(obs_C, pred)
+    observer_new = [pred[i] + obs_L[i] * innov for i in range(3)]
+    residual_new = residual + alpha * (innov - residual)
+    err = v - rate
+    drive_new = lin(cv_C, cv) + cv_D * err
+    cv_new = [lin(cv_A[i], cv) + cv_B[i] * err for i in range(nc)]
+    nxt = np.vstack(plant_new + target_new + cv_new + observer_new + [residual_new, drive_new, s])
+    out = np.vstack([tgt, ang, rate, drive_new, residual_new, observer_new[1], plant_new[1]])
+    return nxt[:, :S], nxt[:, S], nxt[:, S + 1], out[:, :S], out[:, S], out[:, S + 1]
