@@ -123,3 +123,32 @@ def test_a_plot_rate_of_1_khz_gives_every_controller_tick(tmp_path):
 def test_the_analysis_reads_past_the_plot_channels_unless_asked(log):
     path, _, _ = log
     assert read_messages(path).count("plot/true_error") == 0
+
+
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_the_writer_derives_the_plot_messages_a_caller_would_put_after_each_block(tmp_path, writer):
+    from rig.logs.writer import open_recorder
+
+    blocks = [m.BenchTruthBlock(header=m.header(k * 20_000_000, k, "bench"), t0_ns=k * 20_000_000, dt_ns=200_000,
+                                target_x=[0.001 * i for i in range(100)], target_y=[0.0] * 100,
+                                mirror_x=[0.0005 * i for i in range(100)], mirror_y=[1e-4] * 100,
+                                drive_x=[0.0] * 100, drive_y=[0.0] * 100) for k in range(3)]
+    by_caller, by_writer = tmp_path / "caller.mcap", tmp_path / "writer.mcap"
+    deriver = PlotDeriver(500.0)
+    with McapRecorder(by_caller) as rec:
+        for b in blocks:
+            rec.put(TRUTH.name, b, b.t0_ns)
+            for topic, t_ns, data in deriver.derive(TRUTH.name, b):
+                rec.put_bytes(topic, m.PlotSample, data, t_ns, t_ns)
+    rec = open_recorder(writer, by_writer)
+    rec.derive_plots(500.0)
+    for b in blocks:
+        rec.put(TRUTH.name, b, b.t0_ns)
+    rec.close()
+
+    def records(path):
+        with open(path, "rb") as fh:
+            return [(c.topic, msg.log_time, msg.sequence, msg.data) for _, c, msg in make_reader(fh).iter_messages()]
+
+    assert records(by_writer) == records(by_caller)
+    assert sum(topic == "/plot/true_error" for topic, *_ in records(by_writer)) == 30

@@ -29,6 +29,7 @@ from mcap.writer import CompressionType, Writer
 
 from rig.core import messages as m
 from rig.logs.durable import DurableFile, RecordingError, seal
+from rig.logs.plot import DERIVED, PlotDeriver
 from rig.logs.salvage import Loss, ScanReport, log_records
 from rig.logs.segments import segments_of
 
@@ -85,6 +86,7 @@ class LogFile:
         self._chunk_t0: int | None = None
         self._newest_ns: int | None = None
         self.rejected: Counter[str] = Counter()   # messages that cannot be logged, by topic
+        self.plots: PlotDeriver | None = None     # derives the plot channels of the blocks it writes
         try:
             self._writer.start(profile=PROFILE, library="pts-rig")
         except OSError as exc:     # (a full disk, a size limit): the header is not in the file
@@ -124,32 +126,25 @@ class LogFile:
 
     def handle(self, item: tuple) -> None:
         """One item of a front: ("batch", [(topic, class or schema name, log_ns, pub_ns, data)]),
-        ("channel", topic, cls), ("meta", name, dict) or ("attach", name, log_ns, media, data)."""
+        ("channel", topic, cls), ("meta", name, dict), ("attach", name, log_ns, media, data) or
+        ("plots", rate_hz): from now on, each block written is followed by its plot messages
+        (rig.logs.plot), as a caller that derived them would have put them."""
         kind = item[0]
         if kind == "batch":
             t0 = time.perf_counter()
-            off = self.time_offset_ns
+            plots = self.plots
             for topic, cls, log_ns, pub_ns, data in item[1]:
-                ch = self.channel_for(topic, cls)
-                if log_ns < 0 or pub_ns < 0:
-                    # MCAP times are unsigned, and a negative stamp is malformed
-                    # (messages.decode): counted and logged, the file and the rest go on.
-                    self._reject(topic, f"time before the epoch (log {log_ns} ns, stamp {pub_ns} ns)")
-                    continue
-                if self._chunk_t0 is None:
-                    self._chunk_t0 = log_ns
-                elif abs(log_ns - self._chunk_t0) >= self.flush_ns:   # (a time base that jumps back too)
-                    self.flush()
-                    self._chunk_t0 = log_ns
-                # Counted first: a chunk the writer closes in add_message holds this message too.
-                self.count += 1
-                self._newest_ns = log_ns if self._newest_ns is None else max(self._newest_ns, log_ns)
-                self._writer.add_message(ch, log_time=log_ns + off, data=data, publish_time=pub_ns + off,
-                                         sequence=self._seq[topic])
-                self._seq[topic] += 1
-                if self.safe_messages == self.count:    # it did (a full chunk): a new one begins
-                    self._chunk_t0 = None
+                self._add(topic, cls, log_ns, pub_ns, data)
+                if plots is not None and topic in DERIVED:
+                    try:
+                        block = m.decode(cls, data)
+                    except m.DecodeError:
+                        continue           # (rejected where it is read; nothing to plot from it)
+                    for plot_topic, plot_ns, plot_data in plots.derive(topic, block):
+                        self._add(plot_topic, m.PlotSample, plot_ns, plot_ns, plot_data)
             self.busy_s += time.perf_counter() - t0
+        elif kind == "plots":
+            self.plots = PlotDeriver(item[1])
         elif kind == "channel":
             self.channel_for(item[1], item[2])
         elif kind == "meta":
@@ -157,6 +152,28 @@ class LogFile:
         elif kind == "attach":
             _, name, log_ns, media, data = item
             self._writer.add_attachment(log_ns, log_ns, name, media, data)
+
+    def _add(self, topic: str, cls, log_ns: int, pub_ns: int, data: bytes) -> None:
+        ch = self.channel_for(topic, cls)
+        if log_ns < 0 or pub_ns < 0:
+            # MCAP times are unsigned, and a negative stamp is malformed
+            # (messages.decode): counted and logged, the file and the rest go on.
+            self._reject(topic, f"time before the epoch (log {log_ns} ns, stamp {pub_ns} ns)")
+            return
+        if self._chunk_t0 is None:
+            self._chunk_t0 = log_ns
+        elif abs(log_ns - self._chunk_t0) >= self.flush_ns:   # (a time base that jumps back too)
+            self.flush()
+            self._chunk_t0 = log_ns
+        # Counted first: a chunk the writer closes in add_message holds this message too.
+        self.count += 1
+        self._newest_ns = log_ns if self._newest_ns is None else max(self._newest_ns, log_ns)
+        off = self.time_offset_ns
+        self._writer.add_message(ch, log_time=log_ns + off, data=data, publish_time=pub_ns + off,
+                                 sequence=self._seq[topic])
+        self._seq[topic] += 1
+        if self.safe_messages == self.count:    # it did (a full chunk): a new one begins
+            self._chunk_t0 = None
 
     def flush(self) -> None:
         """The open chunk to the file (the mcap writer's own flush)."""
@@ -314,6 +331,12 @@ class Recorder:
         self._check()
         self._flush_batch()  # keep the order of messages, channels and metadata
         self._send(item)
+
+    def derive_plots(self, rate_hz: float) -> None:
+        """The writer derives the plot channels of every block it writes (rig.logs.plot), at
+        ``rate_hz``: the same messages as a caller's PlotDeriver put after each block, made in the
+        writer (the writer process: off the caller's GIL)."""
+        self._put(("plots", rate_hz))
 
     def declare(self, topic: str, cls: type) -> None:
         """Register a channel and its schema up front, so that a topic with no messages is still described."""

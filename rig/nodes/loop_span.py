@@ -37,7 +37,7 @@ from rig.core.topics import GYRO, MOTOR, TRUTH, VELOCITY_CMD
 from rig.nodes.motor import STATUS_PERIOD_NS, MotorState
 
 # The samples of each tick the map yields (one row each, per axis), in this order.
-OUTPUTS = ("target", "mirror", "rate", "drive", "residual", "observed_angle", "mirror_state_angle")
+OUTPUTS = ("target", "mirror", "rate", "drive", "residual", "observed_angle", "mirror_state_angle")   # (logged first)
 _TGT, _ANG, _RATE, _DRIVE, _RES, _OBS, _STOP = range(len(OUTPUTS))
 _LOST = int(m.CommandState.LOST)
 MIN_TICKS = 4          # a shorter span is stepped tick by tick (the product would not pay)
@@ -61,16 +61,16 @@ def lifted(bench, servo) -> "LoopSpan | None":
 
 @dataclass
 class Span:
-    """A computed span, not yet committed: ``t_ns`` its first tick, ``n`` ticks, ``y`` the samples
-    (n, len(OUTPUTS), 2 axes), ``final`` the state after it (per axis), ``v`` the servo's velocity
-    command of each tick (n, 2), ``commands`` (tick index, vx, vy) where it took a new one."""
+    """A computed span, not yet committed: ``t_ns`` its first tick, ``n`` ticks, ``y`` each axis'
+    samples (len(OUTPUTS), n), ``final`` each axis' state after it, ``segments`` the servo's
+    velocity command over the span as (first tick index, vx, vy), ``setpoint`` the bench's last."""
 
     t_ns: int
     n: int
-    y: np.ndarray
-    final: list[list[float]]
-    v: np.ndarray
-    commands: list[tuple[int, float, float]]
+    y: tuple[np.ndarray, np.ndarray]
+    final: tuple[list[float], list[float]]
+    segments: list[tuple[int, float, float]]
+    took_command: bool             # the last segment is a command taken in the span
     setpoint: tuple[float, float]
 
 
@@ -100,29 +100,29 @@ class LoopSpan:
                               cv_A, cv_B, tuple(float(v) for v in cv.C[0]) if cv.n else (), float(cv.D[0, 0]),
                               obs.A, obs.B, obs.C, obs.L, servo.residual_alpha)
         self.S = self._one[0].shape[0]
-        self._lifted = functools.lru_cache(maxsize=8)(self._lift)
-        cfg = servo.cfg
-        self.drive_limit = min(cfg.drive_limit, bench.motor.limit)
+        self._lifted = functools.lru_cache(maxsize=16)(self._lift)
+        self.drive_limit = min(servo.cfg.drive_limit, bench.motor.limit)
 
     # -- the map ------------------------------------------------------------------------
-    def _lift(self, n: int) -> np.ndarray:
-        """The lifted map of n ticks: rows (n x OUTPUTS, tick-major, then the final state) over
-        the columns [state at the start, the n ticks' velocity commands, their setpoints]."""
+    def _lift(self, n: int, starts: tuple[int, ...]) -> np.ndarray:
+        """The lifted map of n ticks whose velocity command changes at the tick indices ``starts``
+        (the first is 0): rows (OUTPUTS x n, output-major, then the final state) over the columns
+        [state at the start, each command's value, the n ticks' setpoints]."""
         F, Gv, Gs, H, Jv, Js = self._one
-        S, r = self.S, len(OUTPUTS)
-        Z = np.zeros((S, S + 2 * n))
+        S, r, c = self.S, len(OUTPUTS), len(starts)
+        segment = np.searchsorted(starts, np.arange(n), side="right") - 1
+        Z = np.zeros((S, S + c + n))
         Z[:, :S] = np.eye(S)
-        M = np.empty((n * r + S, S + 2 * n))
+        M = np.empty((r, n, S + c + n))
         for k in range(n):
             Y = H @ Z
-            Y[:, S + k] += Jv
-            Y[:, S + n + k] += Js
-            M[k * r:(k + 1) * r] = Y
+            Y[:, S + segment[k]] += Jv
+            Y[:, S + c + k] += Js
+            M[:, k] = Y
             Z = F @ Z
-            Z[:, S + k] += Gv
-            Z[:, S + n + k] += Gs
-        M[n * r:] = Z
-        return M
+            Z[:, S + segment[k]] += Gv
+            Z[:, S + c + k] += Gs
+        return np.vstack([M.reshape(r * n, -1), Z])
 
     def _state(self, axis: int) -> list[float]:
         b, s = self.bench, self.servo
@@ -169,41 +169,41 @@ class LoopSpan:
         b, s, base = self.bench, self.servo, self.base_ns
         cfg = s.cfg
         rl = cfg.rate_limit
-        v = np.empty((n, 2))
-        last, (vx, vy) = 0, s.vcmd
+        held = (0, *s.vcmd)
+        segments = commands if commands and commands[0][0] == 0 else [held] + commands
         cmd_ns = s.cmd_ns           # (None: no command yet, no timeout)
-        for k, cx, cy in commands + [(n, None, None)]:
-            # The command held until tick k: within the rate limit and not timed out at its last tick.
+        for i, (k, vx, vy) in enumerate(segments):
+            if segments[i] is not held:
+                cmd_ns = t_ns + k * base
+            # The command held until the next: within the rate limit, and not timed out at its last tick.
+            until = segments[i + 1][0] if i + 1 < len(segments) else n
             if not (-rl <= vx <= rl and -rl <= vy <= rl) or (
-                    cmd_ns is not None and t_ns + (k - 1) * base - cmd_ns > s.timeout_ns):
+                    cmd_ns is not None and t_ns + (until - 1) * base - cmd_ns > s.timeout_ns):
                 return None                  # (False for NaN too)
-            v[last:k] = (vx, vy)
-            last, vx, vy, cmd_ns = k, cx, cy, t_ns + k * base
-        v[last:] = (vx, vy)
+        S, c = self.S, len(segments)
+        wx, wy = np.empty(S + c + n), np.empty(S + c + n)
+        wx[:S] = self._state(0)
+        wy[:S] = self._state(1)
+        wx[S:S + c] = [v[1] for v in segments]
+        wy[S:S + c] = [v[2] for v in segments]
         sp = b._setpoints
-        S = self.S
-        w = np.empty((S + 2 * n, 2))
-        w[:S, 0] = self._state(0)
-        w[:S, 1] = self._state(1)
-        w[S:S + n] = v
         if sp is None:
-            w[S + n:] = b.target_cmd
+            wx[S + c:], wy[S + c:] = b.target_cmd
             setpoint = b.target_cmd
         else:
             t0, dts, xs, ys = sp
             if dts == base:
                 i = (t_ns - t0) // dts
-                w[S + n:, 0] = xs[i:i + n]
-                w[S + n:, 1] = ys[i:i + n]
+                wx[S + c:], wy[S + c:] = xs[i:i + n], ys[i:i + n]
             else:
                 idx = [(t_ns + k * base - t0) // dts for k in range(n)]
-                w[S + n:, 0] = [xs[i] for i in idx]
-                w[S + n:, 1] = [ys[i] for i in idx]
-            setpoint = (float(w[-1, 0]), float(w[-1, 1]))
+                wx[S + c:], wy[S + c:] = [xs[i] for i in idx], [ys[i] for i in idx]
+            setpoint = (float(wx[-1]), float(wy[-1]))
         r = len(OUTPUTS)
-        out = self._lifted(n) @ w
-        y = out[:n * r].reshape(n, r, 2)
-        peak = np.abs(y).max(axis=(0, 2)).tolist()
+        M = self._lifted(n, tuple(k for k, _, _ in segments))
+        ox, oy = M @ wx, M @ wy          # (two products of a vector: faster than one of two columns)
+        yx, yy = ox[:r * n].reshape(r, n), oy[:r * n].reshape(r, n)
+        peak = np.maximum(np.abs(yx).max(axis=1), np.abs(yy).max(axis=1)).tolist()
         # Every limit the nodes apply, on the span's samples (each comparison False for NaN):
         if not (peak[_DRIVE] <= self.drive_limit                        # the servo's clamp, the motor's limit
                 and peak[_RES] <= s.residual_limit                       # the gyro agrees with the drive
@@ -211,7 +211,7 @@ class LoopSpan:
                 and peak[_STOP] <= MIRROR_STOP_RAD                       # the mechanical stops
                 and peak[_ANG] < b.motor.safe_angle):                    # the limit switch
             return None
-        return Span(t_ns, n, y, out[n * r:].T.tolist(), v, commands, setpoint)
+        return Span(t_ns, n, (yx, yy), (ox[r * n:].tolist(), oy[r * n:].tolist()), segments, bool(commands), setpoint)
 
     def commit(self, span: Span) -> tuple[list[tuple[int, list[Out], list[Out]]], tuple[float, float]]:
         """Make ``span`` the nodes' state, as their ticks would have left it. Returns what each
@@ -219,39 +219,37 @@ class LoopSpan:
         for the ticks where either publishes (a block completed, a frame exposed), in tick order;
         and the drive frame the servo sent at the last tick (for the bench's next tick)."""
         b, s, base = self.bench, self.servo, self.base_ns
-        t, n, y = span.t_ns, span.n, span.y
-        d0 = s.last_drive
-        drives = y[:, _DRIVE, :]
-        # The logged samples, as the nodes' blocks hold them (rig.core.messages.BlockBuilder).
-        truth = np.empty((n, 6))
-        truth[:, 0:2] = y[:, _TGT, :]
-        truth[:, 2:4] = y[:, _ANG, :]
-        truth[0, 4:6] = d0
-        truth[1:, 4:6] = drives[:-1]
-        motor = np.empty((n, 4))
-        motor[:, 0:2] = drives
-        motor[:, 2:4] = span.v
+        t, n = span.t_ns, span.n
+        (tx, mx, wx, dx, *_), (ty, my, wy, dy, *_) = (y[:_RES].tolist() for y in span.y)
+        d0x, d0y = s.last_drive
+        ax, ay = [d0x] + dx[:-1], [d0y] + dy[:-1]          # the drive applied over each tick
+        vx, vy = [], []
+        for i, (k, cx, cy) in enumerate(span.segments):
+            until = span.segments[i + 1][0] if i + 1 < len(span.segments) else n
+            vx += [cx] * (until - k)
+            vy += [cy] * (until - k)
         outs: dict[int, tuple[list[Out], list[Out]]] = {}
 
         def at(k: int) -> tuple[list[Out], list[Out]]:
             return outs.setdefault(k, ([], []))
 
-        for k, block in b.truth.extend(t, truth.tolist()):
+        # The logged samples, as the nodes' blocks hold them (rig.core.messages.BlockBuilder).
+        for k, block in b.truth.extend(t, list(zip(tx, ty, mx, my, ax, ay))):
             at(k)[0].append(Out(TRUTH.name, block))
-        # The exposure's ticks (the frame instant, and the ticks before it an exposure averages).
-        frame_ns, window = b.frame_ns, b.frame_ns - b.exposure_ticks * base
-        for k in range(n):
-            tk = t + k * base
-            phase = tk % frame_ns
-            if phase == 0 or phase > window:
-                tgt, ang = y[k, _TGT], y[k, _ANG]
-                b._expose(tk, float(tgt[0] - ang[0]), float(tgt[1] - ang[1]), at(k)[0])
-        for k, block in s.gyro_block.extend(t, y[:, _RATE, :].tolist()):
+        # The exposure's ticks: each frame instant, and the ticks before it that an exposure averages.
+        frame_ns, before = b.frame_ns, (b.exposure_ticks - 1) * base
+        end = t + n * base
+        frame = -(-t // frame_ns) * frame_ns
+        while frame - before < end:
+            for tk in range(max(t, frame - before), min(frame, end - base) + 1, base):
+                k = (tk - t) // base
+                b._expose(tk, tx[k] - mx[k], ty[k] - my[k], at(k)[0])
+            frame += frame_ns
+        for k, block in s.gyro_block.extend(t, list(zip(wx, wy))):
             at(k)[1].append(Out(GYRO.name, block))
-        for k, block in s.motor_block.extend(t, motor.tolist()):
+        for k, block in s.motor_block.extend(t, list(zip(dx, dy, vx, vy))):
             at(k)[1].append(Out(MOTOR.name, block))
         # The state after the last tick.
-        t_last = t + (n - 1) * base
         p, nt, nc = self._sizes
         for axis, z in enumerate(span.final):
             b.plant[axis].x = z[:p]
@@ -261,20 +259,18 @@ class LoopSpan:
             s.obs_x[axis] = o
             s.angle[axis] = o[1]
             s.residual[axis] = z[p + nt + nc + 3]
-        last = y[-1]
-        applied = (float(truth[-1, 4]), float(truth[-1, 5]))
-        b.drive = applied
+        t_last = t + (n - 1) * base
+        b.drive = b.motor.command = (ax[-1], ay[-1])
         b.target_cmd = span.setpoint
         b.motor.last_valid_ns = t_last
-        b.motor.command = applied
         b.motor.limited = False
-        s.last_drive = (float(last[_DRIVE, 0]), float(last[_DRIVE, 1]))
-        s.rate = (float(last[_RATE, 0]), float(last[_RATE, 1]))
+        s.last_drive = (dx[-1], dy[-1])
+        s.rate = (wx[-1], wy[-1])
         s.last_gyro_ns = s.last_cycle_ns = t_last
         s.limited = s.clamped = False
-        if span.commands:
-            k, vx, vy = span.commands[-1]
-            s.vcmd = [vx, vy]
+        k, cx, cy = span.segments[-1]
+        if span.took_command:
+            s.vcmd = [cx, cy]
             s.cmd_ns = t + k * base
             s.timed_out = False
             s.ramp = 1.0

@@ -164,7 +164,9 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     except RecordingError as exc:       # (the header did not fit: a full disk)
         discard_unrecorded(exc)
         raise
-    plots = PlotDeriver(cfg.log.plot_rate_hz) if recorder is not None or live is not None else None
+    # The plot channels of the blocks (rig.logs.plot): derived by the log's writer (its own process
+    # with writer="process": the trial's time less ~10 %), or here for a live view, which shows them.
+    plots = PlotDeriver(cfg.log.plot_rate_hz) if live is not None else None
     if live is not None:
         live.declare(ALL + PLOT)
         live.start(start_ns)
@@ -206,7 +208,9 @@ def run_trial(prep: PreparedTrial, out: str | Path | None = None,
     t_wall = time.perf_counter()
     try:
         if recorder is not None:
-            for topic in ALL + (PLOT if plots is not None else ()):
+            if plots is None:
+                recorder.derive_plots(cfg.log.plot_rate_hz)
+            for topic in ALL + PLOT:
                 recorder.declare(topic.name, topic.cls)
             for name, data in trial_metadata(prep).items():
                 recorder.metadata(name, data)
