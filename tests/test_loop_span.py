@@ -30,6 +30,10 @@ CASES = {
     "target leaves the field of view": ({"waveform": {"name": "sine", "params": {"amplitude": "9mrad", "freq": 1}}},
                                         "controller.target_lost", True),
     "sp controller": ({"controller": {"kind": "sp"}}, None, False),
+    "sp + trajectory prediction": ({"controller": {"kind": "sp_tp"}}, None, False),
+    "sp + velocity feedforward": ({"controller": {"kind": "sp_vff"}}, None, False),
+    "prediction held for a frame": ({"controller": {"kalman": {"propagate": "frame"}}}, None, False),
+    "delay from the frames' stamps": ({"controller": {"delay_source": "stamp"}}, None, False),
     "dual loop": ({"controller": {"kind": "dual"}}, None, False),
     "blend controller (not stepped ahead)": ({"controller": {"kind": "blend"}}, None, False),
 }
@@ -124,6 +128,40 @@ def test_a_refused_span_undoes_the_controllers_steps_ahead(monkeypatch):
     seqs = [m.decode(m.VelocityCommand, d).header.seq for t, _, d in res.payloads if t == "controller/velocity_cmd"]
     assert seqs == list(range(len(seqs)))
     assert len(seqs) == sum(t == "controller/velocity_cmd" for t, _, _ in ref.payloads)
+
+
+@pytest.mark.parametrize("kind", ["dual", "sp", "sp_tp", "sp_vff", "dccc"])
+def test_the_controllers_ticks_ahead_are_its_steps_one_by_one(kind, monkeypatch):
+    """ControllerAhead from a tracking controller's state: the commands and telemetry of 19 ticks
+    are those its steps give, to the last bits, and so is the state it leaves."""
+    import copy
+
+    from rig.nodes.loop_span import ControllerAhead
+
+    made = recorded_schedulers(monkeypatch)
+    run_trial(prepare(trial_cfg(duration_s=0.515, seed=3, controller={"kind": kind})), spans=False)
+    ctrl = next(s.node for s in made[0]._slots if s.node.name == "controller")
+    assert ctrl.have_frame and not ctrl.stale
+    times = [made[0].t_ns + k * ctrl.period_ns for k in range(19)]
+    stepped = copy.deepcopy(ctrl)
+    ahead = ControllerAhead(ctrl).ahead(times)
+    assert ahead is not None
+    inbox = {t: [] for t in stepped.subscriptions}
+    for t_ns, outs in zip(times, ahead):
+        want = stepped.step(t_ns, inbox)
+        assert [o.topic for o in outs] == [o.topic for o in want]
+        for got, ref in zip(outs, want):
+            g, r = MessageToDict(got.msg), MessageToDict(ref.msg)
+            _close(g, r, got.topic, "", {(got.topic, k): 1e-3 for k in _keys(r)})
+    for a in range(2):
+        assert np.allclose(ctrl.hist[a], stepped.hist[a], rtol=1e-12, atol=1e-18)
+    assert ctrl.seq == stepped.seq and ctrl.telemetry.seq == stepped.telemetry.seq
+
+
+def _keys(d, key=""):
+    if isinstance(d, dict):
+        return [k for name, v in d.items() for k in _keys(v, f"{key}.{name}")]
+    return [key]
 
 
 def test_the_controllers_span_state_puts_back_what_its_steps_changed():

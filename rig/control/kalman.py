@@ -106,3 +106,8 @@ class TrajectoryPredictor:
     def velocity(self) -> float:
         """Velocity estimate at the measurement time (no prediction)."""
         return self._v
+
+    @property
+    def acceleration(self) -> float:
+        """Acceleration estimate (constant between measurements: the model's)."""
+        return self._a

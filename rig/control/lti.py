@@ -158,13 +158,14 @@ def compile_tick(systems: list["FloatStepper"], outputs: list[tuple[int, tuple]]
 class FloatStepper:
     """Steps a :class:`DiscreteSS` with plain floats (fast for tiny systems)."""
 
-    __slots__ = ("_adv", "_out", "x", "coefficients")
+    __slots__ = ("_adv", "_out", "x", "coefficients", "output_coefficients")
 
     def __init__(self, ss: DiscreteSS) -> None:
         A = tuple(tuple(float(v) for v in row) for row in ss.A)
         B = tuple(float(v) for v in ss.B[:, 0]) if ss.n else ()
         C = tuple(float(v) for v in ss.C[0]) if ss.n else ()
         self.coefficients = (A, B)             # (as floats: what the generated functions hold)
+        self.output_coefficients = (C, float(ss.D[0, 0]))
         self._adv = _compile_advance(A, B)
         self._out = _compile_output(C, float(ss.D[0, 0]))
         self.x = [0.0] * ss.n

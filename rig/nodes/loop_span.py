@@ -26,14 +26,17 @@ holds them to 1e-9 of the signals' range and the ETF to 0.001 dB.
 from __future__ import annotations
 
 import functools
+from collections import deque
 from dataclasses import dataclass
+from math import isfinite
 
 import numpy as np
 
+from rig.core import messages as m
 from rig.core.config import MIRROR_STOP_RAD
 from rig.core.node import Out
-from rig.core import messages as m
-from rig.core.topics import GYRO, MOTOR, TRUTH, VELOCITY_CMD
+from rig.core.topics import GYRO, MOTOR, TELEMETRY, TRUTH, VELOCITY_CMD
+from rig.nodes.controller import Controller
 from rig.nodes.motor import STATUS_PERIOD_NS, MotorState
 
 # The samples of each tick the map yields (one row each, per axis), in this order.
@@ -102,6 +105,7 @@ class LoopSpan:
         self.S = self._one[0].shape[0]
         self._lifted = functools.lru_cache(maxsize=16)(self._lift)
         self.drive_limit = min(servo.cfg.drive_limit, bench.motor.limit)
+        self._ahead: ControllerAhead | None = None
 
     # -- the map ------------------------------------------------------------------------
     def _lift(self, n: int, starts: tuple[int, ...]) -> np.ndarray:
@@ -155,12 +159,23 @@ class LoopSpan:
             frame += b.frame_ns
         return n if n >= MIN_TICKS else 0
 
+    def ahead(self, node, times: list[int]) -> list[list[Out]] | None:
+        """The outputs of ``node``'s steps at ``times`` (with nothing in its inbox), computed at once
+        where the node has a lifted form (the controller between frames: :class:`ControllerAhead`),
+        its state left as the steps would leave it; None where it has none (the scheduler steps it)."""
+        if type(node) is not Controller:
+            return None
+        if self._ahead is None or self._ahead.ctrl is not node:
+            self._ahead = ControllerAhead(node)
+        return self._ahead.ahead(times)
+
     def command(self, msg) -> tuple[float, float] | None:
         """``msg`` (a VelocityCommand for the servo) as the servo's usual path takes it: its
         velocities, or None where the servo would do more (reject it, or hold for a lost target)."""
-        if msg.state == _LOST or msg.header.stamp_ns < self.servo.first_ns or not m.all_finite(msg.vx, msg.vy):
+        vx, vy = msg.vx, msg.vy
+        if msg.state == _LOST or msg.header.stamp_ns < self.servo.first_ns or not (isfinite(vx) and isfinite(vy)):
             return None
-        return msg.vx, msg.vy
+        return vx, vy
 
     def advance(self, t_ns: int, n: int, commands: list[tuple[int, float, float]]) -> Span | None:
         """The span of ``n`` ticks from ``t_ns`` (:meth:`bound` allowed it), the servo taking the
@@ -275,6 +290,123 @@ class LoopSpan:
             s.timed_out = False
             s.ramp = 1.0
         return sorted((k, a, c) for k, (a, c) in outs.items()), s.last_drive
+
+
+# The controller's signals of a tick, in the order of its telemetry (rig.nodes.controller.step).
+_SIGNALS = ("u", "ym", "ymd", "e", "r", "rhat", "vhat", "ff")
+_U = 0
+
+
+class ControllerAhead:
+    """The controller's ticks between two frames, as one lifted linear map.
+
+    With nothing in its inbox and the target tracked, a tick of the controller is linear in its
+    state (the Smith predictor's model and its history, the feedforward filter) and in what stays
+    fixed until the next frame: the held error and the Kalman filter's estimate, whose prediction
+    to a tick is a polynomial in the time since the span began. n ticks are then one matrix
+    product (cached by n and the delay taps) instead of n steps. Where a tick would leave that
+    path (the target lost in the span, the command clamped, the filter not started yet) it gives
+    None and the controller steps one tick at a time."""
+
+    def __init__(self, ctrl: Controller) -> None:
+        self.ctrl = ctrl
+        self.depth = ctrl.hist[0].maxlen
+        self._ff = None
+        if ctrl.ff is not None:
+            A, B = ctrl.ff[0].coefficients
+            C, D = ctrl.ff[0].output_coefficients
+            self._ff = (A, B, C, D)
+        self._kalman = ctrl.kind != "dual" and (ctrl.cfg.uses_prediction or ctrl.ff is not None)
+        self._lifted = functools.lru_cache(maxsize=16)(self._lift)
+
+    def _lift(self, n: int, q: int, w0: float, w1: float) -> np.ndarray:
+        """Rows: each of :data:`_SIGNALS` at the n ticks (signal-major), then the state after them;
+        columns: the state (the model's history, newest first, then the feedforward filter's), the
+        held error e, and the prediction's P0, V0, A (at the span's first tick; rig.nodes.controller
+        ._law). Each line is one of the controller's step and _law."""
+        c, ff = self.ctrl, self._ff
+        kind, D = c.kind, self.depth
+        nf = len(ff[0]) if ff else 0
+        S = D + nf
+        unit = np.eye(S + 4)
+        zero = np.zeros(S + 4)
+        hist, x = list(unit[:D]), list(unit[D:S])
+        e, P0, V0, A = unit[S:S + 4]
+        cp, dt, period_s = c.gains.cp, c.dt, c.period_ns * 1e-9
+        predicts = kind in ("sp_tp", "dccc")
+        rows: list[list[np.ndarray]] = [[] for _ in _SIGNALS]
+        for k in range(n):
+            tau = k * period_s if c.every_tick else 0.0        # time since the prediction's reference
+            ym = hist[0]
+            ymd = w0 * hist[q] + (w1 * hist[q + 1] if w1 else zero)
+            r = e + ymd
+            rhat, vhat, f = r, zero, zero
+            if kind == "dual":
+                u = cp * e
+            else:
+                if predicts:
+                    rhat = P0 + tau * V0 + (0.5 * tau * tau) * A
+                u = cp * (rhat - ym)
+                if ff is not None:
+                    Af, Bf, Cf, Df = ff
+                    vhat = V0 + tau * A if kind == "dccc" else V0
+                    f = sum((Cf[j] * x[j] for j in range(nf)), zero) + Df * vhat
+                    x = [sum((Af[i][j] * x[j] for j in range(nf)), zero) + Bf[i] * vhat for i in range(nf)]
+                    u = u + f
+            hist = [ym + dt * u] + hist[:-1]
+            for row, v in zip(rows, (u, ym, ymd, e, r, rhat, vhat, f)):
+                row.append(v)
+        return np.vstack([v for row in rows for v in row] + hist + x)
+
+    def ahead(self, times: list[int]) -> list[list[Out]] | None:
+        """The controller's outputs at each of ``times`` (consecutive ticks, nothing in its inbox),
+        its state left as its steps would leave it; None where a tick would leave the usual path."""
+        c = self.ctrl
+        n = len(times)
+        if (not n or c.stale or c.servo_cut or not c.have_frame or times[-1] - c.last_frame_ns > c.stale_ns
+                or (self._kalman and not all(kf.initialised for kf in c.kalman))):
+            return None
+        t0 = times[0]
+        D, S = self.depth, self.depth + (len(self._ff[0]) if self._ff else 0)
+        w = np.empty((S + 4, 2))
+        for a, kf in enumerate(c.kalman):
+            w[:D, a] = c.hist[a]
+            if self._ff is not None:
+                w[D:S, a] = c.ff[a].x
+            if self._kalman:
+                t_ref = t0 if c.every_tick else kf.t_meas_ns + c.delay_ns
+                v = kf.velocity_at(t_ref) if c.kind in ("sp_tp", "dccc") else kf.velocity
+                w[S:, a] = (c.e_held[a], kf.position_at(t_ref), v, kf.acceleration)
+            else:
+                w[S:, a] = (c.e_held[a], 0.0, 0.0, 0.0)
+        tp = c.taps
+        out = self._lifted(n, tp.q, tp.w0, tp.w1) @ w
+        sig = out[:len(_SIGNALS) * n]
+        u = sig[:n]
+        if not np.abs(u).max() <= c.cfg.velocity_limit:      # (False for NaN): the clamp would act
+            return None
+        # Telemetry rows as the step interleaves them: x0, y0, x1, y1, ... (rig.nodes.controller._interleave).
+        rows = sig.reshape(len(_SIGNALS), n, 2).transpose(1, 0, 2).reshape(n, 2 * len(_SIGNALS)).tolist()
+        ux, uy = u[:, 0].tolist(), u[:, 1].tolist()
+        outs: list[list[Out]] = []
+        seq, source, frame_seq, available = c.seq, c.source, c.frame_seq, c.frame_available_ns
+        for k, t_ns in enumerate(times):
+            cmd = m.VelocityCommand(vx=ux[k], vy=uy[k], frame_seq=frame_seq, frame_available_ns=available)
+            h = cmd.header
+            h.stamp_ns, h.seq, h.source = t_ns, seq + k, source
+            outs.append([Out(VELOCITY_CMD.name, cmd)])
+        for k, block in c.telemetry.extend(t0, rows):
+            outs[k].append(Out(TELEMETRY.name, block))
+        final = out[len(_SIGNALS) * n:]
+        for a in range(2):
+            c.hist[a] = deque(final[:D, a].tolist(), maxlen=D)
+            c.ym[a] = c.hist[a][0]
+            if self._ff is not None:
+                c.ff[a].x = final[D:S, a].tolist()
+        c.u_last[0], c.u_last[1] = ux[-1], uy[-1]
+        c.seq = seq + n
+        c.saturated = False
+        return outs
 
 
 def _one_tick(plant_A, plant_B, angle_c, rate_c, target_A, target_B, target_c, cv_A, cv_B, cv_C, cv_D,

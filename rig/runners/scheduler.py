@@ -46,7 +46,7 @@ class NodeError(RuntimeError):
         self.node, self.t_ns, self.exc = node, t_ns, exc
 
 
-@dataclass
+@dataclass(eq=False)          # (compared and hashed by identity: a slot is one node's place)
 class _Slot:
     node: Node
     every: int
@@ -73,6 +73,7 @@ class _Fused:
     feeders: tuple[_Slot, ...] = ()     # nodes that may be stepped ahead of a span
     span_runs: list[int] = field(default_factory=list)   # ticks from cycle tick k that a span may hold
     retry_tick: int = 0                 # no span is tried before this tick (one was just refused)
+    order: dict = field(default_factory=dict)    # slot -> its place in the step order (by identity)
 
 
 def _runs(fusable: list[bool]) -> list[int]:
@@ -157,6 +158,7 @@ class Scheduler:
             feeders = tuple(s for s in self._slots if s.every and s not in (a, b)
                             and callable(getattr(type(s.node), "span_state", None)))
             fused.kernel, fused.feeders = kernel, feeders
+            fused.order = {s: i for i, s in enumerate(self._slots)}
             fused.span_runs = _runs([all(s in (a, b) or s.every == 0 or s in feeders for s in slots) for slots in table])
         return fused
 
@@ -289,36 +291,48 @@ class Scheduler:
         if not n:
             return 0
         base, timing = self.base_period_ns, self.step_seconds
-        due = sorted((k, self._slots.index(s), s) for s in f.feeders for k in range(-tick % s.every, n, s.every))
+        order = f.order
         saved = [(s, s.node.span_state()) for s in f.feeders]
         commands: list[tuple[int, float, float]] = []
         fed: list[tuple[int, int, list[Out]]] = []
-        command_inbox = b.inbox.get(kernel.command_topic)
+        command_topic, command = kernel.command_topic, kernel.command
+        routes, route_of = self._routes, self._route
+        command_route = (b.inbox[command_topic],) if command_topic in b.inbox else None
         taken = True
-        for k, order, slot in due:
-            tk = t + k * base
+        for slot in f.feeders:
+            ks = range(-tick % slot.every, n, slot.every)
+            rank = order[slot]
+            t0 = time.perf_counter() if timing is not None else 0.0
             try:
-                t0 = time.perf_counter() if timing is not None else 0.0
-                outs = slot.node.step(tk, slot.inbox) or []
-                if timing is not None:
-                    timing[slot.node.name] += time.perf_counter() - t0
+                # The feeder's steps, at once where the kernel can compute them, else one by one.
+                steps = kernel.ahead(slot.node, [t + k * base for k in ks])
+                if steps is None:
+                    steps = [slot.node.step(t + k * base, slot.inbox) or [] for k in ks]
             except Exception:          # (stepped again as usual, it raises there, at its tick)
                 taken = False
                 break
-            for topic, msg, deliver_ns in outs:
-                inboxes = self._route(topic)[1]
-                if topic == kernel.command_topic and inboxes == (command_inbox,) and deliver_ns is None:
-                    cmd = kernel.command(msg)
-                    if cmd is None:
+            if timing is not None:
+                timing[slot.node.name] += time.perf_counter() - t0
+            for k, outs in zip(ks, steps):
+                for topic, msg, deliver_ns in outs:
+                    inboxes = (routes.get(topic) or route_of(topic))[1]
+                    if (topic == command_topic and deliver_ns is None and len(inboxes) == 1
+                            and inboxes[0] is command_route[0]):
+                        cmd = command(msg)
+                        if cmd is None:
+                            taken = False
+                            break
+                        commands.append((k, *cmd))
+                    elif inboxes:              # it would reach a node in the span: not a span
                         taken = False
                         break
-                    commands.append((k, *cmd))
-                elif inboxes:              # it would reach a node in the span: not a span
-                    taken = False
+                if not taken:
                     break
+                fed.append((k, rank, outs))
             if not taken:
                 break
-            fed.append((k, order, outs))
+        if len(f.feeders) > 1:
+            commands.sort(key=lambda c: c[0])
         t0 = time.perf_counter() if timing is not None else 0.0
         span = kernel.advance(t, n, commands) if taken else None
         if span is None:
@@ -331,14 +345,14 @@ class Scheduler:
         if timing is not None:
             timing["loop span"] = timing.get("loop span", 0.0) + time.perf_counter() - t0
         # What the span published, in the order its ticks would have: by tick, then by node.
-        ia, ib = self._slots.index(a), self._slots.index(b)
+        ia, ib = order[a], order[b]
         merged = sorted([(k, ia, outs) for k, outs, _ in events] + [(k, ib, outs) for k, _, outs in events] + fed,
                         key=lambda e: (e[0], e[1]))
         for k, _, outs in merged:
             if outs:
                 self._publish(t + k * base, outs)
-        if command_inbox is not None:
-            command_inbox.clear()          # (the kernel took the commands)
+        if command_route is not None:
+            command_route[0].clear()       # (the kernel took the commands)
         drives[0] = drive
         return n
 
