@@ -53,6 +53,10 @@ KERNELS = {
                  "e7bc6b2d885f0d5b3a816e09f331e306237b2fc7483143f1b568487155504c5d")),
 }
 
+# The noise-free trial (span_trial_digest) by kernel family: its lifted products round by the kernels too.
+SPAN_DIGESTS = {"SkylakeX": "c8797fc121b873ac1695122d5d1fc278e3ac093b2f7138d5388107ce81e5b171",
+                "Haswell": "a7514482f0ce5811e0f1325c14d0852f6ce2b1f60f806a82f395efcd73d31878"}
+
 CAMPAIGN = """
 [campaign]
 name = "digest"
@@ -102,6 +106,18 @@ def trial_digests(**over) -> tuple[str, str]:
             digest.update(t_ns.to_bytes(8, "little", signed=True))
             digest.update(payload)
     return h.hexdigest(), legacy.hexdigest()
+
+
+def span_trial_digest() -> str:
+    """The digest of a noise-free trial's payloads: the one the lifted spans run (a noisy gyro, as
+    above, steps tick by tick: rig.nodes.loop_span). Pinned when the spans came (2026-12-25)."""
+    cfg = trial_cfg(duration_s=1.5, settle_s=0.5, seed=7, log={"frame_crop": 32, "full_frame_s": 0})
+    h = hashlib.sha256()
+    for topic, t_ns, data in run_trial(prepare(cfg), keep_payloads=True).payloads:
+        h.update(topic.encode())
+        h.update(t_ns.to_bytes(8, "little", signed=True))
+        h.update(data)
+    return h.hexdigest()
 
 
 def index_digests(tmp_path) -> tuple[str, str]:
@@ -156,6 +172,11 @@ def test_a_fixed_in_process_trial_logs_the_recorded_payload_digest(digests_with)
     assert tuple(got["trial"]) == KERNELS[family][1]
 
 
+def test_a_fixed_noise_free_trial_run_in_lifted_spans_logs_the_recorded_payload_digest(digests_with):
+    family, got = digests_with
+    assert got["spans"] == SPAN_DIGESTS[family]
+
+
 def test_a_fixed_campaign_writes_the_recorded_index_digest(digests_with):
     family, got = digests_with
     assert tuple(got["index"]) == KERNELS[family][2]
@@ -165,9 +186,10 @@ def test_the_same_trial_gives_the_same_bytes_in_this_process_whatever_the_kernel
     """Whatever kernels this process has (the environment's, not set by the test), a rerun is
     byte-identical."""
     assert trial_digests() == trial_digests()
+    assert span_trial_digest() == span_trial_digest()
 
 
 if __name__ == "__main__":      # the fixture's child: the digests with this process's kernels
     with tempfile.TemporaryDirectory() as folder:
-        digests = {"trial": trial_digests(), "index": index_digests(Path(folder))}
+        digests = {"trial": trial_digests(), "index": index_digests(Path(folder)), "spans": span_trial_digest()}
         print(json.dumps({**digests, "cores": blas_kernels()}))     # (after the trial: scipy is loaded then)
