@@ -54,8 +54,8 @@ KERNELS = {
 }
 
 # The noise-free trial (span_trial_digest) by kernel family: its lifted products round by the kernels too.
-SPAN_DIGESTS = {"SkylakeX": "c8797fc121b873ac1695122d5d1fc278e3ac093b2f7138d5388107ce81e5b171",
-                "Haswell": "a7514482f0ce5811e0f1325c14d0852f6ce2b1f60f806a82f395efcd73d31878"}
+SPAN_DIGESTS = {"SkylakeX": "896cecc1a6c4f2031f0f96ea71804e0755374710b4ee2f8de787e857c199eff4",
+                "Haswell": "34394765bccbc4fbea0d4471e4f28e2e1392c07f3eeb31bcbf00c5c9274c23b5"}
 
 CAMPAIGN = """
 [campaign]

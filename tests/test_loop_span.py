@@ -34,6 +34,8 @@ CASES = {
     "sp + velocity feedforward": ({"controller": {"kind": "sp_vff"}}, None, False),
     "prediction held for a frame": ({"controller": {"kalman": {"propagate": "frame"}}}, None, False),
     "delay from the frames' stamps": ({"controller": {"delay_source": "stamp"}}, None, False),
+    "jittered frames, delay from their stamps": ({"bench": {"frame_jitter_s": 0.001},
+                                                  "controller": {"delay_source": "stamp"}}, None, False),
     "dual loop": ({"controller": {"kind": "dual"}}, None, False),
     "blend controller (not stepped ahead)": ({"controller": {"kind": "blend"}}, None, False),
 }
@@ -144,7 +146,9 @@ def test_the_controllers_ticks_ahead_are_its_steps_one_by_one(kind, monkeypatch)
     assert ctrl.have_frame and not ctrl.stale
     times = [made[0].t_ns + k * ctrl.period_ns for k in range(19)]
     stepped = copy.deepcopy(ctrl)
-    ahead = ControllerAhead(ctrl).ahead(times)
+    lifted = ControllerAhead(ctrl)
+    assert lifted.ahead(times) is None            # a map is made the second time its key comes
+    ahead = lifted.ahead(times)
     assert ahead is not None
     inbox = {t: [] for t in stepped.subscriptions}
     for t_ns, outs in zip(times, ahead):

@@ -44,6 +44,8 @@ OUTPUTS = ("target", "mirror", "rate", "drive", "residual", "observed_angle", "m
 _TGT, _ANG, _RATE, _DRIVE, _RES, _OBS, _STOP = range(len(OUTPUTS))
 _LOST = int(m.CommandState.LOST)
 MIN_TICKS = 4          # a shorter span is stepped tick by tick (the product would not pay)
+CHUNK = 25             # a span is computed in chunks of at most this many ticks: the products grow
+                       # with the chunk, not with the span, and there are at most CHUNK maps to keep
 
 
 def unsupported(bench, servo) -> str | None:
@@ -65,13 +67,15 @@ def lifted(bench, servo) -> "LoopSpan | None":
 @dataclass
 class Span:
     """A computed span, not yet committed: ``t_ns`` its first tick, ``n`` ticks, ``y`` each axis'
-    samples (len(OUTPUTS), n), ``final`` each axis' state after it, ``segments`` the servo's
-    velocity command over the span as (first tick index, vx, vy), ``setpoint`` the bench's last."""
+    samples (len(OUTPUTS), n), ``final`` each axis' state after it, ``v`` each axis' velocity
+    command at every tick, ``segments`` the same as (first tick index, vx, vy), ``setpoint`` the
+    bench's last."""
 
     t_ns: int
     n: int
     y: tuple[np.ndarray, np.ndarray]
     final: tuple[list[float], list[float]]
+    v: tuple[list[float], list[float]]
     segments: list[tuple[int, float, float]]
     took_command: bool             # the last segment is a command taken in the span
     setpoint: tuple[float, float]
@@ -103,29 +107,27 @@ class LoopSpan:
                               cv_A, cv_B, tuple(float(v) for v in cv.C[0]) if cv.n else (), float(cv.D[0, 0]),
                               obs.A, obs.B, obs.C, obs.L, servo.residual_alpha)
         self.S = self._one[0].shape[0]
-        self._lifted = functools.lru_cache(maxsize=16)(self._lift)
+        self._lifted = functools.lru_cache(maxsize=CHUNK)(self._lift)    # (every length up to a chunk)
         self.drive_limit = min(servo.cfg.drive_limit, bench.motor.limit)
         self._ahead: ControllerAhead | None = None
 
     # -- the map ------------------------------------------------------------------------
-    def _lift(self, n: int, starts: tuple[int, ...]) -> np.ndarray:
-        """The lifted map of n ticks whose velocity command changes at the tick indices ``starts``
-        (the first is 0): rows (OUTPUTS x n, output-major, then the final state) over the columns
-        [state at the start, each command's value, the n ticks' setpoints]."""
+    def _lift(self, n: int) -> np.ndarray:
+        """The lifted map of n ticks: rows (OUTPUTS x n, output-major, then the final state) over
+        the columns [state at the start, the n ticks' velocity commands, their setpoints]."""
         F, Gv, Gs, H, Jv, Js = self._one
-        S, r, c = self.S, len(OUTPUTS), len(starts)
-        segment = np.searchsorted(starts, np.arange(n), side="right") - 1
-        Z = np.zeros((S, S + c + n))
+        S, r = self.S, len(OUTPUTS)
+        Z = np.zeros((S, S + 2 * n))
         Z[:, :S] = np.eye(S)
-        M = np.empty((r, n, S + c + n))
+        M = np.empty((r, n, S + 2 * n))
         for k in range(n):
             Y = H @ Z
-            Y[:, S + segment[k]] += Jv
-            Y[:, S + c + k] += Js
+            Y[:, S + k] += Jv
+            Y[:, S + n + k] += Js
             M[:, k] = Y
             Z = F @ Z
-            Z[:, S + segment[k]] += Gv
-            Z[:, S + c + k] += Gs
+            Z[:, S + k] += Gv
+            Z[:, S + n + k] += Gs
         return np.vstack([M.reshape(r * n, -1), Z])
 
     def _state(self, axis: int) -> list[float]:
@@ -195,29 +197,36 @@ class LoopSpan:
             if not (-rl <= vx <= rl and -rl <= vy <= rl) or (
                     cmd_ns is not None and t_ns + (until - 1) * base - cmd_ns > s.timeout_ns):
                 return None                  # (False for NaN too)
-        S, c = self.S, len(segments)
-        wx, wy = np.empty(S + c + n), np.empty(S + c + n)
-        wx[:S] = self._state(0)
-        wy[:S] = self._state(1)
-        wx[S:S + c] = [v[1] for v in segments]
-        wy[S:S + c] = [v[2] for v in segments]
+        # Each tick's command and setpoint, per axis.
+        vx, vy = [], []
+        for i, (k, cx, cy) in enumerate(segments):
+            until = segments[i + 1][0] if i + 1 < len(segments) else n
+            vx += [cx] * (until - k)
+            vy += [cy] * (until - k)
         sp = b._setpoints
         if sp is None:
-            wx[S + c:], wy[S + c:] = b.target_cmd
-            setpoint = b.target_cmd
+            sx, sy = [b.target_cmd[0]] * n, [b.target_cmd[1]] * n
         else:
             t0, dts, xs, ys = sp
             if dts == base:
                 i = (t_ns - t0) // dts
-                wx[S + c:], wy[S + c:] = xs[i:i + n], ys[i:i + n]
+                sx, sy = xs[i:i + n], ys[i:i + n]
             else:
                 idx = [(t_ns + k * base - t0) // dts for k in range(n)]
-                wx[S + c:], wy[S + c:] = [xs[i] for i in idx], [ys[i] for i in idx]
-            setpoint = (float(wx[-1]), float(wy[-1]))
-        r = len(OUTPUTS)
-        M = self._lifted(n, tuple(k for k, _, _ in segments))
-        ox, oy = M @ wx, M @ wy          # (two products of a vector: faster than one of two columns)
-        yx, yy = ox[:r * n].reshape(r, n), oy[:r * n].reshape(r, n)
+                sx, sy = [xs[i] for i in idx], [ys[i] for i in idx]
+        setpoint = (float(sx[-1]), float(sy[-1]))
+        S, r = self.S, len(OUTPUTS)
+        yx, yy = np.empty((r, n)), np.empty((r, n))
+        zx, zy = np.array(self._state(0)), np.array(self._state(1))
+        for k0 in range(0, n, CHUNK):
+            c = min(CHUNK, n - k0)
+            M = self._lifted(c)
+            # (one vector product per axis: faster here than one product of two columns)
+            ox = M @ np.concatenate((zx, vx[k0:k0 + c], sx[k0:k0 + c]))
+            oy = M @ np.concatenate((zy, vy[k0:k0 + c], sy[k0:k0 + c]))
+            yx[:, k0:k0 + c] = ox[:r * c].reshape(r, c)
+            yy[:, k0:k0 + c] = oy[:r * c].reshape(r, c)
+            zx, zy = ox[r * c:], oy[r * c:]
         peak = np.maximum(np.abs(yx).max(axis=1), np.abs(yy).max(axis=1)).tolist()
         # Every limit the nodes apply, on the span's samples (each comparison False for NaN):
         if not (peak[_DRIVE] <= self.drive_limit                        # the servo's clamp, the motor's limit
@@ -226,7 +235,7 @@ class LoopSpan:
                 and peak[_STOP] <= MIRROR_STOP_RAD                       # the mechanical stops
                 and peak[_ANG] < b.motor.safe_angle):                    # the limit switch
             return None
-        return Span(t_ns, n, (yx, yy), (ox[r * n:].tolist(), oy[r * n:].tolist()), segments, bool(commands), setpoint)
+        return Span(t_ns, n, (yx, yy), (zx.tolist(), zy.tolist()), (vx, vy), segments, bool(commands), setpoint)
 
     def commit(self, span: Span) -> tuple[list[tuple[int, list[Out], list[Out]]], tuple[float, float]]:
         """Make ``span`` the nodes' state, as their ticks would have left it. Returns what each
@@ -238,11 +247,7 @@ class LoopSpan:
         (tx, mx, wx, dx, *_), (ty, my, wy, dy, *_) = (y[:_RES].tolist() for y in span.y)
         d0x, d0y = s.last_drive
         ax, ay = [d0x] + dx[:-1], [d0y] + dy[:-1]          # the drive applied over each tick
-        vx, vy = [], []
-        for i, (k, cx, cy) in enumerate(span.segments):
-            until = span.segments[i + 1][0] if i + 1 < len(span.segments) else n
-            vx += [cx] * (until - k)
-            vy += [cy] * (until - k)
+        vx, vy = span.v
         outs: dict[int, tuple[list[Out], list[Out]]] = {}
 
         def at(k: int) -> tuple[list[Out], list[Out]]:
@@ -317,7 +322,8 @@ class ControllerAhead:
             C, D = ctrl.ff[0].output_coefficients
             self._ff = (A, B, C, D)
         self._kalman = ctrl.kind != "dual" and (ctrl.cfg.uses_prediction or ctrl.ff is not None)
-        self._lifted = functools.lru_cache(maxsize=16)(self._lift)
+        self._maps: dict[tuple, np.ndarray] = {}     # (ticks, delay taps) -> the lifted map
+        self._seen: set[tuple] = set()               # keys met once, not lifted yet
 
     def _lift(self, n: int, q: int, w0: float, w1: float) -> np.ndarray:
         """Rows: each of :data:`_SIGNALS` at the n ticks (signal-major), then the state after them;
@@ -380,7 +386,20 @@ class ControllerAhead:
             else:
                 w[S:, a] = (c.e_held[a], 0.0, 0.0, 0.0)
         tp = c.taps
-        out = self._lifted(n, tp.q, tp.w0, tp.w1) @ w
+        key = (n, tp.q, tp.w0, tp.w1)
+        M = self._maps.get(key)
+        if M is None:
+            # A map is made the second time its key comes: delay taps measured from jittered
+            # stamps differ at every frame, and lifting costs more than the steps it saves.
+            if key not in self._seen:
+                if len(self._seen) > 1024:
+                    self._seen.clear()
+                self._seen.add(key)
+                return None
+            if len(self._maps) >= 16:
+                del self._maps[next(iter(self._maps))]
+            M = self._maps[key] = self._lift(*key)
+        out = M @ w
         sig = out[:len(_SIGNALS) * n]
         u = sig[:n]
         if not np.abs(u).max() <= c.cfg.velocity_limit:      # (False for NaN): the clamp would act
