@@ -6,8 +6,9 @@ the safety chain and of anything else the nodes do).
 Runs the fault-free in-process trial (ideal camera, nothing logged) for ``--seconds`` of simulated
 time ``--repeats`` times and prints the best (least disturbed) process CPU time of the whole loop,
 then, from a profiled run, each node's share: on a shared machine the minimum over repeats is the
-figure that means something. The loop runs with the bench and the servo fused (as trials run) and,
-interleaved with it, stepped one by one: the ratio of the two is the fused loop's gain.
+figure that means something. The loop runs as trials run it (fused, in lifted spans:
+rig.nodes.loop_span), fused without the spans, and with the bench and the servo stepped one by
+one, interleaved: the ratios are the spans' and the fused loop's gains.
 
 Last, the floor: the arithmetic alone of the bench's and the servo's 5 kHz tick (physics, rate
 observer, C_v, the three blocks' rows), with the nodes' own generated functions, in local
@@ -23,6 +24,7 @@ import time
 
 from rig.core.config import load_config
 from rig.nodes.graph import FUSED_LOOP, in_process_nodes
+from rig.nodes.loop_span import lifted
 from rig.runners.scheduler import Scheduler
 from rig.runners.trial import prepare
 
@@ -37,29 +39,32 @@ def main() -> None:
     prep = prepare(cfg)
     end_ns = round(args.seconds * 1e9)
 
-    def loop(profile: bool, fuse: bool = True) -> Scheduler:
+    modes = {"spans": "in lifted spans, as trials run", "fused": "the bench and the servo fused, no spans",
+             "one by one": "the bench and the servo not fused"}
+
+    def loop(profile: bool, mode: str = "spans") -> Scheduler:
         sched = Scheduler(round(1e9 / cfg.bench.physics_rate_hz))
         for n in in_process_nodes(prep.design):
             sched.add(n)
-        if fuse:
-            sched.fuse(*FUSED_LOOP)
+        if mode != "one by one":
+            sched.fuse(*FUSED_LOOP, span=lifted if mode == "spans" else None)
         if profile:
             sched.profile()
         return sched
 
-    cpu: dict[bool, list[float]] = {True: [], False: []}
+    cpu: dict[str, list[float]] = {mode: [] for mode in modes}
     for _ in range(args.repeats):
-        for fuse in (True, False):
-            sched = loop(False, fuse)
+        for mode in modes:
+            sched = loop(False, mode)
             t0 = time.process_time()
             sched.run_until(end_ns)
-            cpu[fuse].append(time.process_time() - t0)
-    for fuse, label in ((True, "whole loop"), (False, "one by one")):
-        c = cpu[fuse]
-        print(f"{label}: {min(c) / args.seconds * 1e3:.0f} ms CPU per simulated second "
-              f"(best of {args.repeats}; median {sorted(c)[len(c) // 2] / args.seconds * 1e3:.0f})"
-              + (" with the bench and the servo fused" if fuse else ": the bench and the servo not fused"))
-    print(f"fused loop's gain: {min(cpu[False]) / min(cpu[True]):.2f}x")
+            cpu[mode].append(time.process_time() - t0)
+    for mode, label in modes.items():
+        c = cpu[mode]
+        print(f"{mode}: {min(c) / args.seconds * 1e3:.0f} ms CPU per simulated second "
+              f"(best of {args.repeats}; median {sorted(c)[len(c) // 2] / args.seconds * 1e3:.0f}): {label}")
+    print(f"the spans' gain: {min(cpu['fused']) / min(cpu['spans']):.2f}x; the fused loop's: "
+          f"{min(cpu['one by one']) / min(cpu['fused']):.2f}x")
     sched = loop(True)
     sched.run_until(end_ns)
     total = sum(sched.step_seconds.values())
