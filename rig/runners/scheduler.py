@@ -290,51 +290,11 @@ class Scheduler:
         n = kernel.bound(t, n, drives[0])
         if not n:
             return 0
-        base, timing = self.base_period_ns, self.step_seconds
-        order = f.order
+        base, timing, order = self.base_period_ns, self.step_seconds, f.order
         saved = [(s, s.node.span_state()) for s in f.feeders]
-        commands: list[tuple[int, float, float]] = []
-        fed: list[tuple[int, int, list[Out]]] = []
-        command_topic, command = kernel.command_topic, kernel.command
-        routes, route_of = self._routes, self._route
-        command_route = (b.inbox[command_topic],) if command_topic in b.inbox else None
-        taken = True
-        for slot in f.feeders:
-            ks = range(-tick % slot.every, n, slot.every)
-            rank = order[slot]
-            t0 = time.perf_counter() if timing is not None else 0.0
-            try:
-                # The feeder's steps, at once where the kernel can compute them, else one by one.
-                steps = kernel.ahead(slot.node, [t + k * base for k in ks])
-                if steps is None:
-                    steps = [slot.node.step(t + k * base, slot.inbox) or [] for k in ks]
-            except Exception:          # (stepped again as usual, it raises there, at its tick)
-                taken = False
-                break
-            if timing is not None:
-                timing[slot.node.name] += time.perf_counter() - t0
-            for k, outs in zip(ks, steps):
-                for topic, msg, deliver_ns in outs:
-                    inboxes = (routes.get(topic) or route_of(topic))[1]
-                    if (topic == command_topic and deliver_ns is None and len(inboxes) == 1
-                            and inboxes[0] is command_route[0]):
-                        cmd = command(msg)
-                        if cmd is None:
-                            taken = False
-                            break
-                        commands.append((k, *cmd))
-                    elif inboxes:              # it would reach a node in the span: not a span
-                        taken = False
-                        break
-                if not taken:
-                    break
-                fed.append((k, rank, outs))
-            if not taken:
-                break
-        if len(f.feeders) > 1:
-            commands.sort(key=lambda c: c[0])
+        fed = self._feed(f, t, tick, n)
         t0 = time.perf_counter() if timing is not None else 0.0
-        span = kernel.advance(t, n, commands) if taken else None
+        span = kernel.advance(t, n, fed[0]) if fed is not None else None
         if span is None:
             for slot, state in saved:
                 slot.node.restore_span_state(state)
@@ -346,15 +306,56 @@ class Scheduler:
             timing["loop span"] = timing.get("loop span", 0.0) + time.perf_counter() - t0
         # What the span published, in the order its ticks would have: by tick, then by node.
         ia, ib = order[a], order[b]
-        merged = sorted([(k, ia, outs) for k, outs, _ in events] + [(k, ib, outs) for k, _, outs in events] + fed,
+        merged = sorted([(k, ia, outs) for k, outs, _ in events] + [(k, ib, outs) for k, _, outs in events] + fed[1],
                         key=lambda e: (e[0], e[1]))
         for k, _, outs in merged:
             if outs:
                 self._publish(t + k * base, outs)
-        if command_route is not None:
-            command_route[0].clear()       # (the kernel took the commands)
+        commands = b.inbox.get(kernel.command_topic)
+        if commands is not None:
+            commands.clear()               # (the kernel took the commands the feeders sent it)
         drives[0] = drive
         return n
+
+    def _feed(self, f: _Fused, t: int, tick: int, n: int) -> tuple[list, list] | None:
+        """The feeders' steps over the span of ``n`` ticks from ``t``: ``(the commands to the
+        pair's second node as its kernel takes them, (tick index, step rank, outputs) of every
+        step)``; None where one of them would leave the span's premises (a command the kernel
+        cannot take, an output another node would hear, a step that raises)."""
+        kernel, base, timing = f.kernel, self.base_period_ns, self.step_seconds
+        command_topic, command = kernel.command_topic, kernel.command
+        command_inbox = f.second.inbox.get(command_topic)
+        routes, route_of = self._routes, self._route
+        commands: list[tuple[int, float, float]] = []
+        fed: list[tuple[int, int, list[Out]]] = []
+        for slot in f.feeders:
+            ks = range(-tick % slot.every, n, slot.every)
+            rank = f.order[slot]
+            t0 = time.perf_counter() if timing is not None else 0.0
+            try:
+                # The feeder's steps, at once where the kernel can compute them, else one by one.
+                steps = kernel.ahead(slot.node, [t + k * base for k in ks])
+                if steps is None:
+                    steps = [slot.node.step(t + k * base, slot.inbox) or [] for k in ks]
+            except Exception:          # (stepped again as usual, it raises there, at its tick)
+                return None
+            if timing is not None:
+                timing[slot.node.name] += time.perf_counter() - t0
+            for k, outs in zip(ks, steps):
+                for topic, msg, deliver_ns in outs:
+                    inboxes = (routes.get(topic) or route_of(topic))[1]
+                    if (topic == command_topic and deliver_ns is None and len(inboxes) == 1
+                            and inboxes[0] is command_inbox):
+                        cmd = command(msg)
+                        if cmd is None:
+                            return None
+                        commands.append((k, *cmd))
+                    elif inboxes:              # it would reach a node in the span: not a span
+                        return None
+                fed.append((k, rank, outs))
+        if len(f.feeders) > 1:
+            commands.sort(key=lambda c: c[0])
+        return commands, fed
 
     def _timed(self, name: str, fn: Callable) -> Callable:
         """``fn`` with its time added to ``name``'s step time (profiling)."""
