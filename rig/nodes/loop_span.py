@@ -299,7 +299,6 @@ class LoopSpan:
 
 # The controller's signals of a tick, in the order of its telemetry (rig.nodes.controller.step).
 _SIGNALS = ("u", "ym", "ymd", "e", "r", "rhat", "vhat", "ff")
-_U = 0
 
 
 class ControllerAhead:
