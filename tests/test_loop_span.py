@@ -37,7 +37,6 @@ CASES = {
     "jittered frames, delay from their stamps": ({"bench": {"frame_jitter_s": 0.001},
                                                   "controller": {"delay_source": "stamp"}}, None, False),
     "dual loop": ({"controller": {"kind": "dual"}}, None, False),
-    "blend controller (not stepped ahead)": ({"controller": {"kind": "blend"}}, None, False),
 }
 REL = 1e-9          # of a signal's largest magnitude in the trial
 
@@ -114,6 +113,13 @@ def test_an_ordinary_trial_runs_almost_all_its_ticks_in_spans(monkeypatch):
     # All but the frame instant of each 20 ms (a target-mirror block, a frame delivered).
     assert sched.span_ticks >= 0.95 * 1.2 * 5000
     assert sched.spans_refused == 0
+
+
+def test_the_blend_controller_is_not_stepped_ahead_and_spans_between_its_ticks_would_not_pay(monkeypatch):
+    res, sched = _run({"controller": {"kind": "blend"}}, True, monkeypatch, duration_s=0.5)
+    ref, _ = _run({"controller": {"kind": "blend"}}, False, monkeypatch, duration_s=0.5)
+    assert sched.span_ticks == 0 and sched.fused_ticks > 0
+    assert res.payloads == ref.payloads
 
 
 def test_a_noisy_gyro_steps_tick_by_tick_the_map_does_not_model_it(monkeypatch):

@@ -43,7 +43,7 @@ from rig.nodes.motor import STATUS_PERIOD_NS, MotorState
 OUTPUTS = ("target", "mirror", "rate", "drive", "residual", "observed_angle", "mirror_state_angle")   # (logged first)
 _TGT, _ANG, _RATE, _DRIVE, _RES, _OBS, _STOP = range(len(OUTPUTS))
 _LOST = int(m.CommandState.LOST)
-MIN_TICKS = 4          # a shorter span is stepped tick by tick (the product would not pay)
+MIN_TICKS = 10         # a shorter span is stepped tick by tick: its products would not pay (4 ticks: 13 % slower)
 CHUNK = 25             # a span is computed in chunks of at most this many ticks: the products grow
                        # with the chunk, not with the span, and there are at most CHUNK maps to keep
 
