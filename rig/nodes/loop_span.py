@@ -189,20 +189,20 @@ class LoopSpan:
         held = (0, *s.vcmd)
         segments = commands if commands and commands[0][0] == 0 else [held] + commands
         cmd_ns = s.cmd_ns           # (None: no command yet, no timeout)
-        for i, (k, vx, vy) in enumerate(segments):
-            if segments[i] is not held:
+        vx, vy = [], []             # each tick's command
+        last = len(segments) - 1
+        for i, seg in enumerate(segments):
+            k, cx, cy = seg
+            if seg is not held:
                 cmd_ns = t_ns + k * base
             # The command held until the next: within the rate limit, and not timed out at its last tick.
-            until = segments[i + 1][0] if i + 1 < len(segments) else n
-            if not (-rl <= vx <= rl and -rl <= vy <= rl) or (
+            until = segments[i + 1][0] if i < last else n
+            if not (-rl <= cx <= rl and -rl <= cy <= rl) or (
                     cmd_ns is not None and t_ns + (until - 1) * base - cmd_ns > s.timeout_ns):
                 return None                  # (False for NaN too)
-        # Each tick's command and setpoint, per axis.
-        vx, vy = [], []
-        for i, (k, cx, cy) in enumerate(segments):
-            until = segments[i + 1][0] if i + 1 < len(segments) else n
             vx += [cx] * (until - k)
             vy += [cy] * (until - k)
+        # Each tick's setpoint.
         sp = b._setpoints
         if sp is None:
             sx, sy = [b.target_cmd[0]] * n, [b.target_cmd[1]] * n
@@ -217,13 +217,14 @@ class LoopSpan:
         setpoint = (float(sx[-1]), float(sy[-1]))
         S, r = self.S, len(OUTPUTS)
         yx, yy = np.empty((r, n)), np.empty((r, n))
-        zx, zy = np.array(self._state(0)), np.array(self._state(1))
+        zx, zy = self._state(0), self._state(1)
+        ux, uy = np.array(vx + sx), np.array(vy + sy)     # (commands, then setpoints)
         for k0 in range(0, n, CHUNK):
             c = min(CHUNK, n - k0)
             M = self._lifted(c)
             # (one vector product per axis: faster here than one product of two columns)
-            ox = M @ np.concatenate((zx, vx[k0:k0 + c], sx[k0:k0 + c]))
-            oy = M @ np.concatenate((zy, vy[k0:k0 + c], sy[k0:k0 + c]))
+            ox = M @ np.concatenate((zx, ux[k0:k0 + c], ux[n + k0:n + k0 + c]))
+            oy = M @ np.concatenate((zy, uy[k0:k0 + c], uy[n + k0:n + k0 + c]))
             yx[:, k0:k0 + c] = ox[:r * c].reshape(r, c)
             yy[:, k0:k0 + c] = oy[:r * c].reshape(r, c)
             zx, zy = ox[r * c:], oy[r * c:]
