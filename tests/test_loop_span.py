@@ -26,6 +26,8 @@ CASES = {
                                                                                "y_freq": 5}}}, None, False),
     "averaged exposure": ({"bench": {"exposure_s": 0.005}}, None, False),
     "a delay that is not a whole number of frames": ({"bench": {"frame_delay_s": 0.027}}, None, False),
+    "the delay shortened mid-trial": ({"bench": {"frame_delay_s": 0.04, "frame_delay_steps": [[0.5, 0.006]]},
+                                       "controller": {"delay_source": "stamp"}}, None, False),
     "drive clamped by the servo": ({"servo": {"drive_limit": 0.0005}}, "servo.drive_limited", True),
     "target leaves the field of view": ({"waveform": {"name": "sine", "params": {"amplitude": "9mrad", "freq": 1}}},
                                         "controller.target_lost", True),
@@ -199,3 +201,20 @@ def test_a_block_extended_at_once_is_the_block_added_sample_by_sample():
     one.add(0, *rows[0]), many.add(0, *rows[0])
     assert [b.SerializeToString() for _, b in many.extend(5_000_000, rows[:6])] == [
         b.SerializeToString() for k, r in enumerate(rows[:6]) if (b := one.add(5_000_000 + k * 200_000, *r))]
+
+
+def test_the_delivery_horizon_holds_a_frame_that_a_shorter_delay_step_brings_forward():
+    """What spans (and the distributed rig's frame barrier) rely on: no frame not yet exposed at
+    t is delivered before the bench's horizon, also where a delay step shortens the delay."""
+    from rig.nodes.bench import Bench
+
+    cfg = trial_cfg(bench={"frame_delay_s": 0.04, "frame_delay_steps": [[0.5, 0.006]]})
+    bench = Bench(cfg.bench, cfg.log, np.random.default_rng(0))
+    frame = bench.frame_ns
+    for t_ns in range(0, 1_000_000_000, 3_000_000):
+        future = range((t_ns // frame + 1) * frame, 1_200_000_000, frame)
+        assert bench.delivery_horizon(t_ns) == min(bench.delivery_of(f) for f in future), t_ns
+    # Frame 25 (0.50 s) comes with the 6 ms delay, before frame 24 (0.48 s, 40 ms): at 0.47 s the
+    # horizon is frame 25's delivery, not frame 24's.
+    assert bench.delivery_of(500_000_000) == 506_000_000 < bench.delivery_of(480_000_000) == 520_000_000
+    assert bench.delivery_horizon(470_000_000) == 506_000_000

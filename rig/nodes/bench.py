@@ -241,11 +241,7 @@ class Bench:
         stamp = t_ns - ((self._acc_n - 1) * self.period_ns) // 2     # mid-exposure
         self._acc = [0.0, 0.0]
         self._acc_n = 0
-        delay = self.delay_ns
-        for t_step, d in self.delay_steps:
-            if stamp < t_step:
-                break
-            delay = d
+        delay = self._delay_at(stamp)
         if self.jitter_ns:
             delay += round(self.jitter_ns * float(self.rng.standard_normal()))
         deliver = max(t_ns, stamp + delay)
@@ -275,16 +271,38 @@ class Bench:
             outs.append(Out(LINK_FRAME.name, RawFrame(stamp, seq, self.exposure_ns, available_ns=available,
                                                       render=render), deliver))
 
+    def _delay_at(self, stamp_ns: int) -> int:
+        """The frame delay for a frame stamped ``stamp_ns`` (``frame_delay_steps`` included), ns."""
+        delay = self.delay_ns
+        for t_step, d in self.delay_steps:
+            if stamp_ns < t_step:
+                break
+            delay = d
+        return delay
+
+    def delivery_of(self, frame_ns: int) -> int:
+        """The physics tick at which the frame exposed at the frame instant ``frame_ns`` becomes
+        available, as :meth:`_expose` will make it (with no jitter: that is drawn at the exposure)."""
+        stamp = frame_ns - ((self.exposure_ticks - 1) * self.period_ns) // 2
+        deliver = max(frame_ns, stamp + self._delay_at(stamp))
+        return -(-deliver // self.period_ns) * self.period_ns
+
     def delivery_horizon(self, t_ns: int) -> int:
-        """No frame not yet exposed at ``t_ns`` becomes available before this instant: the next
-        frame instant's delivery when the delay is fixed, the instant itself with jitter (a
-        delivery is never before the exposure ends)."""
+        """No frame not yet exposed at ``t_ns`` becomes available before this instant: with a fixed
+        delay the next frame instant's delivery, or a later frame's where a ``frame_delay_steps``
+        step shortens the delay; the instant itself with jitter (a delivery is never before the
+        exposure ends)."""
         nxt = (t_ns // self.frame_ns + 1) * self.frame_ns
         if self.jitter_ns:
             return nxt
-        stamp = nxt - ((self.exposure_ticks - 1) * self.period_ns) // 2
-        deliver = max(nxt, stamp + self.delay_ns)
-        return -(-deliver // self.period_ns) * self.period_ns
+        horizon = self.delivery_of(nxt)
+        offset = ((self.exposure_ticks - 1) * self.period_ns) // 2
+        for t_step, _ in self.delay_steps:
+            # The first frame stamped at or after the step: the earliest delivery of its delay.
+            first = -(-(t_step + offset) // self.frame_ns) * self.frame_ns
+            if first > nxt:
+                horizon = min(horizon, self.delivery_of(first))
+        return horizon
 
     def finish(self, t_ns: int) -> list[Out]:
         block = self.truth.flush()

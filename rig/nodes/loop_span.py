@@ -140,7 +140,7 @@ class LoopSpan:
         """How many ticks from ``t_ns`` (at most ``n``) may run as one span, given the drive frame
         in the bench's inbox: 0 when the nodes are not on their usual path at ``t_ns``. The span
         ends before the motor driver's next status frame, the end of the target-mirror buffer and a
-        frame whose delivery would fall inside it (rig.nodes.bench.delivery_horizon)."""
+        frame whose delivery would fall inside it (rig.nodes.bench.delivery_of)."""
         b, s, base = self.bench, self.servo, self.base_ns
         if drive != s.last_drive or not (b.quiet(t_ns, drive) and s.quiet(t_ns)):
             return 0
@@ -155,7 +155,7 @@ class LoopSpan:
         end = t_ns + n * base
         frame = -(-t_ns // b.frame_ns) * b.frame_ns          # the first frame instant in the span
         while frame < end:
-            if b.jitter_ns or b.delivery_horizon(frame - 1) < end:
+            if b.jitter_ns or b.delivery_of(frame) < end:
                 n = (frame - t_ns) // base
                 break
             frame += b.frame_ns
