@@ -78,6 +78,8 @@ class Bench:
         self.jitter_ns = cfg.frame_jitter_s * 1e9
         self.exposure_ns = round(cfg.exposure_s * 1e9)
         self.exposure_ticks = max(1, round(self.exposure_ns / self.period_ns)) if self.exposure_ns else 1
+        self._window_ns = self.frame_ns - self.exposure_ticks * self.period_ns   # phases past it expose
+        self._stamp_offset_ns = ((self.exposure_ticks - 1) * self.period_ns) // 2  # frame instant - stamp
         self.rng = rng
         cam = cfg.camera
         self.optics = Optics(cam.width, cam.height, cam.urad_per_px)
@@ -223,15 +225,29 @@ class Bench:
         block = self.truth.add(t_ns, target_x, target_y, yx, yy, *drive)
         if block is not None:
             outs.append(Out(TRUTH.name, block))
-        phase = t_ns % self.frame_ns
-        if phase == 0 or phase > self.frame_ns - self.exposure_ticks * self.period_ns:
+        if self.exposes(t_ns):
             self._expose(t_ns, target_x - yx, target_y - yy, outs)
         return gyro
+
+    def exposes(self, t_ns: int) -> bool:
+        """Is the tick at ``t_ns`` one of an exposure's: a frame instant, or one of the
+        ``exposure_ticks`` physics ticks that end at it."""
+        phase = t_ns % self.frame_ns
+        return phase == 0 or phase > self._window_ns
+
+    def exposure_ticks_in(self, t_ns: int, end_ns: int) -> list[int]:
+        """The ticks in [t_ns, end_ns) that :meth:`exposes` says are an exposure's, in order."""
+        ticks, before = [], (self.exposure_ticks - 1) * self.period_ns
+        frame = -(-t_ns // self.frame_ns) * self.frame_ns
+        while frame - before < end_ns:
+            ticks += range(max(t_ns, frame - before), min(frame, end_ns - self.period_ns) + 1, self.period_ns)
+            frame += self.frame_ns
+        return ticks
 
     def _expose(self, t_ns: int, ex: float, ey: float, outs: list[Out]) -> None:
         phase = t_ns % self.frame_ns
         # The exposure is the `exposure_ticks` physics ticks that end at the frame instant.
-        if phase == 0 or phase > self.frame_ns - self.exposure_ticks * self.period_ns:
+        if phase == 0 or phase > self._window_ns:
             self._acc[0] += ex
             self._acc[1] += ey
             self._acc_n += 1
@@ -283,7 +299,7 @@ class Bench:
     def delivery_of(self, frame_ns: int) -> int:
         """The physics tick at which the frame exposed at the frame instant ``frame_ns`` becomes
         available, as :meth:`_expose` will make it (with no jitter: that is drawn at the exposure)."""
-        stamp = frame_ns - ((self.exposure_ticks - 1) * self.period_ns) // 2
+        stamp = frame_ns - self._stamp_offset_ns
         deliver = max(frame_ns, stamp + self._delay_at(stamp))
         return -(-deliver // self.period_ns) * self.period_ns
 
@@ -296,10 +312,9 @@ class Bench:
         if self.jitter_ns:
             return nxt
         horizon = self.delivery_of(nxt)
-        offset = ((self.exposure_ticks - 1) * self.period_ns) // 2
         for t_step, _ in self.delay_steps:
             # The first frame stamped at or after the step: the earliest delivery of its delay.
-            first = -(-(t_step + offset) // self.frame_ns) * self.frame_ns
+            first = -(-(t_step + self._stamp_offset_ns) // self.frame_ns) * self.frame_ns
             if first > nxt:
                 horizon = min(horizon, self.delivery_of(first))
         return horizon

@@ -37,7 +37,7 @@ from rig.core.config import MIRROR_STOP_RAD
 from rig.core.node import Out
 from rig.core.topics import GYRO, MOTOR, TELEMETRY, TRUTH, VELOCITY_CMD
 from rig.nodes.controller import Controller
-from rig.nodes.motor import STATUS_PERIOD_NS, MotorState
+from rig.nodes.motor import MotorState
 
 # The samples of each tick the map yields (one row each, per axis), in this order.
 OUTPUTS = ("target", "mirror", "rate", "drive", "residual", "observed_angle", "mirror_state_angle")   # (logged first)
@@ -68,16 +68,15 @@ def lifted(bench, servo) -> "LoopSpan | None":
 class Span:
     """A computed span, not yet committed: ``t_ns`` its first tick, ``n`` ticks, ``y`` each axis'
     samples (len(OUTPUTS), n), ``final`` each axis' state after it, ``v`` each axis' velocity
-    command at every tick, ``segments`` the same as (first tick index, vx, vy), ``setpoint`` the
-    bench's last."""
+    command at every tick, ``command`` the last one the servo took in the span as (tick index, vx,
+    vy), or None, ``setpoint`` the bench's last."""
 
     t_ns: int
     n: int
     y: tuple[np.ndarray, np.ndarray]
     final: tuple[list[float], list[float]]
     v: tuple[list[float], list[float]]
-    segments: list[tuple[int, float, float]]
-    took_command: bool             # the last segment is a command taken in the span
+    command: tuple[int, float, float] | None
     setpoint: tuple[float, float]
 
 
@@ -147,7 +146,7 @@ class LoopSpan:
         motor = b.motor
         if motor.state is not MotorState.FOLLOWING:
             return 0
-        n = min(n, -(-(motor._status_ns + STATUS_PERIOD_NS - t_ns) // base))
+        n = min(n, -(-(motor.status_due_ns() - t_ns) // base))
         sp = b._setpoints
         if sp is not None:
             t0, dts, xs, _ = sp
@@ -236,7 +235,8 @@ class LoopSpan:
                 and peak[_STOP] <= MIRROR_STOP_RAD                       # the mechanical stops
                 and peak[_ANG] < b.motor.safe_angle):                    # the limit switch
             return None
-        return Span(t_ns, n, (yx, yy), (zx.tolist(), zy.tolist()), (vx, vy), segments, bool(commands), setpoint)
+        return Span(t_ns, n, (yx, yy), (zx.tolist(), zy.tolist()), (vx, vy),
+                    commands[-1] if commands else None, setpoint)
 
     def commit(self, span: Span) -> tuple[list[tuple[int, list[Out], list[Out]]], tuple[float, float]]:
         """Make ``span`` the nodes' state, as their ticks would have left it. Returns what each
@@ -258,14 +258,9 @@ class LoopSpan:
         for k, block in b.truth.extend(t, list(zip(tx, ty, mx, my, ax, ay))):
             at(k)[0].append(Out(TRUTH.name, block))
         # The exposure's ticks: each frame instant, and the ticks before it that an exposure averages.
-        frame_ns, before = b.frame_ns, (b.exposure_ticks - 1) * base
-        end = t + n * base
-        frame = -(-t // frame_ns) * frame_ns
-        while frame - before < end:
-            for tk in range(max(t, frame - before), min(frame, end - base) + 1, base):
-                k = (tk - t) // base
-                b._expose(tk, tx[k] - mx[k], ty[k] - my[k], at(k)[0])
-            frame += frame_ns
+        for tk in b.exposure_ticks_in(t, t + n * base):
+            k = (tk - t) // base
+            b._expose(tk, tx[k] - mx[k], ty[k] - my[k], at(k)[0])
         for k, block in s.gyro_block.extend(t, list(zip(wx, wy))):
             at(k)[1].append(Out(GYRO.name, block))
         for k, block in s.motor_block.extend(t, list(zip(dx, dy, vx, vy))):
@@ -289,8 +284,8 @@ class LoopSpan:
         s.rate = (wx[-1], wy[-1])
         s.last_gyro_ns = s.last_cycle_ns = t_last
         s.limited = s.clamped = False
-        k, cx, cy = span.segments[-1]
-        if span.took_command:
+        if span.command is not None:
+            k, cx, cy = span.command
             s.vcmd = [cx, cy]
             s.cmd_ns = t + k * base
             s.timed_out = False

@@ -54,10 +54,14 @@ class MotorDriver:
         self._status_ns = t_ns
         outs.append(Out(LINK_MOTOR.name, int(state)))
 
+    def status_due_ns(self) -> int:
+        """When the next status frame is due (now, before the first)."""
+        return -1 if self._status_ns is None else self._status_ns + STATUS_PERIOD_NS
+
     def usual(self, t_ns: int, frame) -> bool:
         """The usual case, every tick: following, no state to send, ``frame`` the one drive frame
         and within the limit (nothing to report: :meth:`follow` is all :meth:`applied` does)."""
-        if self.state is not MotorState.FOLLOWING or self._status_ns is None or t_ns - self._status_ns >= STATUS_PERIOD_NS:
+        if self.state is not MotorState.FOLLOWING or t_ns >= self.status_due_ns():
             return False
         if type(frame) is not tuple or len(frame) != 2:
             return False
@@ -97,7 +101,7 @@ class MotorDriver:
             self._set(MotorState.WATCHDOG, outs, t_ns)
             self.faults.report(outs, t_ns, "drive_watchdog", f"no valid drive frame for {self.timeout_ns / 1e6:g} ms: "
                                "coils off until a zero-drive frame", m.Severity.ERROR)
-        if self._status_ns is None or t_ns - self._status_ns >= STATUS_PERIOD_NS:
+        if t_ns >= self.status_due_ns():
             self._set(self.state, outs, t_ns)
         if self.state is not MotorState.FOLLOWING:
             return 0.0, 0.0
